@@ -1,0 +1,40 @@
+"""bezier-batch: piecewise Bezier surfaces fitted to facial landmarks, in batches.
+
+    import bezier_batch as bb
+    result = bb.fit(landmarks, bb.FitConfig())          # landmarks (F, 468, 3)
+    maps = result.evaluate(bb.GridSpec(512), "depth,normal,mask")
+    print(result.rmse)
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .api import FitResult, fit, holdout_rmse, split_channels
+from .backends import Backend, BackendUnavailable, available, get_backend
+from .config import CHANNELS, ConfigError, FitConfig, GridSpec, PatchLayout, parse_channels
+from .params import FaceError, sample_faces
+from .reference import ControlNets
+
+try:
+    __version__ = version("bezier-batch")
+except PackageNotFoundError:  # running from a source tree without an install
+    __version__ = "0+unknown"
+
+__all__ = [
+    "CHANNELS",
+    "Backend",
+    "BackendUnavailable",
+    "ConfigError",
+    "ControlNets",
+    "FaceError",
+    "FitConfig",
+    "FitResult",
+    "GridSpec",
+    "PatchLayout",
+    "available",
+    "fit",
+    "get_backend",
+    "holdout_rmse",
+    "parse_channels",
+    "sample_faces",
+    "split_channels",
+]

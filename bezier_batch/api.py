@@ -1,0 +1,168 @@
+"""The public API: fit faces, evaluate their surfaces, measure them."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from . import params
+from .backends import Backend, get_backend
+from .config import CHANNELS, FitConfig, GridSpec, parse_channels
+from .params import FaceError
+from .reference import ControlNets
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Fitted surfaces of F faces and their metrics.
+
+    ``points`` (F, L, 3) prepared landmarks (flipped, centred, divided by ``scale``); ``uv``
+    (F, L, 2) or (L, 2); ``centroid`` (F, 3) and ``scale`` (F,) undo the preparation:
+    landmarks_flipped = points * scale + centroid. ``errors`` (F, L) distance at each landmark;
+    ``rmse``, ``max_error`` (F,) in prepared units; ``extent`` (F,) largest side of the face's
+    x-y bounding box, so ``rmse / extent`` compares faces of any size.
+    """
+
+    ids: list[str]
+    config: FitConfig
+    backend: Backend
+    nets: ControlNets
+    points: np.ndarray
+    uv: np.ndarray
+    centroid: np.ndarray
+    scale: np.ndarray
+    errors: np.ndarray
+
+    @property
+    def rmse(self) -> np.ndarray:
+        return np.sqrt(np.mean(self.errors**2, axis=1))
+
+    @property
+    def max_error(self) -> np.ndarray:
+        return self.errors.max(axis=1)
+
+    @property
+    def extent(self) -> np.ndarray:
+        return np.ptp(self.points[..., :2], axis=1).max(axis=1)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def evaluate(
+        self, grid: GridSpec | int = 256, channels: str | Sequence[str] = ("depth", "mask")
+    ) -> dict[str, np.ndarray]:
+        """Dense maps: channel -> (F, H, W) for depth and mask, (F, H, W, 3) for the others."""
+        grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
+        channels = parse_channels(channels)
+        stacked = self.backend.evaluate(self.nets, grid, channels)
+        return split_channels(stacked, channels)
+
+    def evaluate_points(self, uv: np.ndarray) -> np.ndarray:
+        """Surface points (F, N, 3) at (N, 2) or (F, N, 2) parameters in [0, 1]^2."""
+        uv = np.asarray(uv, np.float64)
+        if uv.shape[-1] != 2 or not (np.isfinite(uv).all() and uv.min() >= 0 and uv.max() <= 1):
+            raise ValueError("uv must be an (N, 2) or (F, N, 2) array of finite values in [0, 1]")
+        return self.backend.evaluate_points(self.nets, uv)
+
+    def metrics(self, face: int) -> dict:
+        """JSON-ready metrics of one face, with the normalisation that its units follow."""
+        return {
+            "rmse": float(self.rmse[face]),
+            "max_error": float(self.max_error[face]),
+            "rmse_rel": float(self.rmse[face] / self.extent[face]),
+            "extent": float(self.extent[face]),
+            "scale": float(self.scale[face]),
+            "normalise": self.config.normalise,
+            "min_patch_landmarks": int(self.nets.counts[face].min()),
+            "max_patch_cond": float(self.nets.cond[face].max()),
+        }
+
+
+def split_channels(stacked: np.ndarray, channels: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """(F, H, W, C) stacked maps -> channel -> (F, H, W) or (F, H, W, 3) views."""
+    maps, at = {}, 0
+    for name in channels:
+        width = CHANNELS[name]
+        maps[name] = stacked[..., at] if width == 1 else stacked[..., at : at + width]
+        at += width
+    return maps
+
+
+def as_faces(landmarks: np.ndarray) -> np.ndarray:
+    """(L, 3) or (F, L, 3) array-like -> (F, L, 3) float64; raises ValueError on other shapes."""
+    try:
+        array = np.asarray(landmarks, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"landmarks are not numeric: {exc}") from None
+    if array.ndim == 2:
+        array = array[None]
+    if array.ndim != 3 or array.shape[-1] != 3:
+        raise ValueError(f"landmarks must have shape (L, 3) or (F, L, 3), got {array.shape}")
+    return array
+
+
+def default_ids(count: int) -> list[str]:
+    return [str(i) for i in range(count)]
+
+
+def fit(
+    landmarks: np.ndarray,
+    config: FitConfig | None = None,
+    *,
+    backend: str | Backend = "numpy",
+    ids: Sequence[str] | None = None,
+    uv: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+) -> FitResult:
+    """Fit piecewise Bezier surfaces to faces.
+
+    landmarks: (L, 3) or (F, L, 3) MediaPipe normalised coordinates. uv: (L, 2) or (F, L, 2)
+    for ``param='given'``. weights: (L,) or (F, L), 0 leaves a landmark out of the fit (it still
+    counts in the errors). Raises FaceError naming the first bad face.
+    """
+    config = config or FitConfig()
+    faces = as_faces(landmarks)
+    ids = list(ids) if ids is not None else default_ids(len(faces))
+    if len(ids) != len(faces):
+        raise ValueError(f"{len(ids)} ids for {len(faces)} faces")
+    for face_id, face in zip(ids, faces):
+        params.check_face(face, face_id, config.param)
+    engine = get_backend(backend)
+    points, centroid, scale = params.prepare(faces, config.normalise)
+    uv = params.parameterise(points, config, uv)
+    if weights is not None:
+        weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
+    nets = replace(engine.fit(uv, points, config, weights), outline=params.outline(uv))
+    errors = np.linalg.norm(engine.evaluate_points(nets, uv) - points, axis=-1)
+    return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors)
+
+
+def holdout_rmse(
+    landmarks: np.ndarray,
+    config: FitConfig | None = None,
+    *,
+    folds: int = 5,
+    seed: int = 0,
+    backend: str | Backend = "numpy",
+    uv: np.ndarray | None = None,
+) -> np.ndarray:
+    """k-fold held-out RMSE (F,): each landmark's error when its fold was left out of the fit.
+
+    Landmarks are assigned to folds by one seeded permutation shared by all faces.
+    """
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    faces = as_faces(landmarks)
+    count = min(faces.shape[1], params.MESH_LANDMARKS) if uv is None else faces.shape[1]
+    fold_of = np.random.default_rng(seed).permutation(count) % folds
+    squared = np.zeros((faces.shape[0], count))
+    for k in range(folds):
+        held = fold_of == k
+        result = fit(faces, config, backend=backend, uv=uv, weights=(~held).astype(np.float64))
+        squared[:, held] = result.errors[:, held] ** 2
+    return np.sqrt(squared.mean(axis=1))
+
+
+__all__ = ["FaceError", "FitResult", "fit", "holdout_rmse", "split_channels"]

@@ -1,0 +1,95 @@
+"""Backends: one small interface, one file per implementation, imported lazily.
+
+Arrays cross the interface as host NumPy arrays so that every backend is tested the same way
+against the reference (``bezier_batch.reference``)::
+
+    class Backend(Protocol):
+        name: str
+        def fit(self, uv, points, config, weights=None) -> ControlNets: ...
+        def evaluate(self, nets, grid, channels) -> np.ndarray: ...        # (F, H, W, C)
+        def evaluate_points(self, nets, uv) -> np.ndarray: ...             # (F, N, 3)
+
+Shapes: uv (F, L, 2) per face or (L, 2) shared; points (F, L, 3) prepared landmarks; weights
+(F, L) or (L,). ``nets.outline`` is attached by the caller before ``evaluate`` needs a mask.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ..config import FitConfig, GridSpec
+from ..reference import ControlNets
+
+
+class BackendUnavailable(RuntimeError):
+    """The backend cannot run here; the message says how to make it available."""
+
+
+@runtime_checkable
+class Backend(Protocol):
+    name: str
+
+    def fit(
+        self, uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
+    ) -> ControlNets: ...
+
+    def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray: ...
+
+    def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray: ...
+
+
+# backend family -> (module, factory); the factory takes the text after "family:" (or None).
+# Order matters: `auto` takes the first that runs here.
+_REGISTRY: dict[str, tuple[str, str]] = {
+    "warp-cuda": (".warp_backend", "cuda_backend"),
+    "warp-cpu": (".warp_backend", "cpu_backend"),
+    "opencl": (".opencl_backend", "OpenCLBackend"),
+    "numpy": (".numpy_backend", "NumpyBackend"),
+}
+
+
+def families() -> list[str]:
+    return list(_REGISTRY)
+
+
+def get_backend(name: str | Backend = "numpy") -> Backend:
+    """A backend by name: ``numpy``, ``auto`` (the fastest available), or ``family[:device]``."""
+    if not isinstance(name, str):
+        return name
+    if name == "auto":
+        return _auto()
+    family, _, device = name.partition(":")
+    if family not in _REGISTRY:
+        raise BackendUnavailable(
+            f"unknown backend {name!r}: choose from auto, {', '.join(_REGISTRY)} "
+            "(`bezier-batch info` lists what runs here)"
+        )
+    module, factory = _REGISTRY[family]
+    return getattr(import_module(module, __name__), factory)(device or None)
+
+
+def available() -> dict[str, str]:
+    """Backend family -> 'ok' or the reason it cannot run here."""
+    status = {}
+    for family in _REGISTRY:
+        try:
+            get_backend(family)
+            status[family] = "ok"
+        except BackendUnavailable as exc:
+            status[family] = str(exc)
+    return status
+
+
+def _auto() -> Backend:
+    """The first registered accelerated backend that runs here, else numpy."""
+    for family in _REGISTRY:
+        if family == "numpy":
+            continue
+        try:
+            return get_backend(family)
+        except BackendUnavailable:
+            continue
+    return get_backend("numpy")

@@ -1,0 +1,199 @@
+"""Configuration: frozen dataclasses, validated once when built.
+
+``FitConfig`` holds every choice of the method; ``PatchLayout`` is the partition of [0, 1]^2 that
+it implies; ``GridSpec`` is a dense evaluation grid. Kernels and the reference assume these
+contracts and do not re-check them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+Blend = Literal["smooth", "gaussian"]
+Param = Literal["bbox", "canonical", "given"]
+Normalise = Literal["none", "bbox", "interocular"]
+
+BLENDS = ("smooth", "gaussian")
+PARAMS = ("bbox", "canonical", "given")
+NORMALISES = ("none", "bbox", "interocular")
+MAX_DEGREE = 8
+
+#: channel name -> number of components, in the order maps are stacked.
+CHANNELS: dict[str, int] = {"depth": 1, "position": 3, "normal": 3, "mask": 1}
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message says which and how to fix it."""
+
+
+def _pair(value: int | tuple[int, int], name: str) -> tuple[int, int]:
+    pair = (value, value) if isinstance(value, (int, np.integer)) else tuple(value)
+    if len(pair) != 2 or not all(isinstance(v, (int, np.integer)) for v in pair):
+        raise ConfigError(f"{name} must be an int or a pair of ints, got {value!r}")
+    return int(pair[0]), int(pair[1])
+
+
+@dataclass(frozen=True)
+class PatchLayout:
+    """R x C overlapping patches over [0, 1]^2.
+
+    Patch k = r * cols + c covers cell [c/C, (c+1)/C] x [r/R, (r+1)/R] in (u, v), widened by
+    ``overlap`` times the cell's size on each side; windows are not clipped to [0, 1], so the
+    blend weights stay positive up to the domain's border.
+    """
+
+    rows: int = 4
+    cols: int = 4
+    overlap: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not (1 <= self.rows <= 64 and 1 <= self.cols <= 64):
+            raise ConfigError(f"patches must be 1..64 per direction, got {self.rows}x{self.cols}")
+        if not (0.0 < self.overlap <= 1.0):
+            raise ConfigError(
+                f"overlap must be in (0, 1] (a fraction of a cell on each side), got {self.overlap}"
+            )
+
+    @property
+    def count(self) -> int:
+        """K, the number of patches."""
+        return self.rows * self.cols
+
+    def windows(self) -> np.ndarray:
+        """(K, 4) float64 windows ``u0, u1, v0, v1``, patch k = r * cols + c."""
+        r, c = np.divmod(np.arange(self.count), self.cols)
+        du, dv = 1.0 / self.cols, 1.0 / self.rows
+        return np.stack(
+            [
+                (c - self.overlap) * du,
+                (c + 1 + self.overlap) * du,
+                (r - self.overlap) * dv,
+                (r + 1 + self.overlap) * dv,
+            ],
+            axis=1,
+        )
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Every choice of the method (defaults: 4x4 patches, overlap 0.25, bicubic, smooth blend).
+
+    - ``degree``: (p, q), the Bezier degree in u and in v, 1..8 each.
+    - ``blend``: ``smooth`` (weight (16 s(1-s) t(1-t))^2, zero with its first derivative at the
+      window border: a C1 surface) or ``gaussian`` (the paper: exp(-|st - 1/2|^2 / 2 sigma^2),
+      cut off at the window border, which leaves a seam).
+    - ``sigma``: the Gaussian's width in patch-local units (the window is [0, 1]).
+    - ``ridge``, ``smoothness``: regularisers of each patch's least squares, both multiplied by
+      the expected number of landmarks in a window (L times the window's area), so one value
+      works for any landmark density. ``ridge`` pulls control points toward the face's centroid,
+      ``smoothness`` penalises second differences of the control net along u and along v.
+    - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
+    - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
+      x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
+    """
+
+    patches: tuple[int, int] = (4, 4)
+    overlap: float = 0.25
+    degree: tuple[int, int] = (3, 3)
+    blend: Blend = "smooth"
+    sigma: float = 0.25
+    ridge: float = 1e-4
+    smoothness: float = 1e-3
+    param: Param = "bbox"
+    normalise: Normalise = "none"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "patches", _pair(self.patches, "patches"))
+        object.__setattr__(self, "degree", _pair(self.degree, "degree"))
+        object.__setattr__(self, "overlap", float(self.overlap))
+        self.layout  # validates patches and overlap
+        if not all(1 <= d <= MAX_DEGREE for d in self.degree):
+            raise ConfigError(f"degree must be 1..{MAX_DEGREE} per direction, got {self.degree}")
+        for name, allowed in (("blend", BLENDS), ("param", PARAMS), ("normalise", NORMALISES)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(
+                    f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
+        if not (np.isfinite(self.sigma) and self.sigma > 0):
+            raise ConfigError(f"sigma must be > 0, got {self.sigma}")
+        for name in ("ridge", "smoothness"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be >= 0, got {value}")
+            object.__setattr__(self, name, float(value))
+        if self.ridge == 0:
+            raise ConfigError(
+                "ridge must be > 0: it keeps patches with few or no landmarks finite; use a tiny "
+                "value such as 1e-9 for the paper's plain least squares"
+            )
+
+    @classmethod
+    def paper(cls, **overrides) -> FitConfig:
+        """The paper's construction as written: Gaussian blend, no smoothness, a tiny ridge."""
+        return cls(**{"blend": "gaussian", "smoothness": 0.0, "ridge": 1e-9, **overrides})
+
+    @property
+    def layout(self) -> PatchLayout:
+        return PatchLayout(self.patches[0], self.patches[1], self.overlap)
+
+    @property
+    def coefficients(self) -> int:
+        """(p + 1) * (q + 1), control points per patch and coordinate."""
+        return (self.degree[0] + 1) * (self.degree[1] + 1)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> FitConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ConfigError(f"unknown FitConfig fields: {', '.join(sorted(unknown))}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """An H x W evaluation grid over [0, 1]^2 at pixel centres.
+
+    Row i, column j samples u = (j + 0.5) / W, v = 1 - (i + 0.5) / H: row 0 is the top of the
+    face (v up, like the image it came from), so maps display upright.
+    """
+
+    height: int = 256
+    width: int = field(default=-1)
+
+    def __post_init__(self) -> None:
+        if self.width == -1:
+            object.__setattr__(self, "width", self.height)
+        if not (1 <= self.height <= 16384 and 1 <= self.width <= 16384):
+            raise ConfigError(f"grid must be 1..16384 per side, got {self.height}x{self.width}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height, self.width
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u of each column (W,), v of each row (H,)), float64."""
+        u = (np.arange(self.width) + 0.5) / self.width
+        v = 1.0 - (np.arange(self.height) + 0.5) / self.height
+        return u, v
+
+
+def parse_channels(channels: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Validate channel names (``all`` expands to every channel); returns a tuple."""
+    names = channels.split(",") if isinstance(channels, str) else list(channels)
+    names = [n.strip() for n in names if n.strip()]
+    if names == ["all"]:
+        return tuple(CHANNELS)
+    bad = [n for n in names if n not in CHANNELS]
+    if bad or not names:
+        raise ConfigError(
+            f"unknown channels {bad or names}: choose from {', '.join(CHANNELS)} or 'all'"
+        )
+    return tuple(dict.fromkeys(names))

@@ -1,0 +1,221 @@
+"""Prepare landmarks and parameterise them into [0, 1]^2 (DESIGN steps 1-2).
+
+Input landmarks are MediaPipe's normalised image coordinates: x right and y down in [0, 1] of
+the image, z a relative depth (smaller is nearer the camera). ``prepare`` negates y and z, which
+gives a right-handed frame with x right, y up and z toward the camera (the nose tip has the
+largest z), then centres each face on its centroid and optionally normalises its scale.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+
+from .config import FitConfig
+
+MESH_LANDMARKS = 468  # MediaPipe Face Mesh; 478 with iris refinement (468..477 are ignored)
+IRIS_LANDMARKS = 478
+EYE_CORNERS = (33, 263)  # outer eye corners, for interocular normalisation
+
+
+class FaceError(ValueError):
+    """A face's landmarks cannot be fitted; the message names the face and the problem."""
+
+    def __init__(self, face: str, problem: str):
+        super().__init__(f"face {face!r}: {problem}")
+        self.face = face
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class CanonicalFace:
+    """MediaPipe's canonical face model (Apache-2.0), in landmark order.
+
+    ``xyz`` (468, 3) cm, y up, z toward the viewer; ``uv`` (468, 2) texture coordinates with v up
+    (the file's v points down; it is flipped here so u, v match x, y); ``triangles`` (898, 3).
+    """
+
+    xyz: np.ndarray
+    uv: np.ndarray
+    triangles: np.ndarray
+
+
+@lru_cache(maxsize=1)
+def canonical_face() -> CanonicalFace:
+    text = resources.files("bezier_batch.data").joinpath(
+        "geometry_pipeline_metadata_landmarks.pbtxt"
+    ).read_text()
+    vertices = np.array(re.findall(r"vertex_buffer:\s*([-+\d.eE]+)", text), float).reshape(-1, 5)
+    triangles = np.array(re.findall(r"index_buffer:\s*(\d+)", text), np.int64).reshape(-1, 3)
+    uv = np.column_stack([vertices[:, 3], 1.0 - vertices[:, 4]])
+    for array in (vertices, uv, triangles):
+        array.setflags(write=False)
+    return CanonicalFace(vertices[:, :3], uv, triangles)
+
+
+@lru_cache(maxsize=1)
+def outline_indices() -> np.ndarray:
+    """Landmark indices of the face mesh's outer boundary loop (the face oval), in order."""
+    tri = canonical_face().triangles
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    boundary = unique[counts == 1]
+    # Chain boundary edges into loops; keep the longest (the outer oval, not the eyes or lips).
+    neighbours: dict[int, list[int]] = {}
+    for a, b in boundary:
+        neighbours.setdefault(int(a), []).append(int(b))
+        neighbours.setdefault(int(b), []).append(int(a))
+    loops, seen = [], set()
+    for start in neighbours:
+        if start in seen:
+            continue
+        loop, prev, node = [start], None, start
+        seen.add(start)
+        while True:
+            nxt = next((n for n in neighbours[node] if n != prev and n not in seen), None)
+            if nxt is None:
+                break
+            loop.append(nxt)
+            seen.add(nxt)
+            prev, node = node, nxt
+        loops.append(loop)
+    out = np.array(max(loops, key=len), np.int64)
+    out.setflags(write=False)
+    return out
+
+
+def canonical_landmarks() -> np.ndarray:
+    """The canonical face as a (468, 3) landmark array in MediaPipe's normalised coordinates."""
+    xyz = canonical_face().xyz
+    scale = 2.0 * np.ptp(xyz[:, 0])  # face spans half the image width
+    return np.column_stack([0.5 + xyz[:, 0] / scale, 0.5 - xyz[:, 1] / scale, -xyz[:, 2] / scale])
+
+
+def sample_faces() -> dict[str, np.ndarray]:
+    """Bundled faces: id -> (468, 3) landmarks (the canonical face, the astronaut photograph)."""
+    with resources.files("bezier_batch.data").joinpath("astronaut_landmarks.npy").open("rb") as f:
+        astronaut = np.load(f)
+    return {"canonical": canonical_landmarks(), "astronaut": astronaut}
+
+
+def check_face(landmarks: np.ndarray, face: str, param: str) -> None:
+    """Raise FaceError unless ``landmarks`` (L, 3) is a fittable face for ``param``."""
+    if landmarks.ndim != 2 or landmarks.shape[-1] != 3:
+        raise FaceError(face, f"landmarks must have shape (L, 3), got {landmarks.shape}")
+    count = landmarks.shape[0]
+    if count == 0:
+        raise FaceError(face, "no landmarks (empty array)")
+    if param != "given" and count not in (MESH_LANDMARKS, IRIS_LANDMARKS):
+        raise FaceError(
+            face,
+            f"expected {MESH_LANDMARKS} (or {IRIS_LANDMARKS}) MediaPipe Face Mesh landmarks, got "
+            f"{count}; pass your own (u, v) with param='given' for other landmark sets",
+        )
+    bad = ~np.isfinite(landmarks).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise FaceError(
+            face,
+            f"{rows.size} landmark(s) are NaN or inf (first: index {rows[0]}, "
+            f"value {landmarks[rows[0]].tolist()})",
+        )
+    extent = np.ptp(landmarks[:, :2], axis=0)
+    scale = max(float(np.abs(landmarks).max()), 1e-12)
+    for axis, name in enumerate("xy"):
+        if extent[axis] <= 1e-9 * scale:
+            raise FaceError(face, f"degenerate face: all {name} are equal (extent {extent[axis]:g})")
+
+
+def prepare(
+    landmarks: np.ndarray, normalise: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flip, centre and normalise (F, L, 3) landmarks (L <= 468 kept from iris input).
+
+    Returns (points (F, L, 3) float64, centroid (F, 3) in the flipped frame, scale (F,)) with
+    points = (flip(landmarks) - centroid) / scale.
+    """
+    points = np.asarray(landmarks, np.float64)
+    if points.shape[1] == IRIS_LANDMARKS:
+        points = points[:, :MESH_LANDMARKS]
+    points = points * np.array([1.0, -1.0, -1.0])
+    centroid = points.mean(axis=1)
+    points = points - centroid[:, None, :]
+    if normalise == "bbox":
+        scale = np.ptp(points[..., :2], axis=1).max(axis=1)
+    elif normalise == "interocular":
+        a, b = EYE_CORNERS
+        scale = np.linalg.norm(points[:, a] - points[:, b], axis=-1)
+    else:
+        scale = np.ones(points.shape[0])
+    return points / scale[:, None, None], centroid, scale
+
+
+def parameterise(points: np.ndarray, config: FitConfig, uv: np.ndarray | None = None) -> np.ndarray:
+    """(u, v) of each landmark: (F, L, 2) per face (``bbox``, ``given``) or (L, 2) shared.
+
+    ``bbox``: x, y normalised by each face's bounding box. ``canonical``: MediaPipe's canonical
+    UV of each landmark index, the same for every face. ``given``: ``uv`` as passed, (L, 2) or
+    (F, L, 2) in [0, 1].
+    """
+    if config.param == "bbox":
+        lo = points[..., :2].min(axis=1, keepdims=True)
+        hi = points[..., :2].max(axis=1, keepdims=True)
+        return (points[..., :2] - lo) / (hi - lo)
+    if config.param == "canonical":
+        return canonical_face().uv[: points.shape[1]].copy()
+    if uv is None:
+        raise ValueError("param='given' needs uv: an (L, 2) or (F, L, 2) array in [0, 1]")
+    uv = np.asarray(uv, np.float64)
+    if uv.shape[-2:] != points.shape[-2:-1] + (2,) or uv.ndim not in (2, 3):
+        raise ValueError(f"uv must have shape (L, 2) or (F, L, 2) with L={points.shape[1]}, got {uv.shape}")
+    if uv.ndim == 3 and uv.shape[0] != points.shape[0]:
+        raise ValueError(f"uv has {uv.shape[0]} faces, landmarks have {points.shape[0]}")
+    if not (np.isfinite(uv).all() and uv.min() >= 0.0 and uv.max() <= 1.0):
+        raise ValueError("uv must be finite and inside [0, 1]")
+    return uv
+
+
+def outline(uv: np.ndarray) -> np.ndarray:
+    """The face region's boundary polygon in (u, v): (F, B, 2) or (1, B, 2) for shared uv.
+
+    Face Mesh landmarks use the mesh's outer boundary loop; other landmark sets use their convex
+    hull (padded by repeating its last vertex so every face has B vertices).
+    """
+    faces = uv[None] if uv.ndim == 2 else uv
+    if faces.shape[1] == MESH_LANDMARKS:
+        return faces[:, outline_indices()]
+    hulls = [_convex_hull(face) for face in faces]
+    size = max(len(h) for h in hulls)
+    return np.stack([np.concatenate([h, np.repeat(h[-1:], size - len(h), axis=0)]) for h in hulls])
+
+
+def _convex_hull(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull (Andrew's monotone chain) of (N, 2) points."""
+    pts = np.unique(points, axis=0)
+    if len(pts) < 3:
+        return pts
+
+    def half(seq: np.ndarray) -> list:
+        chain: list = []
+        for p in seq:
+            while len(chain) >= 2 and np.cross(chain[-1] - chain[-2], p - chain[-2]) <= 0:
+                chain.pop()
+            chain.append(p)
+        return chain[:-1]
+
+    return np.array(half(pts) + half(pts[::-1]))
+
+
+def inside_polygon(u: np.ndarray, v: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Even-odd test: bool array of u's broadcast shape, True where (u, v) is inside (B, 2)."""
+    x0, y0 = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    u, v = u[..., None], v[..., None]
+    straddles = (y0 > v) != (y1 > v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cross_x = x0 + (v - y0) * (x1 - x0) / (y1 - y0)
+    return np.count_nonzero(straddles & (u < cross_x), axis=-1) % 2 == 1
