@@ -6,20 +6,15 @@
     print(result.rmse)
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
+from ._version import __version__
 from .api import FitResult, fit, holdout_rmse, split_channels
 from .backends import Backend, BackendUnavailable, available, get_backend
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec, PatchLayout, parse_channels
 from .params import FaceError, sample_faces
 from .reference import ControlNets
 
-try:
-    __version__ = version("bezier-batch")
-except PackageNotFoundError:  # running from a source tree without an install
-    __version__ = "0+unknown"
-
 __all__ = [
+    "__version__",
     "CHANNELS",
     "Backend",
     "BackendUnavailable",

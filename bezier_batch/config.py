@@ -101,8 +101,8 @@ class FitConfig:
     degree: tuple[int, int] = (3, 3)
     blend: Blend = "smooth"
     sigma: float = 0.25
-    ridge: float = 1e-4
-    smoothness: float = 1e-3
+    ridge: float = 1e-6
+    smoothness: float = 1e-4
     param: Param = "bbox"
     normalise: Normalise = "none"
 

@@ -68,7 +68,14 @@ def get_backend(name: str | Backend = "numpy") -> Backend:
             "(`bezier-batch info` lists what runs here)"
         )
     module, factory = _REGISTRY[family]
-    return getattr(import_module(module, __name__), factory)(device or None)
+    try:
+        loaded = import_module(module, __name__)
+    except ModuleNotFoundError as exc:
+        raise BackendUnavailable(
+            f"backend {name!r} needs the Python package {exc.name!r}: pip install bezier-batch "
+            "reinstalls every dependency"
+        ) from exc
+    return getattr(loaded, factory)(device or None)
 
 
 def available() -> dict[str, str]:
@@ -93,3 +100,17 @@ def _auto() -> Backend:
         except BackendUnavailable:
             continue
     return get_backend("numpy")
+
+
+def devices() -> dict[str, list[str]]:
+    """Backend module -> the backend names of its devices, for modules that can list them
+    (a module's ``device_names()``); modules that fail to import are left out."""
+    found = {}
+    for module in dict.fromkeys(module for module, _ in _REGISTRY.values()):
+        try:
+            lister = getattr(import_module(module, __name__), "device_names", None)
+        except ImportError:
+            continue
+        if lister is not None:
+            found[module.lstrip(".").removesuffix("_backend")] = lister()
+    return found

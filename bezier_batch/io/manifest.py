@@ -1,0 +1,60 @@
+"""The manifest: ``manifest.jsonl``, one JSON object per face, appended and flushed per face.
+
+Each row holds at least ``id``, ``status`` (``ok`` or ``failed``), ``reason`` (null when ok),
+``rmse``, ``max_error`` and ``files`` (paths relative to the manifest's directory).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+NAME = "manifest.jsonl"
+
+
+def _finite(value):
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+class Manifest:
+    """Appends rows to ``directory/manifest.jsonl``; each row is flushed when ``add`` returns, so
+    it survives the process being killed. Of several rows of one id, the last one counts."""
+
+    def __init__(self, directory: str | Path):
+        self.path = Path(directory) / NAME
+        self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 (closed in close())
+
+    def add(self, row: dict) -> None:
+        row = {"reason": None, "rmse": None, "max_error": None, "files": [], **row}
+        row = {k: _finite(v) for k, v in row.items()}
+        self._file.write(json.dumps(row, sort_keys=False) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> Manifest:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read(directory: str | Path) -> list[dict]:
+    """Rows of a manifest in order; a line cut off by an interrupted run is skipped."""
+    path = Path(directory) / NAME
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def latest(directory: str | Path) -> dict[str, dict]:
+    """id -> the last row written for it."""
+    return {row["id"]: row for row in read(directory) if "id" in row}
