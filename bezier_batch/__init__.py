@@ -1,9 +1,9 @@
 """bezier-batch: piecewise Bezier surfaces fitted to facial landmarks, in batches.
 
-    import bezier_batch as bb
-    result = bb.fit(landmarks, bb.FitConfig())          # landmarks (F, 468, 3)
-    maps = result.evaluate(bb.GridSpec(512), "depth,normal,mask")
-    print(result.rmse)
+import bezier_batch as bb
+result = bb.fit(landmarks, bb.FitConfig())          # landmarks (F, 468, 3)
+maps = result.evaluate(bb.GridSpec(512), "depth,normal,mask")
+print(result.rmse)
 """
 
 from ._version import __version__

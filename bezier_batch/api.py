@@ -91,14 +91,14 @@ def split_channels(stacked: np.ndarray, channels: tuple[str, ...]) -> dict[str, 
 
 
 def as_faces(landmarks: np.ndarray) -> np.ndarray:
-    """(L, 3) or (F, L, 3) array-like -> (F, L, 3) float64; raises ValueError on other shapes."""
+    """(L, C) or (F, L, C) array-like -> (F, L, C) float64 (``check_face`` checks C = 3)."""
     try:
         array = np.asarray(landmarks, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"landmarks are not numeric: {exc}") from None
     if array.ndim == 2:
         array = array[None]
-    if array.ndim != 3 or array.shape[-1] != 3:
+    if array.ndim != 3:
         raise ValueError(f"landmarks must have shape (L, 3) or (F, L, 3), got {array.shape}")
     return array
 
@@ -127,7 +127,7 @@ def fit(
     ids = list(ids) if ids is not None else default_ids(len(faces))
     if len(ids) != len(faces):
         raise ValueError(f"{len(ids)} ids for {len(faces)} faces")
-    for face_id, face in zip(ids, faces):
+    for face_id, face in zip(ids, faces, strict=True):
         params.check_face(face, face_id, config.param)
     engine = get_backend(backend)
     points, centroid, scale = params.prepare(faces, config.normalise)

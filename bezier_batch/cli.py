@@ -11,7 +11,15 @@ from pathlib import Path
 from . import backends
 from ._version import __version__
 from .config import BLENDS, NORMALISES, ConfigError, FitConfig, GridSpec
-from .dispatch import OUTPUTS, DiskFullError, OutputOptions, Summary, faces_from_array, faces_from_files, run
+from .dispatch import (
+    OUTPUTS,
+    DiskFullError,
+    OutputOptions,
+    Summary,
+    faces_from_array,
+    faces_from_files,
+    run,
+)
 from .io import exr, mesh
 from .params import sample_faces
 
@@ -58,46 +66,124 @@ def _pair(text: str, what: str) -> tuple[int, int]:
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     defaults = FitConfig()
     method = parser.add_argument_group("method")
-    method.add_argument("--patches", type=lambda t: _pair(t, "--patches"), default=defaults.patches,
-                        metavar="RxC", help="patch rows x columns (default 4x4)")
-    method.add_argument("--degree", type=lambda t: _pair(t, "--degree"), default=defaults.degree,
-                        metavar="P[xQ]", help="Bezier degree in u and v, 1..8 (default 3: bicubic)")
-    method.add_argument("--overlap", type=float, default=defaults.overlap, metavar="F",
-                        help="window widening per side, as a fraction of a cell (default 0.25)")
-    method.add_argument("--blend", choices=BLENDS, default=defaults.blend,
-                        help="smooth: C1 surface (default); gaussian: the paper's weight (seams)")
-    method.add_argument("--sigma", type=float, default=defaults.sigma,
-                        help="gaussian blend width in patch-local units (default 0.25)")
-    method.add_argument("--param", choices=("bbox", "canonical"), default=defaults.param,
-                        help="bbox: image-aligned depth map (the paper); canonical: UV "
-                             "displacement map from MediaPipe's canonical UVs")
-    method.add_argument("--normalise", choices=NORMALISES, default=defaults.normalise,
-                        help="scale normalisation after centring (default none)")
-    method.add_argument("--ridge", type=float, default=defaults.ridge, metavar="X",
-                        help=f"ridge regulariser, > 0 (default {defaults.ridge:g})")
-    method.add_argument("--smoothness", type=float, default=defaults.smoothness, metavar="X",
-                        help=f"second-difference penalty on the control net (default {defaults.smoothness:g})")
+    method.add_argument(
+        "--patches",
+        type=lambda t: _pair(t, "--patches"),
+        default=defaults.patches,
+        metavar="RxC",
+        help="patch rows x columns (default 4x4)",
+    )
+    method.add_argument(
+        "--degree",
+        type=lambda t: _pair(t, "--degree"),
+        default=defaults.degree,
+        metavar="P[xQ]",
+        help="Bezier degree in u and v, 1..8 (default 3: bicubic)",
+    )
+    method.add_argument(
+        "--overlap",
+        type=float,
+        default=defaults.overlap,
+        metavar="F",
+        help="window widening per side, as a fraction of a cell (default 0.25)",
+    )
+    method.add_argument(
+        "--blend",
+        choices=BLENDS,
+        default=defaults.blend,
+        help="smooth: C1 surface (default); gaussian: the paper's weight (seams)",
+    )
+    method.add_argument(
+        "--sigma",
+        type=float,
+        default=defaults.sigma,
+        help="gaussian blend width in patch-local units (default 0.25)",
+    )
+    method.add_argument(
+        "--param",
+        choices=("bbox", "canonical"),
+        default=defaults.param,
+        help="bbox: image-aligned depth map (the paper); canonical: UV "
+        "displacement map from MediaPipe's canonical UVs",
+    )
+    method.add_argument(
+        "--normalise",
+        choices=NORMALISES,
+        default=defaults.normalise,
+        help="scale normalisation after centring (default none)",
+    )
+    method.add_argument(
+        "--ridge",
+        type=float,
+        default=defaults.ridge,
+        metavar="X",
+        help=f"ridge regulariser, > 0 (default {defaults.ridge:g})",
+    )
+    method.add_argument(
+        "--smoothness",
+        type=float,
+        default=defaults.smoothness,
+        metavar="X",
+        help=f"second-difference penalty on the control net (default {defaults.smoothness:g})",
+    )
     out = parser.add_argument_group("outputs")
-    out.add_argument("--outputs", default=",".join(OUTPUTS), metavar="LIST",
-                     help="comma list of exr, mesh, preview, or none (default all three)")
-    out.add_argument("--grid", type=lambda t: _pair(t, "--grid"), default=(256, 256),
-                     metavar="H[xW]", help="map size in pixels (default 256)")
-    out.add_argument("--channels", default="depth,mask", metavar="LIST",
-                     help="EXR channels: depth, mask, normal, position or all (default depth,mask)")
-    out.add_argument("--dtype", choices=tuple(exr.DTYPES), default="half",
-                     help="EXR pixel type: half suits displacement, float absolute depth")
-    out.add_argument("--layout", choices=exr.LAYOUTS, default="texture",
-                     help="texture: Y + A (Blender reads it); compositing: Z, A, P.*, N.* (Nuke)")
-    out.add_argument("--compression", choices=tuple(exr.COMPRESSIONS), default="zip",
-                     help="EXR compression (default zip)")
-    out.add_argument("--mesh-format", choices=mesh.FORMATS, default="glb",
-                     help="glb: surface + control net + net lines + landmarks; ply/obj: surface")
-    out.add_argument("--mesh-grid", type=lambda t: _pair(t, "--mesh-grid"), default=(128, 128),
-                     metavar="H[xW]", help="mesh resolution in samples (default 128)")
+    out.add_argument(
+        "--outputs",
+        default=",".join(OUTPUTS),
+        metavar="LIST",
+        help="comma list of exr, mesh, preview, or none (default all three)",
+    )
+    out.add_argument(
+        "--grid",
+        type=lambda t: _pair(t, "--grid"),
+        default=(256, 256),
+        metavar="H[xW]",
+        help="map size in pixels (default 256)",
+    )
+    out.add_argument(
+        "--channels",
+        default="depth,mask",
+        metavar="LIST",
+        help="EXR channels: depth, mask, normal, position or all (default depth,mask)",
+    )
+    out.add_argument(
+        "--dtype",
+        choices=tuple(exr.DTYPES),
+        default="half",
+        help="EXR pixel type: half suits displacement, float absolute depth",
+    )
+    out.add_argument(
+        "--layout",
+        choices=exr.LAYOUTS,
+        default="texture",
+        help="texture: Y + A (Blender reads it); compositing: Z, A, P.*, N.* (Nuke)",
+    )
+    out.add_argument(
+        "--compression",
+        choices=tuple(exr.COMPRESSIONS),
+        default="zip",
+        help="EXR compression (default zip)",
+    )
+    out.add_argument(
+        "--mesh-format",
+        choices=mesh.FORMATS,
+        default="glb",
+        help="glb: surface + control net + net lines + landmarks; ply/obj: surface",
+    )
+    out.add_argument(
+        "--mesh-grid",
+        type=lambda t: _pair(t, "--mesh-grid"),
+        default=(128, 128),
+        metavar="H[xW]",
+        help="mesh resolution in samples (default 128)",
+    )
     run_group = parser.add_argument_group("run")
-    run_group.add_argument("--backend", default="numpy",
-                           help="numpy, warp-cpu, warp-cuda[:N], opencl[:PLATFORM:N] or auto "
-                                "(default numpy; `bezier-batch info` lists what runs here)")
+    run_group.add_argument(
+        "--backend",
+        default="numpy",
+        help="numpy, warp-cpu, warp-cuda[:N], opencl[:PLATFORM:N] or auto "
+        "(default numpy; `bezier-batch info` lists what runs here)",
+    )
     run_group.add_argument("--chunk", type=int, default=64, help="faces per batch (default 64)")
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
     run_group.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
@@ -105,25 +191,38 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="bezier-batch", description=DESCRIPTION,
+        prog="bezier-batch",
+        description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"bezier-batch {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    demo = commands.add_parser("demo", help="fit the bundled faces and write every output",
-                               description="Fit the bundled faces (MediaPipe's canonical face and "
-                                           "the astronaut photograph) and write EXR maps, GLB "
-                                           "meshes, previews and the manifest.")
-    demo.add_argument("-o", "--output", type=Path, default=Path("bezier-batch-demo"),
-                      help="output directory (default ./bezier-batch-demo)")
+    demo = commands.add_parser(
+        "demo",
+        help="fit the bundled faces and write every output",
+        description="Fit the bundled faces (MediaPipe's canonical face and "
+        "the astronaut photograph) and write EXR maps, GLB "
+        "meshes, previews and the manifest.",
+    )
+    demo.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=Path("bezier-batch-demo"),
+        help="output directory (default ./bezier-batch-demo)",
+    )
     demo.add_argument("--backend", default="numpy", help="backend to fit with (default numpy)")
 
-    fit = commands.add_parser("fit", help="fit landmark files and write maps, meshes, previews",
-                              description="Fit landmark files: .npy/.npz arrays of shape (L, 3) or "
-                                          "(F, L, 3) in MediaPipe's normalised image coordinates "
-                                          "(an .npz may hold 'ids'), or directories of them.",
-                              epilog=FIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    fit = commands.add_parser(
+        "fit",
+        help="fit landmark files and write maps, meshes, previews",
+        description="Fit landmark files: .npy/.npz arrays of shape (L, 3) or "
+        "(F, L, 3) in MediaPipe's normalised image coordinates "
+        "(an .npz may hold 'ids'), or directories of them.",
+        epilog=FIT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     fit.add_argument("inputs", nargs="+", metavar="INPUT", help="landmark files or directories")
     fit.add_argument("-o", "--output", type=Path, required=True, help="output directory")
     fit.add_argument("--strict", action="store_true", help="exit 1 if any face failed")
@@ -145,28 +244,50 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
         return 2
     except DiskFullError as exc:
-        print(f"bezier-batch: error: {exc.strerror}. Free space and run the same command again: "
-              "finished faces are kept and skipped.", file=sys.stderr)
+        print(
+            f"bezier-batch: error: {exc.strerror}. Free space and run the same command again: "
+            "finished faces are kept and skipped.",
+            file=sys.stderr,
+        )
         return 3
 
 
 def _fit(args: argparse.Namespace) -> int:
     config = FitConfig(
-        patches=args.patches, overlap=args.overlap, degree=args.degree, blend=args.blend,
-        sigma=args.sigma, ridge=args.ridge, smoothness=args.smoothness, param=args.param,
+        patches=args.patches,
+        overlap=args.overlap,
+        degree=args.degree,
+        blend=args.blend,
+        sigma=args.sigma,
+        ridge=args.ridge,
+        smoothness=args.smoothness,
+        param=args.param,
         normalise=args.normalise,
     )
-    outputs = () if args.outputs.strip() == "none" else tuple(
-        o.strip() for o in args.outputs.split(",") if o.strip()
+    outputs = (
+        ()
+        if args.outputs.strip() == "none"
+        else tuple(o.strip() for o in args.outputs.split(",") if o.strip())
     )
     options = OutputOptions(
-        outputs=outputs, grid=GridSpec(*args.grid), channels=args.channels, dtype=args.dtype,
-        layout=args.layout, compression=args.compression, mesh_format=args.mesh_format,
+        outputs=outputs,
+        grid=GridSpec(*args.grid),
+        channels=args.channels,
+        dtype=args.dtype,
+        layout=args.layout,
+        compression=args.compression,
+        mesh_format=args.mesh_format,
         mesh_grid=GridSpec(*args.mesh_grid),
     )
     summary = run(
-        faces_from_files(args.inputs), args.output, config, options, backend=args.backend,
-        chunk=args.chunk, overwrite=args.overwrite, progress=False if args.quiet else None,
+        faces_from_files(args.inputs),
+        args.output,
+        config,
+        options,
+        backend=args.backend,
+        chunk=args.chunk,
+        overwrite=args.overwrite,
+        progress=False if args.quiet else None,
     )
     _report(summary, quiet=args.quiet)
     if summary.total == 0:
@@ -180,8 +301,13 @@ def _demo(args: argparse.Namespace) -> int:
     faces = sample_faces()
     options = OutputOptions(channels=("depth", "mask", "normal"))
     summary = run(
-        faces_from_array(list(faces.values()), list(faces)), args.output, FitConfig(), options,
-        backend=args.backend, overwrite=True, progress=False,
+        faces_from_array(list(faces.values()), list(faces)),
+        args.output,
+        FitConfig(),
+        options,
+        backend=args.backend,
+        overwrite=True,
+        progress=False,
     )
     _report(summary, quiet=False)
     return 0 if summary.failed == 0 else 1
@@ -190,17 +316,23 @@ def _demo(args: argparse.Namespace) -> int:
 def _report(summary: Summary, quiet: bool) -> None:
     for row in summary.rows:
         if row["status"] == "ok" and not quiet:
-            print(f"  {row['id']}: RMSE {row['rmse']:.5g} ({100 * row['rmse_rel']:.2f}% of the "
-                  f"face's extent), max error {row['max_error']:.5g}")
+            print(
+                f"  {row['id']}: RMSE {row['rmse']:.5g} ({100 * row['rmse_rel']:.2f}% of the "
+                f"face's extent), max error {row['max_error']:.5g}"
+            )
         elif row["status"] != "ok":
             print(f"  {row['id']}: FAILED: {row['reason']}", file=sys.stderr)
     skipped = f", {summary.skipped} already done" if summary.skipped else ""
-    print(f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}); "
-          f"see {summary.directory / 'manifest.jsonl'}")
+    print(
+        f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}); "
+        f"see {summary.directory / 'manifest.jsonl'}"
+    )
 
 
 def _info() -> int:
-    print(f"bezier-batch {__version__} on Python {platform.python_version()} ({platform.machine()})")
+    print(
+        f"bezier-batch {__version__} on Python {platform.python_version()} ({platform.machine()})"
+    )
     for package in ("numpy", "warp-lang", "pyopencl", "OpenEXR", "trimesh", "matplotlib"):
         try:
             print(f"  {package:12s} {version(package)}")

@@ -110,7 +110,7 @@ class FitConfig:
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))
         object.__setattr__(self, "degree", _pair(self.degree, "degree"))
         object.__setattr__(self, "overlap", float(self.overlap))
-        self.layout  # validates patches and overlap
+        PatchLayout(*self.patches, self.overlap)  # validates patches and overlap
         if not all(1 <= d <= MAX_DEGREE for d in self.degree):
             raise ConfigError(f"degree must be 1..{MAX_DEGREE} per direction, got {self.degree}")
         for name, allowed in (("blend", BLENDS), ("param", PARAMS), ("normalise", NORMALISES)):
@@ -146,7 +146,9 @@ class FitConfig:
         return (self.degree[0] + 1) * (self.degree[1] + 1)
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
 
     @classmethod
     def from_dict(cls, values: dict) -> FitConfig:

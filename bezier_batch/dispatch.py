@@ -49,7 +49,9 @@ class OutputOptions:
     def __post_init__(self) -> None:
         bad = set(self.outputs) - set(OUTPUTS)
         if bad:
-            raise ConfigError(f"unknown outputs {sorted(bad)}: choose from {', '.join(OUTPUTS)} or none")
+            raise ConfigError(
+                f"unknown outputs {sorted(bad)}: choose from {', '.join(OUTPUTS)} or none"
+            )
         object.__setattr__(self, "channels", parse_channels(self.channels))
         for name, value, allowed in (
             ("dtype", self.dtype, exr.DTYPES),
@@ -99,14 +101,14 @@ def faces_from_files(inputs: Iterable[str | Path]) -> Iterator[Face]:
         except LandmarkFileError as exc:
             yield Face(Path(path).stem, problem=str(exc))
             continue
-        for face_id, landmarks in zip(batch.ids, batch.landmarks):
+        for face_id, landmarks in zip(batch.ids, batch.landmarks, strict=True):
             yield Face(face_id, landmarks)
 
 
 def faces_from_array(landmarks: np.ndarray, ids: list[str] | None = None) -> Iterator[Face]:
     """Faces of an (F, L, 3) array (ids default to the index)."""
     ids = ids or [str(i) for i in range(len(landmarks))]
-    for face_id, face in zip(ids, landmarks):
+    for face_id, face in zip(ids, landmarks, strict=True):
         yield Face(face_id, np.asarray(face, np.float64))
 
 
@@ -207,7 +209,9 @@ def _completed(directory: Path) -> set[str]:
     }
 
 
-def _write_config(directory: Path, config: FitConfig, options: OutputOptions, engine: Backend) -> None:
+def _write_config(
+    directory: Path, config: FitConfig, options: OutputOptions, engine: Backend
+) -> None:
     effective = {
         "software": f"bezier-batch {__version__}",
         "backend": engine.name,
@@ -223,8 +227,12 @@ def _write_outputs(result: FitResult, directory: Path, options: OutputOptions) -
     """Write each face's files; yields its manifest row (``failed`` on a write error)."""
     wants = set(options.outputs)
     maps = result.evaluate(options.grid, options.channels) if "exr" in wants else {}
-    mesh_maps = result.evaluate(options.mesh_grid, "position,normal,mask") if "mesh" in wants else {}
-    preview_maps = result.evaluate(PREVIEW_GRID, "position,depth,mask") if "preview" in wants else {}
+    mesh_maps = (
+        result.evaluate(options.mesh_grid, "position,normal,mask") if "mesh" in wants else {}
+    )
+    preview_maps = (
+        result.evaluate(PREVIEW_GRID, "position,depth,mask") if "preview" in wants else {}
+    )
     for index, face_id in enumerate(result.ids):
         metrics = result.metrics(index)
         stem = safe_name(face_id)
@@ -239,7 +247,9 @@ def _write_outputs(result: FitResult, directory: Path, options: OutputOptions) -
                     "map": "depth" if result.config.param == "bbox" else "uv displacement",
                     "units": "prepared landmark units (normalised image units / scale)",
                 }
-                for name, channels in exr.layout_files(stem, options.channels, options.layout).items():
+                for name, channels in exr.layout_files(
+                    stem, options.channels, options.layout
+                ).items():
                     exr.write(
                         directory / name,
                         {c: maps[c][index] for c in channels},
@@ -261,15 +271,20 @@ def _write_outputs(result: FitResult, directory: Path, options: OutputOptions) -
                 files.append(name)
             if preview_maps:
                 name = f"{stem}.png"
-                title = f"{face_id}: RMSE {metrics['rmse']:.4g} ({100 * metrics['rmse_rel']:.2f}% of the face)"
+                share = 100 * metrics["rmse_rel"]
+                title = f"{face_id}: RMSE {metrics['rmse']:.4g} ({share:.2f}% of the face)"
                 preview.write(
-                    directory / name, {c: m[index] for c, m in preview_maps.items()},
-                    result.points[index], title,
+                    directory / name,
+                    {c: m[index] for c, m in preview_maps.items()},
+                    result.points[index],
+                    title,
                 )
                 files.append(name)
         except OSError as exc:
             if exc.errno == errno.ENOSPC:
-                raise DiskFullError(errno.ENOSPC, f"disk full while writing {face_id!r} into {directory}") from exc
+                raise DiskFullError(
+                    errno.ENOSPC, f"disk full while writing {face_id!r} into {directory}"
+                ) from exc
             yield {"id": face_id, "status": "failed", "reason": f"write error: {exc}", **metrics}
             continue
         yield {"id": face_id, "status": "ok", "reason": None, **metrics, "files": files}

@@ -46,9 +46,11 @@ class CanonicalFace:
 
 @lru_cache(maxsize=1)
 def canonical_face() -> CanonicalFace:
-    text = resources.files("bezier_batch.data").joinpath(
-        "geometry_pipeline_metadata_landmarks.pbtxt"
-    ).read_text()
+    text = (
+        resources.files("bezier_batch.data")
+        .joinpath("geometry_pipeline_metadata_landmarks.pbtxt")
+        .read_text()
+    )
     vertices = np.array(re.findall(r"vertex_buffer:\s*([-+\d.eE]+)", text), float).reshape(-1, 5)
     triangles = np.array(re.findall(r"index_buffer:\s*(\d+)", text), np.int64).reshape(-1, 3)
     uv = np.column_stack([vertices[:, 3], 1.0 - vertices[:, 4]])
@@ -127,12 +129,12 @@ def check_face(landmarks: np.ndarray, face: str, param: str) -> None:
     scale = max(float(np.abs(landmarks).max()), 1e-12)
     for axis, name in enumerate("xy"):
         if extent[axis] <= 1e-9 * scale:
-            raise FaceError(face, f"degenerate face: all {name} are equal (extent {extent[axis]:g})")
+            raise FaceError(
+                face, f"degenerate face: all {name} are equal (extent {extent[axis]:g})"
+            )
 
 
-def prepare(
-    landmarks: np.ndarray, normalise: str
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def prepare(landmarks: np.ndarray, normalise: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flip, centre and normalise (F, L, 3) landmarks (L <= 468 kept from iris input).
 
     Returns (points (F, L, 3) float64, centroid (F, 3) in the flipped frame, scale (F,)) with
@@ -171,7 +173,9 @@ def parameterise(points: np.ndarray, config: FitConfig, uv: np.ndarray | None = 
         raise ValueError("param='given' needs uv: an (L, 2) or (F, L, 2) array in [0, 1]")
     uv = np.asarray(uv, np.float64)
     if uv.shape[-2:] != points.shape[-2:-1] + (2,) or uv.ndim not in (2, 3):
-        raise ValueError(f"uv must have shape (L, 2) or (F, L, 2) with L={points.shape[1]}, got {uv.shape}")
+        raise ValueError(
+            f"uv must have shape (L, 2) or (F, L, 2) with L={points.shape[1]}, got {uv.shape}"
+        )
     if uv.ndim == 3 and uv.shape[0] != points.shape[0]:
         raise ValueError(f"uv has {uv.shape[0]} faces, landmarks have {points.shape[0]}")
     if not (np.isfinite(uv).all() and uv.min() >= 0.0 and uv.max() <= 1.0):

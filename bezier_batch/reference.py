@@ -119,7 +119,9 @@ def normal_matrices(
     gram = np.einsum("...mc,...md->...cd", weighted, basis)
     area = (windows[:, 1] - windows[:, 0]) * (windows[:, 3] - windows[:, 2])
     n_ref = weights.sum(-1)[..., None] * area  # (..., K)
-    penalty = config.ridge * np.eye(config.coefficients) + config.smoothness * smoothness_matrix(p, q)
+    penalty = config.ridge * np.eye(config.coefficients) + config.smoothness * smoothness_matrix(
+        p, q
+    )
     system = gram + n_ref[..., None, None] * penalty
     counts = np.count_nonzero(inside & (weights[..., None, :] > 0), axis=-1)
     return system, weighted, counts
@@ -153,7 +155,7 @@ def fit(
             system, weighted, n = normal_matrices(uv[sl], weights[sl], config)
             rhs = np.einsum("fkmc,fmd->fkcd", weighted, points[sl])
             parts.append((np.linalg.solve(system, rhs), n, np.linalg.cond(system)))
-        coefficients, counts, cond = (np.concatenate(x) for x in zip(*parts))
+        coefficients, counts, cond = (np.concatenate(x) for x in zip(*parts, strict=True))
     nets = coefficients.reshape(faces, k, p + 1, q + 1, 3)
     return ControlNets(config, nets, np.ascontiguousarray(counts), np.ascontiguousarray(cond))
 
@@ -190,7 +192,7 @@ def evaluate_points(nets: ControlNets, uv: np.ndarray, derivatives: bool = False
         total[0][...] += w[..., None] * value
         total[1][...] += w_u[..., None] * value + w[..., None] * d_s * scale_u
         total[2][...] += w_v[..., None] * value + w[..., None] * d_t * scale_v
-        for acc, x in zip(weight, (w, w_u, w_v)):
+        for acc, x in zip(weight, (w, w_u, w_v), strict=True):
             acc[...] += x
     return _quotient(total, weight, derivatives)
 

@@ -31,8 +31,10 @@ def main() -> None:
     points = np.array([[p.x, p.y, p.z] for p in marks], dtype=np.float64)
     assert points.shape == (468, 3), points.shape
     np.save(OUT, points)
-    print(f"wrote {OUT}: {points.shape}, x {points[:, 0].min():.3f}..{points[:, 0].max():.3f}, "
-          f"y {points[:, 1].min():.3f}..{points[:, 1].max():.3f}")
+    print(
+        f"wrote {OUT}: {points.shape}, x {points[:, 0].min():.3f}..{points[:, 0].max():.3f}, "
+        f"y {points[:, 1].min():.3f}..{points[:, 1].max():.3f}"
+    )
 
 
 if __name__ == "__main__":

@@ -33,10 +33,16 @@ class Backend(Protocol):
     name: str
 
     def fit(
-        self, uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
+        self,
+        uv: np.ndarray,
+        points: np.ndarray,
+        config: FitConfig,
+        weights: np.ndarray | None = None,
     ) -> ControlNets: ...
 
-    def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray: ...
+    def evaluate(
+        self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]
+    ) -> np.ndarray: ...
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray: ...
 

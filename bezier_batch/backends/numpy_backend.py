@@ -20,7 +20,11 @@ class NumpyBackend:
             raise BackendUnavailable(f"the numpy backend runs on the host only, not {device!r}")
 
     def fit(
-        self, uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
+        self,
+        uv: np.ndarray,
+        points: np.ndarray,
+        config: FitConfig,
+        weights: np.ndarray | None = None,
     ) -> ControlNets:
         return reference.fit(uv, points, config, weights)
 

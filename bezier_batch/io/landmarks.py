@@ -53,7 +53,9 @@ def read(path: str | Path) -> LandmarkFile:
                     keys = ["landmarks"]
                 if len(keys) != 1:
                     raise LandmarkFileError(
-                        path, f"expected one array named 'landmarks' (and optional 'ids'), got {archive.files}"
+                        path,
+                        "expected one array named 'landmarks' (and optional 'ids'), "
+                        f"got {archive.files}",
                     )
                 array = archive[keys[0]]
                 ids = archive["ids"] if "ids" in archive.files else None
@@ -69,14 +71,18 @@ def read(path: str | Path) -> LandmarkFile:
         array = array[None]
     if array.ndim != 3 or array.shape[-1] != 3:
         raise LandmarkFileError(
-            path, f"landmarks must have shape (L, 3) or (F, L, 3), got {array.shape[-array.ndim:]}"
+            path, f"landmarks must have shape (L, 3) or (F, L, 3), got {array.shape[-array.ndim :]}"
         )
     if ids is None:
-        ids = [path.stem] if array.shape[0] == 1 else [f"{path.stem}#{k}" for k in range(len(array))]
+        ids = (
+            [path.stem] if array.shape[0] == 1 else [f"{path.stem}#{k}" for k in range(len(array))]
+        )
     else:
         ids = [str(i) for i in np.asarray(ids).ravel()]
         if len(ids) != len(array) or len(set(ids)) != len(ids):
-            raise LandmarkFileError(path, f"'ids' must hold {len(array)} distinct ids, got {len(ids)}")
+            raise LandmarkFileError(
+                path, f"'ids' must hold {len(array)} distinct ids, got {len(ids)}"
+            )
     return LandmarkFile(path, ids, array.astype(np.float64))
 
 

@@ -28,9 +28,9 @@ def surface_mesh(position: np.ndarray, normal: np.ndarray, mask: np.ndarray) -> 
     c, d = index[1:, :-1], index[1:, 1:]
     keep = inside[:-1, :-1] & inside[:-1, 1:] & inside[1:, :-1] & inside[1:, 1:]
     # rows run downward (v decreasing), so (a, c, b) is counter-clockwise seen from +z.
-    faces = np.concatenate(
-        [np.stack([a, c, b], -1)[keep], np.stack([b, c, d], -1)[keep]]
-    ).reshape(-1, 3)
+    faces = np.concatenate([np.stack([a, c, b], -1)[keep], np.stack([b, c, d], -1)[keep]]).reshape(
+        -1, 3
+    )
     used = np.unique(faces)
     remap = np.full(height * width, -1)
     remap[used] = np.arange(used.size)

@@ -29,15 +29,18 @@ def figure_png(
     fig = plt.figure(figsize=(11, 5), dpi=dpi)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     x, y, z = (position[..., i] for i in range(3))
-    ax.plot_surface(x, y, z, cmap="bone", linewidth=0, antialiased=True, alpha=0.9,
-                    rstride=1, cstride=1)
+    ax.plot_surface(
+        x, y, z, cmap="bone", linewidth=0, antialiased=True, alpha=0.9, rstride=1, cstride=1
+    )
     for line in position[::net_every]:
         ax.plot(line[:, 0], line[:, 1], line[:, 2], color="tab:blue", lw=0.6)
     for line in position.swapaxes(0, 1)[::net_every]:
         ax.plot(line[:, 0], line[:, 1], line[:, 2], color="tab:blue", lw=0.6)
     ax.scatter(*landmarks.T, s=2, color="tab:red", depthshade=False)
     ax.view_init(elev=20, azim=-25, vertical_axis="y")
-    ax.set_box_aspect(np.nan_to_num(np.nanmax(position, (0, 1)) - np.nanmin(position, (0, 1)), nan=1.0) + 1e-9)
+    ax.set_box_aspect(
+        np.nan_to_num(np.nanmax(position, (0, 1)) - np.nanmin(position, (0, 1)), nan=1.0) + 1e-9
+    )
     ax.set_title("surface with net lines")
     ax.set_axis_off()
     depth = np.where(inside, maps["depth"], np.nan)
