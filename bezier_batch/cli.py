@@ -11,16 +11,9 @@ from pathlib import Path
 from . import backends
 from ._version import __version__
 from .config import BLENDS, NORMALISES, ConfigError, FitConfig, GridSpec
-from .dispatch import (
-    OUTPUTS,
-    DiskFullError,
-    OutputOptions,
-    Summary,
-    faces_from_array,
-    faces_from_files,
-    run,
-)
+from .dispatch import DiskFullError, Summary, faces_from_array, faces_from_files, run
 from .io import exr, mesh
+from .io.outputs import OUTPUTS, OutputOptions
 from .params import sample_faces
 
 DESCRIPTION = """\

@@ -12,7 +12,7 @@ import json
 import re
 import sys
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,53 +20,15 @@ import numpy as np
 from ._version import __version__
 from .api import FitResult, fit
 from .backends import Backend, get_backend
-from .config import ConfigError, FitConfig, GridSpec, parse_channels
-from .io import atomic, exr, manifest, mesh, preview
+from .config import FitConfig
+from .io import atomic, manifest
 from .io.landmarks import LandmarkFileError, expand, read
+from .io.outputs import FaceOutput, OutputOptions, write_face
 from .params import FaceError, check_face
-
-OUTPUTS = ("exr", "mesh", "preview")
-PREVIEW_GRID = GridSpec(160)
 
 
 class DiskFullError(OSError):
     """The output disk is full: the run stops; the manifest stays consistent."""
-
-
-@dataclass(frozen=True)
-class OutputOptions:
-    """What to write for each face: ``outputs`` among exr, mesh, preview (empty: metrics only)."""
-
-    outputs: tuple[str, ...] = OUTPUTS
-    grid: GridSpec = field(default_factory=lambda: GridSpec(256))
-    channels: tuple[str, ...] = ("depth", "mask")
-    dtype: str = "half"
-    layout: str = "texture"
-    compression: str = "zip"
-    mesh_format: str = "glb"
-    mesh_grid: GridSpec = field(default_factory=lambda: GridSpec(128))
-
-    def __post_init__(self) -> None:
-        bad = set(self.outputs) - set(OUTPUTS)
-        if bad:
-            raise ConfigError(
-                f"unknown outputs {sorted(bad)}: choose from {', '.join(OUTPUTS)} or none"
-            )
-        object.__setattr__(self, "channels", parse_channels(self.channels))
-        for name, value, allowed in (
-            ("dtype", self.dtype, exr.DTYPES),
-            ("layout", self.layout, exr.LAYOUTS),
-            ("compression", self.compression, exr.COMPRESSIONS),
-            ("mesh format", self.mesh_format, mesh.FORMATS),
-        ):
-            if value not in allowed:
-                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
-
-    def to_dict(self) -> dict:
-        values = asdict(self)
-        values["grid"] = list(self.grid.shape)
-        values["mesh_grid"] = list(self.mesh_grid.shape)
-        return values
 
 
 @dataclass(frozen=True)
@@ -225,61 +187,29 @@ def _write_config(
 
 def _write_outputs(result: FitResult, directory: Path, options: OutputOptions) -> Iterator[dict]:
     """Write each face's files; yields its manifest row (``failed`` on a write error)."""
-    wants = set(options.outputs)
-    maps = result.evaluate(options.grid, options.channels) if "exr" in wants else {}
-    mesh_maps = (
-        result.evaluate(options.mesh_grid, "position,normal,mask") if "mesh" in wants else {}
-    )
-    preview_maps = (
-        result.evaluate(PREVIEW_GRID, "position,depth,mask") if "preview" in wants else {}
-    )
+    evaluated = {
+        kind: result.evaluate(grid, channels)
+        for kind, (grid, channels) in options.requests().items()
+    }
     for index, face_id in enumerate(result.ids):
         metrics = result.metrics(index)
-        stem = safe_name(face_id)
-        files: list[str] = []
+        face = FaceOutput(
+            id=face_id,
+            stem=safe_name(face_id),
+            maps={kind: {c: m[index] for c, m in maps.items()} for kind, maps in evaluated.items()},
+            nets=result.nets.nets[index],
+            landmarks=result.points[index],
+            attributes={
+                "face_id": face_id,
+                "config": result.config.to_dict(),
+                "metrics": metrics,
+                "software": f"bezier-batch {__version__}",
+                "map": "depth" if result.config.param == "bbox" else "uv displacement",
+                "units": "prepared landmark units (normalised image units / scale)",
+            },
+        )
         try:
-            if maps:
-                attributes = {
-                    "face_id": face_id,
-                    "config": result.config.to_dict(),
-                    "metrics": metrics,
-                    "software": f"bezier-batch {__version__}",
-                    "map": "depth" if result.config.param == "bbox" else "uv displacement",
-                    "units": "prepared landmark units (normalised image units / scale)",
-                }
-                for name, channels in exr.layout_files(
-                    stem, options.channels, options.layout
-                ).items():
-                    exr.write(
-                        directory / name,
-                        {c: maps[c][index] for c in channels},
-                        layout=options.layout,
-                        dtype=options.dtype,
-                        compression=options.compression,
-                        attributes=attributes,
-                    )
-                    files.append(name)
-            if mesh_maps:
-                name = f"{stem}.{options.mesh_format}"
-                mesh.write(
-                    directory / name,
-                    {c: m[index] for c, m in mesh_maps.items()},
-                    result.nets.nets[index],
-                    result.points[index],
-                    options.mesh_format,
-                )
-                files.append(name)
-            if preview_maps:
-                name = f"{stem}.png"
-                share = 100 * metrics["rmse_rel"]
-                title = f"{face_id}: RMSE {metrics['rmse']:.4g} ({share:.2f}% of the face)"
-                preview.write(
-                    directory / name,
-                    {c: m[index] for c, m in preview_maps.items()},
-                    result.points[index],
-                    title,
-                )
-                files.append(name)
+            files = write_face(directory, face, options)
         except OSError as exc:
             if exc.errno == errno.ENOSPC:
                 raise DiskFullError(
