@@ -1,0 +1,442 @@
+"""OpenCL backend: the kernels of ``kernels/opencl`` through pyopencl, on any OpenCL device.
+
+Device names: ``opencl[:<platform substring>[:<device index>]]``, e.g. ``opencl:Portable:0``
+(PoCL on the CPU) or ``opencl:NVIDIA``; the platform substring is matched case-insensitively and
+the index counts that platform's devices. Without one, ``BEZIER_BATCH_OPENCL_DEVICE`` (the same
+syntax, with or without the ``opencl:`` prefix) chooses; without that, the first GPU, else the
+first device.
+
+Precision: grid evaluation is float32. The fit (normal equations, Cholesky solve), the shared
+operator product, local coordinates and the mask's edge crossings run in float64 where the device
+has cl_khr_fp64 (the mask then matches the reference bit for bit); elsewhere in float32, where a
+float32 Cholesky is followed by one step of iterative refinement.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import reference
+from ..config import CHANNELS, FitConfig, GridSpec
+from ..kernel_sources import kernel_dir
+from ..reference import ControlNets
+from . import BackendUnavailable
+
+ENV_DEVICE = "BEZIER_BATCH_OPENCL_DEVICE"
+INSTALL_HINT = (
+    "install an OpenCL platform: pip install pocl-binary-distribution (PoCL, CPU), or "
+    "apt-get install pocl-opencl-icd, or your GPU vendor's OpenCL driver"
+)
+LOCAL_SIZE = 64  # work-items per work-group along the fastest axis (one compile per size)
+CHUNK_BYTES = 256 << 20  # device memory per chunk of faces; buffers are reused across chunks
+
+
+def _pyopencl():
+    try:
+        import pyopencl
+    except ImportError as exc:
+        raise BackendUnavailable(
+            f"the opencl backend needs pyopencl: pip install pyopencl, then {INSTALL_HINT}"
+        ) from exc
+    return pyopencl
+
+
+def _devices(cl) -> list[tuple[str, list]]:
+    """(platform name, its devices) for every platform that has devices; raises if none."""
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error:  # no ICD loader entry: CL_PLATFORM_NOT_FOUND_KHR
+        platforms = []
+    found = []
+    for platform in platforms:
+        try:
+            devices = platform.get_devices()
+        except cl.Error:
+            continue
+        if devices:
+            found.append((platform.name.strip(), devices))
+    if not found:
+        raise BackendUnavailable(f"no OpenCL platform with a device was found: {INSTALL_HINT}")
+    return found
+
+
+def _token(name: str, names: list[str]) -> str:
+    """The platform's first word when it names no other platform, else its whole name."""
+    word = name.split()[0] if name.split() else name
+    clash = [n for n in names if word.lower() in n.lower()]
+    return word if len(clash) == 1 else name
+
+
+def device_names() -> list[str]:
+    """One backend name per available OpenCL device, e.g. ``opencl:Portable:0``; [] if none."""
+    try:
+        found = _devices(_pyopencl())
+    except BackendUnavailable:
+        return []
+    names = [name for name, _ in found]
+    return [
+        f"opencl:{_token(name, names)}:{index}"
+        for name, devices in found
+        for index in range(len(devices))
+    ]
+
+
+def select_device(cl, spec: str | None):
+    """(device, backend name) for ``<platform substring>[:<index>]``, else the environment's."""
+    found = _devices(cl)
+    names = [name for name, _ in found]
+    spec = spec or os.environ.get(ENV_DEVICE, "")
+    if spec.lower().startswith("opencl:"):
+        spec = spec[len("opencl:") :]
+    listing = ", ".join(device_names())
+    if not spec:
+        gpus = [
+            (name, i)
+            for name, devices in found
+            for i, d in enumerate(devices)
+            if d.type & cl.device_type.GPU
+        ]
+        name, index = gpus[0] if gpus else (names[0], 0)
+    else:
+        wanted, _, index_text = spec.partition(":")
+        matches = [n for n in names if wanted.lower() in n.lower()]
+        if not matches:
+            raise BackendUnavailable(
+                f"no OpenCL platform matches {wanted!r}; devices here: {listing}"
+            )
+        name = matches[0]
+        try:
+            index = int(index_text) if index_text else 0
+        except ValueError:
+            raise BackendUnavailable(
+                f"OpenCL device index must be an integer, got {index_text!r} in {spec!r}"
+            ) from None
+    devices = dict(found)[name]
+    if not 0 <= index < len(devices):
+        raise BackendUnavailable(
+            f"OpenCL platform {name!r} has {len(devices)} device(s), no index {index}; "
+            f"devices here: {listing}"
+        )
+    return devices[index], f"opencl:{_token(name, names)}:{index}"
+
+
+@dataclass
+class Program:
+    """A built program and its kernel handles, with each kernel's work-group size."""
+
+    program: object
+    kernels: dict
+    local: dict
+
+
+_CONTEXTS: dict = {}  # device -> (context, queue)
+_PROGRAMS: dict = {}  # (context, file, options) -> Program: built once per context
+
+
+def _context(cl, device):
+    if device not in _CONTEXTS:
+        context = cl.Context([device])
+        _CONTEXTS[device] = (context, cl.CommandQueue(context, device))
+    return _CONTEXTS[device]
+
+
+def program(cl, context, device, file: str, options: tuple[str, ...]) -> Program:
+    """``kernels/opencl/<file>`` built with ``options`` (plus -I for its headers), memoised."""
+    key = (context, file, options)
+    if key not in _PROGRAMS:
+        folder = kernel_dir() / "opencl"
+        built = cl.Program(context, (folder / file).read_text()).build(
+            options=[f"-I{folder}", *options]
+        )
+        kernels = {k.function_name: k for k in built.all_kernels()}
+        info = cl.kernel_work_group_info.WORK_GROUP_SIZE
+        local = {
+            name: 1 << (min(LOCAL_SIZE, k.get_work_group_info(info, device)).bit_length() - 1)
+            for name, k in kernels.items()
+        }
+        _PROGRAMS[key] = Program(built, kernels, local)
+    return _PROGRAMS[key]
+
+
+def _axis_table(config: FitConfig, axis: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-point slots of the patch columns (u) or rows (v) whose blend factor is > 0.
+
+    Returns index (S, N) int32, the patch column/row of each slot, and table (S, 2, n+1, N)
+    float32: (a / sum a) * Bernstein and its derivative along the axis, in float64 before
+    rounding; unused slots have index 0 and a zero table.
+    """
+    layout, degree = config.layout, config.degree[0 if axis == "u" else 1]
+    windows = config.layout.windows()
+    bounds = windows[: layout.cols, 0:2] if axis == "u" else windows[:: layout.cols, 2:4]
+    lo, hi = bounds[:, :1], bounds[:, 1:]
+    s = (x[None] - lo) / (hi - lo)  # (P, N), as reference.local
+    a, da = reference.blend_factor(s, config)
+    da = da / (hi - lo)
+    total, slope = a.sum(0), da.sum(0)
+    share = a / total
+    dshare = (da - share * slope) / total
+    basis = reference.bernstein(degree, s)
+    dbasis = reference.bernstein_derivative(degree, s) / (hi - lo)[..., None]
+    used = a > 0
+    slot = np.cumsum(used, axis=0) - 1
+    patch, point = np.nonzero(used)
+    at = slot[patch, point]
+    index = np.zeros((int(used.sum(0).max()), x.size), np.int32)
+    table = np.zeros((index.shape[0], 2, degree + 1, x.size), np.float32)
+    index[at, point] = patch
+    table[at, 0, :, point] = (share[..., None] * basis)[patch, point]
+    table[at, 1, :, point] = (dshare[..., None] * basis + share[..., None] * dbasis)[patch, point]
+    return index, table
+
+
+def _condition(systems: np.ndarray, size: int) -> np.ndarray:
+    """2-norm condition numbers (...) of packed lower-triangular SPD systems (..., P)."""
+    full = np.zeros(systems.shape[:-1] + (size, size))
+    full[(..., *np.tril_indices(size))] = systems
+    eigen = np.abs(np.linalg.eigvalsh(full))  # reads the lower triangle
+    return eigen.max(-1) / eigen.min(-1)
+
+
+class OpenCLBackend:
+    """Fit and evaluate with OpenCL kernels on one device (see the module docstring).
+
+    ``device``: ``<platform substring>[:<index>]`` or None; ``fp64``: None uses float64 where
+    the device has it, False forces the float32 path; ``chunk_bytes``: device memory per chunk.
+    """
+
+    def __init__(self, device: str | None = None, *, fp64: bool | None = None,
+                 chunk_bytes: int = CHUNK_BYTES):
+        self._cl = cl = _pyopencl()
+        self.device, self.name = select_device(cl, device)
+        has_fp64 = "cl_khr_fp64" in self.device.extensions.split()
+        if fp64 and not has_fp64:
+            raise BackendUnavailable(f"{self.device.name} has no cl_khr_fp64 (float64)")
+        self.fp64 = has_fp64 if fp64 is None else fp64
+        self.real = np.float64 if self.fp64 else np.float32
+        self.context, self.queue = _context(cl, self.device)
+        self.chunk_bytes = chunk_bytes
+        self._buffers: dict = {}
+
+    # -- device plumbing ---------------------------------------------------------------------
+
+    def _program(self, file: str, degree: tuple[int, int], *defines: str) -> Program:
+        options = (f"-DDEG_U={degree[0]}", f"-DDEG_V={degree[1]}", *defines)
+        options += ("-DBB_FP64",) if self.fp64 else ()
+        return program(self._cl, self.context, self.device, file, options)
+
+    def _buffer(self, key: str, nbytes: int):
+        """The reusable device buffer ``key`` of at least ``nbytes``."""
+        buffer = self._buffers.get(key)
+        if buffer is None or buffer.size < nbytes:
+            buffer = self._cl.Buffer(self.context, self._cl.mem_flags.READ_WRITE, max(nbytes, 4))
+            self._buffers[key] = buffer
+        return buffer
+
+    def _upload(self, key: str, array: np.ndarray, dtype):
+        array = np.ascontiguousarray(array, dtype)
+        buffer = self._buffer(key, array.nbytes)
+        self._cl.enqueue_copy(self.queue, buffer, array, is_blocking=True)
+        return buffer
+
+    def _download(self, buffer, out: np.ndarray) -> None:
+        self._cl.enqueue_copy(self.queue, out, buffer, is_blocking=True)
+
+    def _launch(self, prog: Program, name: str, shape: tuple[int, ...], *args) -> None:
+        """Run kernel ``name`` over ``shape`` (fastest axis first, padded to the group size)."""
+        local = (prog.local[name],) + (1,) * (len(shape) - 1)
+        padded = (-(-shape[0] // local[0]) * local[0],) + tuple(shape[1:])
+        args = [np.int32(a) if isinstance(a, int) else a for a in args]
+        prog.kernels[name](self.queue, padded, local, *args)
+
+    def _chunk(self, per_face: int) -> int:
+        return max(1, self.chunk_bytes // max(per_face, 1))
+
+    # -- fit ---------------------------------------------------------------------------------
+
+    def fit(
+        self,
+        uv: np.ndarray,
+        points: np.ndarray,
+        config: FitConfig,
+        weights: np.ndarray | None = None,
+    ) -> ControlNets:
+        """Control nets (F, K, p+1, q+1, 3) of (F, L, 3) points at (F, L, 2) or (L, 2) uv."""
+        uv, points = np.asarray(uv, np.float64), np.asarray(points, np.float64)
+        weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
+        faces, k = points.shape[0], config.layout.count
+        p, q = config.degree
+        if uv.ndim == 2 and weights.ndim == 1:
+            nets, counts, cond = self._fit_shared(uv, points, config, weights)
+        else:
+            uv = np.broadcast_to(uv, points.shape[:2] + (2,))
+            weights = np.broadcast_to(weights, points.shape[:2])
+            nets, counts, cond = self._fit_faces(uv, points, config, weights)
+        return ControlNets(config, nets.reshape(faces, k, p + 1, q + 1, 3), counts, cond)
+
+    def _fit_shared(self, uv, points, config, weights):
+        """One float64 operator (K, C, L) on the host, one product per face on the device."""
+        system, weighted, counts = reference.normal_matrices(uv, weights, config)
+        operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))
+        rows = operator.shape[0] * operator.shape[1]
+        faces, landmarks = points.shape[:2]
+        prog = self._program("fit.cl", config.degree)
+        op = self._upload("operator", operator.reshape(rows, landmarks).T, self.real)
+        size = np.dtype(self.real).itemsize
+        chunk = self._chunk((landmarks + rows) * 3 * size)
+        nets = np.empty((faces, rows, 3), self.real)
+        for lo in range(0, faces, chunk):
+            part = points[lo : lo + chunk]
+            n = part.shape[0]
+            x = self._upload("points", part, self.real)
+            out = self._buffer("nets", n * rows * 3 * size)
+            self._launch(prog, "apply_operator", (n * rows,), n, rows, landmarks, op, x, out)
+            self._download(out, nets[lo : lo + n])
+        shape = (faces, config.layout.count)
+        cond = np.broadcast_to(np.linalg.cond(system), shape).copy()
+        return nets.astype(np.float64), np.broadcast_to(counts, shape).copy(), cond
+
+    def _fit_faces(self, uv, points, config, weights):
+        """Normal equations and Cholesky solves of every (face, patch) on the device."""
+        faces, landmarks = points.shape[:2]
+        k, c = config.layout.count, config.coefficients
+        packed = c * (c + 1) // 2
+        p, q = config.degree
+        windows = config.layout.windows()
+        area = (windows[:, 1] - windows[:, 0]) * (windows[:, 3] - windows[:, 2])
+        penalty = config.ridge * np.eye(c) + config.smoothness * reference.smoothness_matrix(p, q)
+        prog = self._program("fit.cl", config.degree)
+        win = self._upload("windows", windows, self.real)
+        pen = self._upload("penalty", penalty[np.tril_indices(c)], self.real)
+        size = np.dtype(self.real).itemsize
+        chunk = self._chunk(landmarks * 6 * size + k * (c * 3 + packed + 2) * size)
+        nets = np.empty((faces, k, c, 3), self.real)
+        systems = np.empty((faces, k, packed), self.real)
+        counts = np.empty((faces, k), np.int32)
+        for lo in range(0, faces, chunk):
+            sl = slice(lo, lo + chunk)
+            n = points[sl].shape[0]
+            args = [
+                self._upload("uv", uv[sl], self.real),
+                self._upload("points", points[sl], self.real),
+                self._upload("weights", weights[sl], self.real),
+                win,
+                pen,
+                self._upload("scale", weights[sl].sum(-1)[:, None] * area, self.real),
+                self._buffer("nets", nets[sl].nbytes),
+                self._buffer("systems", systems[sl].nbytes),
+                self._buffer("counts", counts[sl].nbytes),
+            ]
+            self._launch(prog, "fit_patches", (n * k,), n, landmarks, k, *args)
+            for buffer, out in zip(args[-3:], (nets, systems, counts), strict=True):
+                self._download(buffer, out[sl])
+        return nets.astype(np.float64), counts.astype(np.int64), _condition(systems, c)
+
+    # -- evaluation --------------------------------------------------------------------------
+
+    def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
+        """Blended maps (F, H, W, C) float32, channels stacked in the order given."""
+        config = nets.config
+        faces, (height, width) = nets.faces, grid.shape
+        rows, cols = config.layout.rows, config.layout.cols
+        nu = config.degree[0] + 1
+        offsets, width_ch = {}, 0
+        for name in channels:
+            offsets[name], width_ch = width_ch, width_ch + CHANNELS[name]
+        defines = [f"-DNCH={width_ch}"] + [f"-DOFF_{n.upper()}={o}" for n, o in offsets.items()]
+        prog = self._program("evaluate_grid.cl", config.degree, *defines)
+        out = np.empty((faces, height, width, width_ch), np.float32)
+        surface = any(n in offsets for n in ("depth", "position", "normal"))
+        dims = 3 if "position" in offsets or "normal" in offsets else 1
+        nder = 2 if "normal" in offsets else 1
+        row_floats = height * cols * nder * nu * dims
+        ucol = utab = vrow = vtab = nsu = nsv = None
+        if surface:
+            u, v = grid.axes()
+            index, table = _axis_table(config, "u", u)
+            nsu = index.shape[0]
+            ucol = self._upload("ucol", index, np.int32)
+            utab = self._upload("utab", table, np.float32)
+            index, table = _axis_table(config, "v", v)
+            nsv = index.shape[0]
+            vrow = self._upload("vrow", index, np.int32)
+            vtab = self._upload("vtab", table, np.float32)
+        mask = "mask" in offsets
+        if mask and nets.outline is None:
+            raise ValueError(
+                "the mask channel needs the face outline: fit through bezier_batch.fit"
+            )
+        shared_outline = mask and nets.outline.shape[0] == 1
+        size = np.dtype(self.real).itemsize
+        net_floats = config.layout.count * config.coefficients * 3
+        per_face = 4 * (height * width * width_ch + row_floats + net_floats)
+        if mask and not shared_outline:
+            per_face += height * nets.outline.shape[1] * size
+        crossings = counts = None
+        vertices = nets.outline.shape[1] if mask else 0
+        if shared_outline:
+            crossings, counts = self._crossings(prog, nets.outline, height)
+        chunk = self._chunk(per_face)
+        for lo in range(0, faces, chunk):
+            n = min(chunk, faces - lo)
+            if surface:
+                net = self._upload("nets32", nets.nets[lo : lo + n], np.float32)
+                row = self._buffer("rows", n * row_floats * 4)
+                self._launch(
+                    prog, "contract_rows", (n * height * cols,),
+                    n, height, rows, cols, nsv, vrow, vtab, net, row,
+                )
+            else:
+                row = None
+            if mask and not shared_outline:
+                crossings, counts = self._crossings(prog, nets.outline[lo : lo + n], height)
+            result = self._buffer("maps", n * height * width * width_ch * 4)
+            self._launch(
+                prog, "evaluate_grid", (width, height, n),
+                n, height, width, cols, nsu or 0, ucol, utab, row, crossings, counts,
+                0 if shared_outline else 1, vertices, result,
+            )
+            self._download(result, out[lo : lo + n])
+        return out
+
+    def _crossings(self, prog: Program, outline: np.ndarray, height: int):
+        """Device buffers of the outlines' edge crossings (O, H, B) and their counts (O, H)."""
+        count, vertices = outline.shape[:2]
+        poly = self._upload("outline", outline, self.real)
+        size = np.dtype(self.real).itemsize
+        crossings = self._buffer("crossings", count * height * vertices * size)
+        counts = self._buffer("crossing_counts", count * height * 4)
+        self._launch(
+            prog, "outline_crossings", (count * height,),
+            count, height, vertices, poly, crossings, counts,
+        )
+        return crossings, counts
+
+    def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
+        """Blended surface (F, N, 3) float32 at (N, 2) or (F, N, 2) points in [0, 1]^2."""
+        config = nets.config
+        uv = np.asarray(uv, np.float64)
+        faces, count = nets.faces, uv.shape[-2]
+        blend = ("-DBLEND_GAUSSIAN",) if config.blend == "gaussian" else ()
+        prog = self._program("evaluate_points.cl", config.degree, *blend)
+        windows = self._upload("windows", config.layout.windows(), self.real)
+        out = np.empty((faces, count, 3), np.float32)
+        size = np.dtype(self.real).itemsize
+        chunk = self._chunk(count * (2 * size + 12) + nets.nets[0].size * 4)
+        shared = uv.ndim == 2
+        points = self._upload("uv", uv, self.real) if shared else None
+        for lo in range(0, faces, chunk):
+            n = min(chunk, faces - lo)
+            if not shared:
+                points = self._upload("uv", uv[lo : lo + n], self.real)
+            net = self._upload("nets32", nets.nets[lo : lo + n], np.float32)
+            result = self._buffer("points_out", n * count * 12)
+            self._launch(
+                prog, "evaluate_points", (count, n),
+                n, count, 0 if shared else 1, config.layout.rows, config.layout.cols,
+                self.real(config.sigma), points, windows, net, result,
+            )
+            self._download(result, out[lo : lo + n])
+        return out
