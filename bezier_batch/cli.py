@@ -11,10 +11,18 @@ from pathlib import Path
 from . import backends
 from ._version import __version__
 from .config import BLENDS, NORMALISES, ConfigError, FitConfig, GridSpec
-from .dispatch import DiskFullError, Summary, faces_from_array, faces_from_files, run
+from .dispatch import (
+    DiskFullError,
+    Summary,
+    count_faces,
+    faces_from_array,
+    faces_from_files,
+    run,
+)
 from .io import exr, mesh
 from .io.outputs import OUTPUTS, OutputOptions
 from .params import sample_faces
+from .synth import write_synthetic
 
 DESCRIPTION = """\
 Fit piecewise Bezier surfaces to MediaPipe Face Mesh landmarks (468 per face) and write depth or
@@ -177,7 +185,25 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         help="numpy, warp-cpu, warp-cuda[:N], opencl[:PLATFORM:N] or auto "
         "(default numpy; `bezier-batch info` lists what runs here)",
     )
-    run_group.add_argument("--chunk", type=int, default=64, help="faces per batch (default 64)")
+    run_group.add_argument(
+        "--devices",
+        metavar="LIST",
+        help="one worker per item, faces shared among them: cuda:0,cuda:1 (Warp GPUs), all "
+        "(every CUDA GPU), cpu, or backend names; repeat an item for more workers",
+    )
+    run_group.add_argument(
+        "--chunk", type=int, default=256, help="most faces per batch (default 256)"
+    )
+    run_group.add_argument(
+        "--memory-budget",
+        type=float,
+        default=1.0,
+        metavar="GIB",
+        help="memory for maps in flight, in GiB; sets the faces per batch (default 1)",
+    )
+    run_group.add_argument(
+        "--writers", type=int, help="threads encoding files (default: the CPU count)"
+    )
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
     run_group.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
@@ -221,6 +247,20 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--strict", action="store_true", help="exit 1 if any face failed")
     _add_fit_options(fit)
 
+    synth = commands.add_parser(
+        "synth",
+        help="write a synthetic dataset of faces (.npy) for tests and benchmarks",
+        description="Write N synthetic faces: MediaPipe's canonical face with random smooth "
+        "deformations, poses and noise, as one (N, 468, 3) .npy in MediaPipe's normalised "
+        "image coordinates (written in slices, so N may exceed memory).",
+    )
+    synth.add_argument("count", type=int, metavar="N", help="number of faces")
+    synth.add_argument("-o", "--output", type=Path, required=True, help="output .npy file")
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument(
+        "--noise", type=float, default=1e-3, help="landmark noise, image units (default 1e-3)"
+    )
+
     commands.add_parser("info", help="versions, backends and devices available here")
     return parser
 
@@ -232,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             return _demo(args)
         if args.command == "fit":
             return _fit(args)
+        if args.command == "synth":
+            return _synth(args)
         return _info()
     except (ConfigError, backends.BackendUnavailable) as exc:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
@@ -278,9 +320,13 @@ def _fit(args: argparse.Namespace) -> int:
         config,
         options,
         backend=args.backend,
+        devices=args.devices,
         chunk=args.chunk,
+        memory_budget=int(args.memory_budget * 2**30),
+        writers=args.writers,
         overwrite=args.overwrite,
         progress=False if args.quiet else None,
+        total=count_faces(args.inputs),
     )
     _report(summary, quiet=args.quiet)
     if summary.total == 0:
@@ -306,18 +352,41 @@ def _demo(args: argparse.Namespace) -> int:
     return 0 if summary.failed == 0 else 1
 
 
+def _synth(args: argparse.Namespace) -> int:
+    if args.count < 1:
+        raise ConfigError(f"N must be >= 1, got {args.count}")
+    write_synthetic(args.output, args.count, seed=args.seed, noise=args.noise)
+    print(f"wrote {args.count} synthetic faces to {args.output}")
+    return 0
+
+
+LIST_FACES_UP_TO = 20  # per-face lines up to this many faces, a summary beyond
+
+
 def _report(summary: Summary, quiet: bool) -> None:
-    for row in summary.rows:
-        if row["status"] == "ok" and not quiet:
+    ok = [row for row in summary.rows if row["status"] == "ok"]
+    failed = [row for row in summary.rows if row["status"] != "ok"]
+    if not quiet and len(ok) <= LIST_FACES_UP_TO:
+        for row in ok:
             print(
                 f"  {row['id']}: RMSE {row['rmse']:.5g} ({100 * row['rmse_rel']:.2f}% of the "
                 f"face's extent), max error {row['max_error']:.5g}"
             )
-        elif row["status"] != "ok":
-            print(f"  {row['id']}: FAILED: {row['reason']}", file=sys.stderr)
+    elif not quiet and ok:
+        shares = sorted(100 * row["rmse_rel"] for row in ok)
+        print(
+            f"  RMSE as a share of the face's extent: median {shares[len(shares) // 2]:.2f}%, "
+            f"worst {shares[-1]:.2f}%"
+        )
+    for row in failed[:LIST_FACES_UP_TO]:
+        print(f"  {row['id']}: FAILED: {row['reason']}", file=sys.stderr)
+    if len(failed) > LIST_FACES_UP_TO:
+        print(f"  ... and {len(failed) - LIST_FACES_UP_TO} more failed", file=sys.stderr)
     skipped = f", {summary.skipped} already done" if summary.skipped else ""
+    rate = summary.total / summary.seconds if summary.seconds > 0 else 0.0
     print(
-        f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}); "
+        f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}; "
+        f"{rate:.1f} faces/s on {', '.join(summary.backends)}); "
         f"see {summary.directory / 'manifest.jsonl'}"
     )
 

@@ -1,30 +1,44 @@
-"""The batch pipeline: faces in chunks through fit, evaluate and the writers, with a manifest.
+"""The batch pipeline: stream faces through fit, evaluate and the writers, with a manifest.
 
-Data flows one way: sources -> validation -> backend.fit -> backend.evaluate -> io writers ->
-manifest. Failures are isolated per face (a ``failed`` row with the reason); every file is
-written atomically; a re-run skips faces whose manifest row is ``ok`` and whose files exist.
+Data flows one way, through bounded queues so memory stays flat however many faces come::
+
+    reader thread          faces -> skip done -> validate -> chunks   (failed rows go straight on)
+    one worker per device  chunk -> backend.fit -> backend.evaluate -> per-face jobs
+    writer threads         job -> io.outputs.write_face (atomic files, retried) -> row
+    calling thread         row -> manifest.jsonl (appended, flushed) -> progress
+
+Failures are isolated per face (a ``failed`` row with the reason). A re-run of the same command
+resumes: faces whose row is ``ok`` and whose files exist are skipped, and the manifest is
+compacted so that every face ends with exactly one row.
 """
 
 from __future__ import annotations
 
 import errno
 import json
+import os
+import queue
 import re
 import sys
-from collections.abc import Iterable, Iterator
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ._version import __version__
-from .api import FitResult, fit
+from .api import fit
 from .backends import Backend, get_backend
-from .config import FitConfig
+from .config import CHANNELS, ConfigError, FitConfig
 from .io import atomic, manifest
 from .io.landmarks import LandmarkFileError, expand, read
 from .io.outputs import FaceOutput, OutputOptions, write_face
 from .params import FaceError, check_face
+
+WRITE_ATTEMPTS = 3
+DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes of evaluated maps in flight
 
 
 class DiskFullError(OSError):
@@ -42,13 +56,15 @@ class Face:
 
 @dataclass
 class Summary:
-    """What a run did: counts and the manifest's path."""
+    """What a run did: counts, the rows it wrote, the backends that ran."""
 
     directory: Path
+    backends: list[str] = field(default_factory=list)
     ok: int = 0
     failed: int = 0
     skipped: int = 0
     rows: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
 
     @property
     def total(self) -> int:
@@ -56,7 +72,8 @@ class Summary:
 
 
 def faces_from_files(inputs: Iterable[str | Path]) -> Iterator[Face]:
-    """Faces of landmark files and directories; an unreadable file yields one failed Face."""
+    """Faces of landmark files and directories, one file at a time; an unreadable file yields
+    one failed Face named after it."""
     for path in expand(list(inputs)):
         try:
             batch = read(path)
@@ -64,19 +81,77 @@ def faces_from_files(inputs: Iterable[str | Path]) -> Iterator[Face]:
             yield Face(Path(path).stem, problem=str(exc))
             continue
         for face_id, landmarks in zip(batch.ids, batch.landmarks, strict=True):
-            yield Face(face_id, landmarks)
+            yield Face(face_id, np.asarray(landmarks, np.float64))
 
 
-def faces_from_array(landmarks: np.ndarray, ids: list[str] | None = None) -> Iterator[Face]:
-    """Faces of an (F, L, 3) array (ids default to the index)."""
-    ids = ids or [str(i) for i in range(len(landmarks))]
+def faces_from_array(
+    landmarks: Sequence[np.ndarray], ids: Sequence[str] | None = None
+) -> Iterator[Face]:
+    """Faces of an (F, L, 3) array, a memory-mapped one included (ids default to the index)."""
+    ids = ids if ids is not None else [str(i) for i in range(len(landmarks))]
     for face_id, face in zip(ids, landmarks, strict=True):
-        yield Face(face_id, np.asarray(face, np.float64))
+        yield Face(str(face_id), np.asarray(face, np.float64))
+
+
+def count_faces(inputs: Iterable[str | Path]) -> int | None:
+    """Faces in the inputs when cheap to know (every file an .npy: its header), else None."""
+    total = 0
+    for path in expand(list(inputs)):
+        if path.suffix != ".npy":
+            return None
+        try:
+            shape = np.load(path, mmap_mode="r").shape
+        except (OSError, ValueError, EOFError):
+            total += 1  # an unreadable file becomes one failed row
+            continue
+        total += shape[0] if len(shape) == 3 else 1
+    return total
 
 
 def safe_name(face_id: str) -> str:
     """A file-name stem for a face id: characters other than letters, digits, . _ - become _."""
     return re.sub(r"[^A-Za-z0-9._-]", "_", face_id) or "_"
+
+
+def worker_backends(backend: str, devices: str | Sequence[str] | None) -> list[str]:
+    """Backend names, one per worker.
+
+    ``devices``: None (one worker on ``backend``), ``all`` (every CUDA device through Warp, else
+    one worker on ``backend``), or a comma list whose items are backend names (``warp-cuda:1``,
+    ``opencl:NVIDIA:0``) or Warp aliases ``cuda:N`` (= ``warp-cuda:N``) and ``cpu`` (=
+    ``backend`` when it runs on the host, else ``warp-cpu``). Repeat an item for several workers.
+    """
+    if devices is None:
+        return [backend]
+    if devices == "all":
+        from .backends import devices as listed
+
+        cuda = [n for n in listed().get("warp", []) if n.startswith("warp-cuda")]
+        return cuda or [backend]
+    items = devices.split(",") if isinstance(devices, str) else list(devices)
+    names = []
+    for item in (i.strip() for i in items if i.strip()):
+        if item.startswith("cuda"):
+            names.append(f"warp-{item}")
+        elif item == "cpu":
+            names.append(backend if backend in ("numpy", "warp-cpu", "opencl") else "warp-cpu")
+        else:
+            names.append(item)
+    if not names:
+        raise ConfigError(f"--devices names no device: {devices!r}")
+    return names
+
+
+def faces_per_chunk(options: OutputOptions, chunk: int, memory_budget: int, workers: int) -> int:
+    """Faces per chunk so that the maps in flight (each worker's chunk, one being written, one
+    queued) stay within ``memory_budget`` bytes, at most ``chunk``."""
+    per_face = sum(
+        grid.height * grid.width * sum(CHANNELS[c] for c in channels) * 8
+        for grid, channels in options.requests().values()
+    )
+    if per_face == 0:
+        return chunk
+    return int(max(1, min(chunk, memory_budget // (per_face * (workers + 2)))))
 
 
 def run(
@@ -86,52 +161,208 @@ def run(
     options: OutputOptions | None = None,
     *,
     backend: str | Backend = "numpy",
-    chunk: int = 64,
+    devices: str | Sequence[str] | None = None,
+    chunk: int = 256,
+    memory_budget: int = DEFAULT_MEMORY_BUDGET,
+    writers: int | None = None,
     overwrite: bool = False,
     progress: bool | None = None,
+    total: int | None = None,
+    writer: Callable[[Path, FaceOutput, OutputOptions], list[str]] = write_face,
 ) -> Summary:
     """Fit, evaluate and write every face into ``directory``; returns the run's Summary.
 
-    Writes ``config.json`` (the effective configuration) and appends ``manifest.jsonl``. Faces
-    already ``ok`` in the manifest with their files present are skipped unless ``overwrite``.
-    Raises DiskFullError when the disk fills (rows written so far stay valid).
+    Writes ``config.json`` (the effective configuration) and ``manifest.jsonl``. ``writers``
+    threads encode files (default: the CPU count). ``writer`` is the per-face output function
+    (benchmarks swap it). Raises ConfigError when ``directory`` holds finished faces of another
+    configuration (use ``overwrite``), DiskFullError when the disk fills (rows written so far
+    stay valid and a re-run resumes).
     """
+    started = time.perf_counter()
     config = config or FitConfig()
     options = options or OutputOptions()
-    engine = get_backend(backend)
+    engines = (
+        [backend]
+        if not isinstance(backend, str)
+        else [get_backend(name) for name in worker_backends(backend, devices)]
+    )
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     atomic.remove_partials(directory)
-    _write_config(directory, config, options, engine)
-    done = {} if overwrite else _completed(directory)
-    summary = Summary(directory)
-    bar = _progress_bar(progress)
+    done = _prepare_directory(directory, config, options, engines, overwrite)
+    per_chunk = faces_per_chunk(options, chunk, memory_budget, len(engines))
+    pipeline = _Pipeline(directory, config, options, engines, per_chunk, writer, done)
+    summary = Summary(directory, backends=[e.name for e in engines])
+    bar = Progress(progress, total)
     with manifest.Manifest(directory) as rows:
-        for batch in _chunks(faces, chunk):
-            pending = []
-            for face in batch:
-                if face.id in done:
-                    summary.skipped += 1
-                    bar.update(1)
-                    continue
-                problem = face.problem or _problem(face, config)
-                if problem:
-                    _record(rows, summary, {"id": face.id, "status": "failed", "reason": problem})
-                    bar.update(1)
+        for row in pipeline.rows(faces, writers or os.cpu_count() or 1):
+            if row["status"] == "skipped":
+                summary.skipped += 1
+            else:
+                rows.add(row)
+                summary.rows.append(row)
+                if row["status"] == "ok":
+                    summary.ok += 1
                 else:
-                    pending.append(face)
-            if pending:
-                result = fit(
-                    np.stack([f.landmarks for f in pending]),
-                    config,
-                    backend=engine,
-                    ids=[f.id for f in pending],
-                )
-                for row in _write_outputs(result, directory, options):
-                    _record(rows, summary, row)
-                    bar.update(1)
-    bar.close()
+                    summary.failed += 1
+            bar.update(summary)
+    bar.close(summary)
+    summary.seconds = time.perf_counter() - started
+    if pipeline.disk_full is not None:
+        raise pipeline.disk_full
     return summary
+
+
+class _Pipeline:
+    """The threads of one run and the bounded queues between them."""
+
+    def __init__(self, directory, config, options, engines, per_chunk, writer, done):
+        self.directory, self.config, self.options = directory, config, options
+        self.engines, self.per_chunk, self.writer, self.done = engines, per_chunk, writer, done
+        self.stop = threading.Event()
+        self.disk_full: DiskFullError | None = None
+        self.failure: BaseException | None = None
+        self.chunks: queue.Queue = queue.Queue(maxsize=len(engines) + 1)
+        self.jobs: queue.Queue = queue.Queue(maxsize=per_chunk)
+        self.out: queue.Queue = queue.Queue()
+
+    def rows(self, faces: Iterable[Face], writers: int) -> Iterator[dict]:
+        """Run the pipeline; yields each face's row (status ok, failed or skipped) as it ends."""
+        stages = [threading.Thread(target=self._guard, args=(self._read, None, faces))]
+        stages += [
+            threading.Thread(target=self._guard, args=(self._compute, self.chunks, engine))
+            for engine in self.engines
+        ]
+        pool = [
+            threading.Thread(target=self._guard, args=(self._write, self.jobs))
+            for _ in range(writers)
+        ]
+
+        def close() -> None:
+            for thread in stages:
+                thread.join()
+            for _ in pool:
+                self.jobs.put(None)
+            for thread in pool:
+                thread.join()
+            self.out.put(None)
+
+        for thread in [*stages, *pool, threading.Thread(target=close)]:
+            thread.daemon = True
+            thread.start()
+        while (row := self.out.get()) is not None:
+            yield row
+        if self.failure is not None:
+            raise self.failure
+
+    def _guard(self, stage, inbox: queue.Queue | None, *args) -> None:
+        """Run a stage. An unexpected error stops the run (``rows`` re-raises it); the stage then
+        keeps emptying its inbox up to its end marker, so that no other stage blocks."""
+        try:
+            stage(*args)
+        except BaseException as exc:  # noqa: BLE001 (re-raised in the calling thread)
+            self.failure = self.failure or exc
+            self.stop.set()
+            while inbox is not None and inbox.get() is not None:
+                pass
+
+    def _read(self, faces: Iterable[Face]) -> None:
+        batch: list[Face] = []
+        try:
+            for face in faces:
+                if self.stop.is_set():
+                    break
+                if face.id in self.done:
+                    self.out.put({"id": face.id, "status": "skipped"})
+                    continue
+                problem = face.problem or _problem(face, self.config)
+                if problem:
+                    self.out.put({"id": face.id, "status": "failed", "reason": problem})
+                    continue
+                batch.append(face)
+                if len(batch) == self.per_chunk:
+                    self.chunks.put(batch)
+                    batch = []
+            if batch and not self.stop.is_set():
+                self.chunks.put(batch)
+        finally:
+            for _ in self.engines:
+                self.chunks.put(None)
+
+    def _compute(self, engine: Backend) -> None:
+        while (batch := self.chunks.get()) is not None:
+            if not self.stop.is_set():
+                self._fit_and_evaluate(engine, batch)
+
+    def _fit_and_evaluate(self, engine: Backend, batch: list[Face]) -> None:
+        """Queue each face's write job; a chunk that fails is retried face by face, so only the
+        faces that fail alone get a ``failed`` row."""
+        try:
+            result = fit(
+                np.stack([f.landmarks for f in batch]),
+                self.config,
+                backend=engine,
+                ids=[f.id for f in batch],
+            )
+            evaluated = {
+                kind: result.evaluate(grid, channels)
+                for kind, (grid, channels) in self.options.requests().items()
+            }
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            if len(batch) > 1:
+                for face in batch:
+                    self._fit_and_evaluate(engine, [face])
+                return
+            reason = f"backend {engine.name} failed: {exc}"
+            self.out.put({"id": batch[0].id, "status": "failed", "reason": reason})
+            return
+        for index, face_id in enumerate(result.ids):
+            metrics = result.metrics(index)
+            maps = {k: {c: m[index] for c, m in ms.items()} for k, ms in evaluated.items()}
+            self.jobs.put((_face_output(result, index, face_id, metrics, maps), metrics))
+
+    def _write(self) -> None:
+        while (job := self.jobs.get()) is not None:
+            if not self.stop.is_set() and (row := self._write_with_retries(*job)) is not None:
+                self.out.put(row)
+
+    def _write_with_retries(self, face: FaceOutput, metrics: dict) -> dict | None:
+        """Write one face; its row, or None when the disk is full (the run stops; the face has
+        no row, so a re-run redoes it)."""
+        for attempt in range(1, WRITE_ATTEMPTS + 1):
+            try:
+                files = self.writer(self.directory, face, self.options)
+                return {"id": face.id, "status": "ok", "reason": None, **metrics, "files": files}
+            except OSError as exc:
+                if exc.errno == errno.ENOSPC:
+                    self.disk_full = DiskFullError(
+                        errno.ENOSPC, f"disk full while writing {face.id!r} into {self.directory}"
+                    )
+                    self.stop.set()
+                    return None
+                if attempt == WRITE_ATTEMPTS:
+                    reason = f"write error after {WRITE_ATTEMPTS} attempts: {exc}"
+                    return {"id": face.id, "status": "failed", "reason": reason, **metrics}
+                time.sleep(0.05 * 4**attempt)
+        return None
+
+
+def _face_output(result, index: int, face_id: str, metrics: dict, maps: dict) -> FaceOutput:
+    return FaceOutput(
+        id=face_id,
+        stem=safe_name(face_id),
+        maps=maps,
+        nets=result.nets.nets[index],
+        landmarks=result.points[index],
+        attributes={
+            "face_id": face_id,
+            "config": result.config.to_dict(),
+            "metrics": metrics,
+            "software": f"bezier-batch {__version__}",
+            "map": "depth" if result.config.param == "bbox" else "uv displacement",
+            "units": "prepared landmark units (normalised image units / scale)",
+        },
+    )
 
 
 def _problem(face: Face, config: FitConfig) -> str | None:
@@ -142,98 +373,85 @@ def _problem(face: Face, config: FitConfig) -> str | None:
     return None
 
 
-def _record(rows: manifest.Manifest, summary: Summary, row: dict) -> None:
-    rows.add(row)
-    summary.rows.append(row)
-    if row["status"] == "ok":
-        summary.ok += 1
-    else:
-        summary.failed += 1
+def _prepare_directory(
+    directory: Path, config: FitConfig, options: OutputOptions, engines: list, overwrite: bool
+) -> set[str]:
+    """Write config.json and compact the manifest; returns the ids already done.
 
-
-def _chunks(faces: Iterable[Face], size: int) -> Iterator[list[Face]]:
-    batch: list[Face] = []
-    for face in faces:
-        batch.append(face)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
-
-
-def _completed(directory: Path) -> set[str]:
-    """Ids whose last manifest row is ok and whose files all exist."""
-    return {
-        face_id
-        for face_id, row in manifest.latest(directory).items()
-        if row.get("status") == "ok" and all((directory / f).exists() for f in row.get("files", []))
-    }
-
-
-def _write_config(
-    directory: Path, config: FitConfig, options: OutputOptions, engine: Backend
-) -> None:
+    Keeps one row per finished face (``ok`` with its files present) and drops every other row:
+    those faces are redone. With ``overwrite`` the manifest starts empty.
+    """
     effective = {
         "software": f"bezier-batch {__version__}",
-        "backend": engine.name,
+        "backends": [e.name for e in engines],
         "fit": config.to_dict(),
         "outputs": options.to_dict(),
         "grid_convention": "row i, column j: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
         "frame": "x right, y up, z toward the camera; centred on the landmarks' centroid",
     }
-    atomic.write_bytes(directory / "config.json", json.dumps(effective, indent=2).encode())
+    finished = {} if overwrite else _finished_rows(directory)
+    previous = directory / "config.json"
+    if finished and previous.exists():
+        old = json.loads(previous.read_text())
+        new = json.loads(json.dumps(effective))
+        if (old.get("fit"), old.get("outputs")) != (new["fit"], new["outputs"]):
+            raise ConfigError(
+                f"{directory} holds {len(finished)} faces made with another configuration "
+                "(see its config.json): pass --overwrite to redo them, or choose another -o"
+            )
+    atomic.write_bytes(previous, json.dumps(effective, indent=2).encode())
+    lines = "".join(json.dumps(row) + "\n" for row in finished.values())
+    atomic.write_bytes(directory / manifest.NAME, lines.encode())
+    return set(finished)
 
 
-def _write_outputs(result: FitResult, directory: Path, options: OutputOptions) -> Iterator[dict]:
-    """Write each face's files; yields its manifest row (``failed`` on a write error)."""
-    evaluated = {
-        kind: result.evaluate(grid, channels)
-        for kind, (grid, channels) in options.requests().items()
+def _finished_rows(directory: Path) -> dict[str, dict]:
+    """id -> last row, for faces whose last row is ok and whose files all exist."""
+    return {
+        face_id: row
+        for face_id, row in manifest.latest(directory).items()
+        if row.get("status") == "ok" and all((directory / f).exists() for f in row.get("files", []))
     }
-    for index, face_id in enumerate(result.ids):
-        metrics = result.metrics(index)
-        face = FaceOutput(
-            id=face_id,
-            stem=safe_name(face_id),
-            maps={kind: {c: m[index] for c, m in maps.items()} for kind, maps in evaluated.items()},
-            nets=result.nets.nets[index],
-            landmarks=result.points[index],
-            attributes={
-                "face_id": face_id,
-                "config": result.config.to_dict(),
-                "metrics": metrics,
-                "software": f"bezier-batch {__version__}",
-                "map": "depth" if result.config.param == "bbox" else "uv displacement",
-                "units": "prepared landmark units (normalised image units / scale)",
-            },
-        )
-        try:
-            files = write_face(directory, face, options)
-        except OSError as exc:
-            if exc.errno == errno.ENOSPC:
-                raise DiskFullError(
-                    errno.ENOSPC, f"disk full while writing {face_id!r} into {directory}"
-                ) from exc
-            yield {"id": face_id, "status": "failed", "reason": f"write error: {exc}", **metrics}
-            continue
-        yield {"id": face_id, "status": "ok", "reason": None, **metrics, "files": files}
 
 
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
+class Progress:
+    """A tqdm bar (faces, faces/s, ETA) on a terminal; plain log lines every few seconds
+    otherwise; nothing when ``enabled`` is False."""
 
-    def close(self) -> None:
-        pass
+    LOG_EVERY = 5.0
 
+    def __init__(self, enabled: bool | None, total: int | None):
+        self.enabled = True if enabled is None else enabled
+        self.total = total
+        self.started = self.last_log = time.perf_counter()
+        self.bar = None
+        if self.enabled and sys.stderr.isatty():
+            from tqdm import tqdm
 
-def _progress_bar(progress: bool | None):
-    """A tqdm bar (faces, faces/s, ETA unknown for streams) on a terminal, else nothing."""
-    if progress is None:
-        progress = sys.stderr.isatty()
-    if not progress:
-        return _NoBar()
-    from tqdm import tqdm
+            self.bar = tqdm(total=total, unit="face", desc="fitting", dynamic_ncols=True)
 
-    return tqdm(unit="face", desc="fitting", dynamic_ncols=True)
+    def update(self, summary: Summary) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+        elif self.enabled and time.perf_counter() - self.last_log >= self.LOG_EVERY:
+            self.last_log = time.perf_counter()
+            print(self._line(summary), file=sys.stderr, flush=True)
+
+    def close(self, summary: Summary) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        elif self.enabled and time.perf_counter() - self.started >= self.LOG_EVERY:
+            print(self._line(summary), file=sys.stderr, flush=True)
+
+    def _line(self, summary: Summary) -> str:
+        elapsed = max(time.perf_counter() - self.started, 1e-9)
+        rate = summary.total / elapsed
+        line = f"fitting: {summary.total}"
+        if self.total:
+            left = max(self.total - summary.total, 0)
+            eta = left / rate if rate > 0 else float("inf")
+            line += f"/{self.total} faces ({100 * summary.total / self.total:.1f}%)"
+            line += f", {rate:.1f} faces/s, ETA {eta:.0f}s"
+        else:
+            line += f" faces, {rate:.1f} faces/s"
+        return line + f", {summary.failed} failed"

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from .io.atomic import atomic_path
 from .params import canonical_landmarks
 
 
@@ -39,3 +42,18 @@ def _rotations(angles: np.ndarray) -> np.ndarray:
     ry = np.stack([cy, zero, sy, zero, one, zero, -sy, zero, cy], -1).reshape(-1, 3, 3)
     rz = np.stack([cz, -sz, zero, sz, cz, zero, zero, zero, one], -1).reshape(-1, 3, 3)
     return rz @ ry @ rx
+
+
+def write_synthetic(
+    path: str | Path, count: int, seed: int = 0, noise: float = 1e-3, slice_faces: int = 4096
+) -> None:
+    """Write ``count`` synthetic faces to an (count, 468, 3) float64 .npy, atomically, one
+    slice of ``slice_faces`` at a time (a run of any size stays within memory)."""
+    path = Path(path)
+    with atomic_path(path) as temp:
+        out = np.lib.format.open_memmap(temp, mode="w+", dtype=np.float64, shape=(count, 468, 3))
+        for index, lo in enumerate(range(0, count, slice_faces)):
+            hi = min(lo + slice_faces, count)
+            out[lo:hi] = synthetic_faces(hi - lo, seed=seed * 1_000_003 + index, noise=noise)
+        out.flush()
+        del out

@@ -38,7 +38,7 @@ def demo_dir(tmp_path_factory):
 
 def test_demo_writes_every_output(demo_dir):
     rows = [json.loads(line) for line in (demo_dir / "manifest.jsonl").read_text().splitlines()]
-    assert [r["id"] for r in rows] == ["canonical", "astronaut"]
+    assert sorted(r["id"] for r in rows) == ["astronaut", "canonical"]
     for row in rows:
         assert row["status"] == "ok" and row["reason"] is None
         assert 0 < row["rmse"] <= row["max_error"]
@@ -153,7 +153,7 @@ def test_rerun_resumes_and_overwrite_redoes(tmp_path, real_face):
     assert (out / "face2.exr").exists()  # redone
     assert not list(out.glob("*.partial"))
     latest = [json.loads(line)["id"] for line in (out / "manifest.jsonl").read_text().splitlines()]
-    assert latest == ["face0", "face1", "face2", "face2"]
+    assert sorted(latest) == ["face0", "face1", "face2"]  # compacted: one row per face
     assert main(args + ["--overwrite"]) == 0
     assert (out / "face1.exr").stat().st_mtime_ns != first
 
