@@ -51,10 +51,12 @@ class ControlNets:
 
 def bernstein(n: int, t: np.ndarray) -> np.ndarray:
     """Bernstein basis of degree n at t: (..., n + 1), b_i = C(n, i) t^i (1 - t)^(n - i)."""
-    i = np.arange(n + 1)
     t = np.asarray(t, np.float64)[..., None]
     binomial = np.array([math.comb(n, k) for k in range(n + 1)], np.float64)
-    return binomial * t**i * (1.0 - t) ** (n - i)
+    ones = np.ones(t.shape[:-1] + (1,))
+    powers = np.cumprod(np.concatenate([ones, np.repeat(t, n, -1)], -1), -1)  # t^0 .. t^n
+    complements = np.cumprod(np.concatenate([ones, np.repeat(1.0 - t, n, -1)], -1), -1)
+    return binomial * powers * complements[..., ::-1]
 
 
 def bernstein_derivative(n: int, t: np.ndarray) -> np.ndarray:
@@ -98,7 +100,7 @@ def smoothness_matrix(p: int, q: int) -> np.ndarray:
 
 def tensor_basis(s: np.ndarray, t: np.ndarray, p: int, q: int) -> np.ndarray:
     """Tensor-product basis (..., C) at local (s, t) of shape (...); c = i * (q + 1) + j."""
-    return (bernstein(p, s)[..., :, None] * bernstein(q, t)[..., None, :]).reshape(s.shape + (-1,))
+    return _tensor(bernstein(p, s), bernstein(q, t))
 
 
 def normal_matrices(
@@ -116,7 +118,7 @@ def normal_matrices(
     basis = tensor_basis(s, t, p, q)  # (..., K, L, C)
     w = np.where(inside, weights[..., None, :], 0.0)
     weighted = basis * w[..., None]
-    gram = np.einsum("...mc,...md->...cd", weighted, basis)
+    gram = np.swapaxes(weighted, -1, -2) @ basis
     area = (windows[:, 1] - windows[:, 0]) * (windows[:, 3] - windows[:, 2])
     n_ref = weights.sum(-1)[..., None] * area  # (..., K)
     penalty = config.ridge * np.eye(config.coefficients) + config.smoothness * smoothness_matrix(
@@ -153,19 +155,11 @@ def fit(
         for lo in range(0, faces, FACE_CHUNK):
             sl = slice(lo, lo + FACE_CHUNK)
             system, weighted, n = normal_matrices(uv[sl], weights[sl], config)
-            rhs = np.einsum("fkmc,fmd->fkcd", weighted, points[sl])
+            rhs = np.swapaxes(weighted, -1, -2) @ points[sl, None]
             parts.append((np.linalg.solve(system, rhs), n, np.linalg.cond(system)))
         coefficients, counts, cond = (np.concatenate(x) for x in zip(*parts, strict=True))
     nets = coefficients.reshape(faces, k, p + 1, q + 1, 3)
     return ControlNets(config, nets, np.ascontiguousarray(counts), np.ascontiguousarray(cond))
-
-
-def _patch_values(nets_k: np.ndarray, bu, dbu, bv, dbv):
-    """Value and (s, t) derivatives of nets_k (F, p+1, q+1, 3) at basis rows (..., p+1/q+1)."""
-    value = np.einsum("...i,fijd,...j->f...d", bu, nets_k, bv)
-    d_s = np.einsum("...i,fijd,...j->f...d", dbu, nets_k, bv)
-    d_t = np.einsum("...i,fijd,...j->f...d", bu, nets_k, dbv)
-    return value, d_s, d_t
 
 
 def evaluate_points(nets: ControlNets, uv: np.ndarray, derivatives: bool = False):
@@ -178,37 +172,34 @@ def evaluate_points(nets: ControlNets, uv: np.ndarray, derivatives: bool = False
     windows = config.layout.windows()
     s, t = local(uv, windows)  # (F?, K, N)
     shape = (nets.faces,) + s.shape[-1:] + (3,)
-    total = np.zeros(shape), np.zeros(shape), np.zeros(shape)
-    weight = np.zeros(shape[:-1]), np.zeros(shape[:-1]), np.zeros(shape[:-1])
+    parts = 3 if derivatives else 1
+    total = [np.zeros(shape) for _ in range(parts)]
+    weight = [np.zeros(shape[:-1]) for _ in range(parts)]
+    flat = nets.nets.reshape(nets.faces, config.layout.count, -1, 3)  # (F, K, C, 3)
     for k in range(config.layout.count):
         sk, tk = s[..., k, :], t[..., k, :]
-        scale_u = 1.0 / (windows[k, 1] - windows[k, 0])
-        scale_v = 1.0 / (windows[k, 3] - windows[k, 2])
-        value, d_s, d_t = _per_point(nets.nets[:, k], sk, tk, p, q)
+        bu, bv = bernstein(p, sk), bernstein(q, tk)
+        value = _tensor(bu, bv) @ flat[:, k]  # (F, N, 3)
         a, da = blend_factor(sk, config)
         b, db = blend_factor(tk, config)
-        w, w_u, w_v = a * b, da * b * scale_u, a * db * scale_v
-        w, w_u, w_v = (np.broadcast_to(x, shape[:-1]) for x in (w, w_u, w_v))
-        total[0][...] += w[..., None] * value
-        total[1][...] += w_u[..., None] * value + w[..., None] * d_s * scale_u
-        total[2][...] += w_v[..., None] * value + w[..., None] * d_t * scale_v
-        for acc, x in zip(weight, (w, w_u, w_v), strict=True):
-            acc[...] += x
+        total[0] += (a * b)[..., None] * value
+        weight[0] += a * b
+        if derivatives:
+            scale_u = 1.0 / (windows[k, 1] - windows[k, 0])
+            scale_v = 1.0 / (windows[k, 3] - windows[k, 2])
+            d_s = _tensor(bernstein_derivative(p, sk), bv) @ flat[:, k]
+            d_t = _tensor(bu, bernstein_derivative(q, tk)) @ flat[:, k]
+            w_u, w_v = da * b * scale_u, a * db * scale_v
+            total[1] += w_u[..., None] * value + (a * b)[..., None] * d_s * scale_u
+            total[2] += w_v[..., None] * value + (a * b)[..., None] * d_t * scale_v
+            weight[1] += w_u
+            weight[2] += w_v
     return _quotient(total, weight, derivatives)
 
 
-def _per_point(nets_k, s, t, p, q):
-    """Patch value and (s, t) derivatives at per-face or shared points: each (F, N, 3)."""
-    bu, dbu = bernstein(p, s), bernstein_derivative(p, s)
-    bv, dbv = bernstein(q, t), bernstein_derivative(q, t)
-    if s.ndim == 1:
-        return _patch_values(nets_k, bu, dbu, bv, dbv)
-    ein = "fni,fijd,fnj->fnd"
-    return (
-        np.einsum(ein, bu, nets_k, bv),
-        np.einsum(ein, dbu, nets_k, bv),
-        np.einsum(ein, bu, nets_k, dbv),
-    )
+def _tensor(bu: np.ndarray, bv: np.ndarray) -> np.ndarray:
+    """(..., p+1) x (..., q+1) -> (..., C) tensor-product basis, c = i * (q + 1) + j."""
+    return (bu[..., :, None] * bv[..., None, :]).reshape(bu.shape[:-1] + (-1,))
 
 
 def _quotient(total, weight, derivatives: bool):
