@@ -1,0 +1,312 @@
+"""Throughput of every available backend, with the NumPy reference in the same run.
+
+Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
+
+- fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation;
+- evaluate samples/s and faces/s on H x W grids, depth only and all channels;
+- for Warp backends, device-resident times (inputs already on the device, outputs left there)
+  beside the host round trip (NumPy in, NumPy out); the device's copy bandwidth (bytes read +
+  written / time of a large device-to-device copy) as the roofline;
+- ``check``: each backend's largest error against the reference (relative to the channel's
+  range), on fresh faces, before anything is timed.
+
+    python3 bench/bench_backends.py --quick
+    python3 bench/bench_backends.py --backends warp-cuda,numpy,opencl:NVIDIA --sizes 512
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import bezier_batch as bb  # noqa: E402
+from bezier_batch import params, reference  # noqa: E402
+from bezier_batch.synth import synthetic_faces  # noqa: E402
+
+ALL = tuple(bb.CHANNELS)
+BASE_FACES = 1024  # distinct synthetic faces; larger batches repeat them
+
+
+def available_backends() -> list[str]:
+    names = ["numpy"]
+    for name in ("warp-cpu", "warp-cuda"):
+        try:
+            names.append(bb.get_backend(name).name)
+        except bb.BackendUnavailable:
+            pass
+    try:
+        from bezier_batch.backends import opencl_backend
+
+        names += list(opencl_backend.device_names())
+    except Exception:  # noqa: BLE001 (no OpenCL runtime, no driver, no module: skip it)
+        pass
+    return names
+
+
+def is_gpu(backend) -> bool:
+    device = getattr(backend, "device", None)
+    return bool(getattr(device, "is_cuda", False))
+
+
+def sync(backend) -> None:
+    if hasattr(backend, "wp"):
+        backend.wp.synchronize_device(backend.device)
+
+
+def median_time(fn, backend, repeats: int) -> float:
+    """Median wall time of fn() after one warm-up call (none for the reference), synchronising
+    the device around each call."""
+    if backend.name != "numpy":
+        fn()
+    times = []
+    for _ in range(repeats):
+        sync(backend)
+        start = time.perf_counter()
+        fn()
+        sync(backend)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def prepared(count: int, config: bb.FitConfig, seed: int = 0):
+    """uv and points of ``count`` faces (BASE_FACES distinct ones, repeated)."""
+    base = synthetic_faces(min(count, BASE_FACES), seed=seed)
+    points, _, _ = params.prepare(base, config.normalise)
+    uv = params.parameterise(points, config)
+    reps = -(-count // len(base))
+    points = np.tile(points, (reps, 1, 1))[:count]
+    if uv.ndim == 3:
+        uv = np.tile(uv, (reps, 1, 1))[:count]
+    return uv, points, params.outline(uv)
+
+
+def copy_bandwidth(backend) -> dict:
+    """Bytes read + written per second of a large copy on the backend's device."""
+    if hasattr(backend, "wp") and is_gpu(backend):
+        wp = backend.wp
+        size = 1 << 30
+        src = wp.empty(size // 4, dtype=float, device=backend.device)
+        dst = wp.empty_like(src)
+        seconds = median_time(lambda: wp.copy(dst, src), backend, 10)
+        return {"what": "wp.copy device to device, 1 GiB", "bytes_per_s": 2 * size / seconds}
+    src = np.ones(1 << 27, np.float32)
+    dst = np.empty_like(src)
+    seconds = median_time(lambda: np.copyto(dst, src), backend, 5)
+    return {"what": "np.copyto host, 512 MiB", "bytes_per_s": 2 * src.nbytes / seconds}
+
+
+def check(backend, real_face) -> dict:
+    """Largest error against the reference: fit + evaluate, and evaluating given nets."""
+    faces = np.concatenate([synthetic_faces(3, seed=int(time.time()) % 100000), real_face[None]])
+    out = {}
+    grid = bb.GridSpec(96, 80)
+    for param in ("bbox", "canonical"):
+        config = bb.FitConfig(param=param)
+        want = bb.fit(faces, config, backend="numpy")
+        got = bb.fit(faces, config, backend=backend)
+        truth = reference.evaluate(want.nets, grid, ALL)
+        inside = truth[..., 7] > 0
+        for label, nets in (("fit", got.nets), ("given_nets", want.nets)):
+            maps = backend.evaluate(nets, grid, ALL)
+            span = np.ptp(truth[..., :4], axis=(1, 2), keepdims=True)
+            out[f"{param}_{label}_position_rel"] = float(
+                (np.abs(maps[..., :4] - truth[..., :4]) / span).max()
+            )
+            out[f"{param}_{label}_normal_abs"] = float(
+                np.abs(maps[..., 4:7] - truth[..., 4:7]).max(-1)[inside].max()
+            )
+            out[f"{param}_{label}_mask_pixels_differ"] = int((maps[..., 7] != truth[..., 7]).sum())
+        out[f"{param}_rmse_rel"] = float(np.abs(got.rmse - want.rmse).max() / want.rmse.max())
+    return out
+
+
+def bench_fit(backend, name: str, faces: int, repeats: int) -> dict:
+    results = {}
+    for param in ("bbox", "canonical"):
+        config = bb.FitConfig(param=param)
+        uv, points, _ = prepared(faces, config)
+        row = {"faces": faces}
+        host = median_time(lambda: backend.fit(uv, points, config), backend, repeats)  # noqa: B023
+        row["host_faces_per_s"] = faces / host
+        if hasattr(backend, "fit_arrays"):
+            wp = backend.wp
+            points_dev = backend.to_device(points, wp.vec3)
+            if param == "bbox":
+                uv_dev = backend.to_device(uv, wp.vec2)
+                weights_dev = backend.to_device(np.ones(uv.shape[:2]), float)
+
+                def run():
+                    backend.fit_arrays(uv_dev, points_dev, config, weights_dev)  # noqa: B023
+            else:
+                shared = backend.shared_operator(uv, np.ones(len(uv)), config)
+
+                def run():
+                    backend.fit_shared_arrays(shared, points_dev, config)  # noqa: B023
+
+            row["device_faces_per_s"] = faces / median_time(run, backend, repeats)
+        results[param] = row
+    return results
+
+
+def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
+    config = bb.FitConfig(param="canonical")
+    uv, points, outline = prepared(faces, config)
+    nets = backend.fit(uv, points, config)
+    nets = bb.ControlNets(config, nets.nets, nets.counts, nets.cond, outline)
+    results = {}
+    for size in sizes:
+        grid = bb.GridSpec(size)
+        for label, channels in (("depth", ("depth",)), ("all", ALL)):
+            width = reference.channel_width(channels)
+            # keep one output within ~2 GiB
+            count = int(max(1, min(faces, (2 << 30) // (size * size * width * 4))))
+            part = bb.ControlNets(
+                config, nets.nets[:count], nets.counts[:count], nets.cond[:count], outline
+            )
+            row = {"faces": count, "bytes_per_face": size * size * width * 4}
+            host = median_time(lambda: backend.evaluate(part, grid, channels), backend, repeats)  # noqa: B023
+            row["host_faces_per_s"] = count / host
+            if hasattr(backend, "evaluate_arrays"):
+                device_nets = backend.device_nets(nets)
+                sub = type(device_nets)(device_nets.nets[:count], None, None)
+                outline_dev = backend.to_device(outline, backend.wp.vec2)
+                out = backend.evaluate_arrays(sub, config, grid, channels, outline_dev)
+
+                def run():
+                    backend.evaluate_arrays(sub, config, grid, channels, outline_dev, out)  # noqa: B023
+
+                row["device_faces_per_s"] = count / median_time(run, backend, repeats)
+            best = row.get("device_faces_per_s", row["host_faces_per_s"])
+            row["samples_per_s"] = best * size * size
+            results[f"{label}_{size}"] = row
+    return results
+
+
+def cpu_ratio(backends: dict, faces: int, repeats: int) -> dict | None:
+    """warp-cpu vs numpy: fit (bbox) + evaluate (depth) of ``faces`` faces at 256^2, host API."""
+    if "numpy" not in backends or "warp-cpu" not in backends:
+        return None
+    config = bb.FitConfig()
+    uv, points, outline = prepared(faces, config, seed=1)
+    grid = bb.GridSpec(256)
+    seconds = {}
+    for name in ("numpy", "warp-cpu"):
+        backend = backends[name]
+
+        def run():
+            nets = backend.fit(uv, points, config)  # noqa: B023
+            backend.evaluate(nets, grid, ("depth",))  # noqa: B023
+
+        seconds[name] = median_time(run, backend, repeats)
+    return {
+        "faces": faces,
+        "grid": 256,
+        "seconds": seconds,
+        "speedup": seconds["numpy"] / seconds["warp-cpu"],
+    }
+
+
+def default_json() -> Path:
+    label = platform.node() or "host"
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+        wp.init()
+        if wp.is_cuda_available():
+            label = wp.get_cuda_device(0).name
+    except ImportError:
+        pass
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in label.lower())
+    return Path(__file__).resolve().parent / "results" / f"{safe}.json"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    parser.add_argument("--backends", help="comma-separated names (default: all available)")
+    parser.add_argument("--faces", type=int, help="faces per batch (default: 100 CPU, 262144 GPU)")
+    parser.add_argument("--sizes", default="256,512,1024", help="grid sides, comma-separated")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--quick", action="store_true", help="small batches, 256 only, 3 repeats")
+    parser.add_argument("--no-check", action="store_true", help="skip the accuracy check")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    names = args.backends.split(",") if args.backends else available_backends()
+    sizes = [256] if args.quick else [int(s) for s in args.sizes.split(",")]
+    repeats = 3 if args.quick else args.repeats
+    real_face = bb.sample_faces()["astronaut"]
+    report = {"host": platform.node(), "python": platform.python_version(), "backends": {}}
+    backends = {}
+    for name in names:
+        try:
+            backends[name] = bb.get_backend(name)
+        except bb.BackendUnavailable as exc:
+            print(f"skip {name}: {exc}")
+    for name, backend in backends.items():
+        gpu = is_gpu(backend)
+        fit_faces = args.faces or (262144 if gpu else 100)
+        eval_faces = args.faces or (4096 if gpu else (4 if name == "numpy" else 100))
+        if args.quick:
+            fit_faces, eval_faces = min(fit_faces, 16384 if gpu else 100), min(eval_faces, 16)
+        entry = {"name": backend.name, "copy": copy_bandwidth(backend)}
+        if hasattr(backend, "device"):
+            entry["device"] = str(getattr(backend.device, "name", backend.device))
+        if not args.no_check and name != "numpy":
+            entry["check"] = check(backend, real_face)
+        slow = 1 if name == "numpy" else repeats  # the reference is slow and steady: time once
+        entry["fit"] = bench_fit(backend, name, fit_faces if name != "numpy" else 100, slow)
+        entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow)
+        report["backends"][name] = entry
+        print(f"done {name}", flush=True)
+    report["cpu_speedup"] = cpu_ratio(backends, 100, repeats)
+    path = args.json or default_json()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2))
+    print_table(report, sizes)
+    print(f"wrote {path}")
+    return 0
+
+
+def print_table(report: dict, sizes) -> None:
+    def rate(x):
+        return "-" if x is None else f"{x / 1e6:9.3f}M" if x >= 1e5 else f"{x:10.1f}"
+
+    head = f"{'backend':<16}{'what':<22}{'host faces/s':>14}{'device faces/s':>16}"
+    print(head + f"{'G samples/s':>13}")
+    for name, entry in report["backends"].items():
+        print(f"{name:<16}{'copy GB/s':<22}{entry['copy']['bytes_per_s'] / 1e9:>14.1f}")
+        for param, row in entry["fit"].items():
+            print(
+                f"{'':<16}{'fit ' + param:<22}{rate(row['host_faces_per_s']):>14}"
+                f"{rate(row.get('device_faces_per_s')):>16}"
+            )
+        for key, row in entry["evaluate"].items():
+            print(
+                f"{'':<16}{'eval ' + key:<22}{rate(row['host_faces_per_s']):>14}"
+                f"{rate(row.get('device_faces_per_s')):>16}{row['samples_per_s'] / 1e9:>13.2f}"
+            )
+        for key, value in entry.get("check", {}).items():
+            if key.endswith("_rel") or key.endswith("_abs"):
+                print(f"{'':<16}{'check ' + key:<38}{value:>10.2e}")
+    ratio = report.get("cpu_speedup")
+    if ratio:
+        print(
+            f"warp-cpu vs numpy, fit + evaluate depth of {ratio['faces']} faces at 256^2: "
+            f"{ratio['seconds']['numpy']:.3f} s / {ratio['seconds']['warp-cpu']:.4f} s = "
+            f"{ratio['speedup']:.1f}x"
+        )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,486 @@
+"""Warp backends: ``warp-cpu`` (Warp's CPU device) and ``warp-cuda[:N]`` (a CUDA GPU).
+
+Host arrays cross the Protocol (float64 in, float32 out); on the device the data are float32
+and the fit's normal equations are assembled and solved in float64. Fitted nets stay on the
+device: ``fit`` remembers the device array of each ControlNets it returns (keyed by its nets
+array, which is made read-only), so ``evaluate`` of those nets uploads nothing. The ``*_arrays``
+methods take and return device arrays, for callers that chain work on the device (the
+dispatcher, the benchmark).
+
+Device layouts: uv (F, L) vec2, points (F, L) vec3, weights (F, L) float32; nets (F, K, C)
+vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float32.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import weakref
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from .. import reference
+from ..config import CHANNELS, FitConfig, GridSpec
+from ..kernel_sources import load_module
+from ..reference import ControlNets
+from . import BackendUnavailable
+
+COND_ITERATIONS = 12  # power / inverse iterations of the condition-number estimate
+ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
+MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
+
+
+def _warp():
+    try:
+        import warp as wp
+    except ImportError as exc:
+        raise BackendUnavailable(
+            f"the warp backends need NVIDIA Warp, which does not import here ({exc}): "
+            "pip install warp-lang, or use backend 'numpy'"
+        ) from None
+    wp.config.quiet = True
+    wp.init()
+    return wp
+
+
+def cuda_backend(device: str | None = None) -> WarpBackend:
+    """``warp-cuda`` on GPU ``device`` (an ordinal such as "1", or "cuda:1"; default 0)."""
+    wp = _warp()
+    if not wp.is_cuda_available():
+        raise BackendUnavailable(
+            "warp-cuda needs a CUDA GPU and NVIDIA driver visible to Warp, and none is here "
+            "(check nvidia-smi and CUDA_VISIBLE_DEVICES); use warp-cpu or numpy instead"
+        )
+    text = (device or "0").removeprefix("cuda:")
+    count = wp.get_cuda_device_count()
+    if not text.isdigit() or int(text) >= count:
+        raise BackendUnavailable(
+            f"warp-cuda:{device}: no such GPU; choose an ordinal 0..{count - 1} (warp-cuda:N)"
+        )
+    return _backend(f"warp-cuda:{int(text)}", f"cuda:{int(text)}")
+
+
+def cpu_backend(device: str | None = None) -> WarpBackend:
+    """``warp-cpu``: Warp's CPU device."""
+    _warp()
+    if device not in (None, "cpu"):
+        raise BackendUnavailable(f"warp-cpu runs on Warp's CPU device only, not {device!r}")
+    return _backend("warp-cpu", "cpu")
+
+
+@cache
+def _backend(name: str, device: str) -> WarpBackend:
+    return WarpBackend(name, device)
+
+
+@dataclass(frozen=True)
+class DeviceNets:
+    """Fitted nets on the device: nets (F, K, C) vec3, counts (F, K) int32, cond (F, K)."""
+
+    nets: object
+    counts: object
+    cond: object
+
+
+@dataclass(frozen=True)
+class GridTables:
+    """Separable column and row tables of one (config, grid) on the device (see warp_eval)."""
+
+    col_patch: object  # (E, W) int32
+    col_u: object  # (E, P, W) flat
+    col_du: object
+    col_alpha: object  # (W,)
+    row_patch: object  # (E, H) int32
+    row_v: object  # (E, Q, H)
+    row_dv: object
+    row_beta: object  # (H,)
+    u_axis: object  # (W,)
+    v_axis: object  # (H,)
+
+
+@dataclass(frozen=True)
+class SharedOperator:
+    """Regularised pseudo-inverse of a shared parameterisation, per patch: operator (K, M, C)
+    float64 on the landmarks ``members`` (K, M) inside each window; counts and cond (K,)."""
+
+    operator: object
+    members: object
+    member_count: object
+    counts: np.ndarray
+    cond: np.ndarray
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(repr((a.shape, a.dtype.str)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def axis_table(x: np.ndarray, windows: np.ndarray, degree: int, config: FitConfig):
+    """Separable factors along one axis at samples x (X,) for patch windows (n, 2).
+
+    Returns (patch (E, X) index of the e-th covering patch or -1, table (E, d+1, X) =
+    a(s) b_i(s) / sum a, dtable = d/dx (a(s) b_i(s)) / sum a, slope (X,) = (sum a)' / sum a),
+    float64; a patch covers x where its blend factor a > 0.
+    """
+    scale = 1.0 / (windows[:, 1] - windows[:, 0])
+    s = (x[None, :] - windows[:, :1]) * scale[:, None]  # (n, X)
+    a, da = reference.blend_factor(s, config)
+    da = da * scale[:, None]
+    basis = reference.bernstein(degree, s)  # (n, X, d+1)
+    dbasis = reference.bernstein_derivative(degree, s) * scale[:, None, None]
+    covered = a > 0
+    total = a.sum(axis=0)
+    slots = np.cumsum(covered, axis=0) - 1
+    size = int(covered.sum(axis=0).max())
+    patch = np.full((size, x.size), -1, np.int32)
+    table = np.zeros((size, degree + 1, x.size))
+    dtable = np.zeros((size, degree + 1, x.size))
+    for c in range(len(windows)):
+        xs = np.flatnonzero(covered[c])
+        es = slots[c, xs]
+        patch[es, xs] = c
+        table[es, :, xs] = a[c, xs, None] * basis[c, xs] / total[xs, None]
+        dtable[es, :, xs] = (
+            da[c, xs, None] * basis[c, xs] + a[c, xs, None] * dbasis[c, xs]
+        ) / total[xs, None]
+    return patch, table, dtable, da.sum(axis=0) / total
+
+
+class WarpBackend:
+    """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py)."""
+
+    def __init__(self, name: str, device: str):
+        self.wp = _warp()
+        self.name = name
+        self.device = self.wp.get_device(device)
+        self.kernels_fit = load_module("warp_fit")
+        self.kernels_eval = load_module("warp_eval")
+        self._nets: dict[int, tuple[weakref.ref, DeviceNets]] = {}
+        self._tables: dict[tuple, GridTables] = {}
+        self._operators: dict[tuple, SharedOperator] = {}
+        self._constants: dict[tuple, tuple] = {}
+
+    # -- host interface (the Protocol) ------------------------------------------------------
+
+    def fit(
+        self,
+        uv: np.ndarray,
+        points: np.ndarray,
+        config: FitConfig,
+        weights: np.ndarray | None = None,
+    ) -> ControlNets:
+        faces, count = points.shape[:2]
+        if weights is None:
+            weights = np.ones(uv.shape[:-1])
+        p, q = config.degree
+        k = config.layout.count
+        points_dev = self.to_device(points, self.wp.vec3)
+        if uv.ndim == 2 and weights.ndim == 1:
+            shared = self.shared_operator(uv, weights, config)
+            fitted = self.fit_shared_arrays(shared, points_dev, config)
+            counts = np.broadcast_to(shared.counts, (faces, k))
+            cond = np.broadcast_to(shared.cond, (faces, k))
+        else:
+            uv_dev = self.to_device(np.broadcast_to(uv, (faces, count, 2)), self.wp.vec2)
+            weights_dev = self.to_device(np.broadcast_to(weights, (faces, count)), float)
+            fitted = self.fit_arrays(uv_dev, points_dev, config, weights_dev)
+            counts = fitted.counts.numpy().astype(np.int64)
+            cond = fitted.cond.numpy().astype(np.float64)
+        nets = fitted.nets.numpy().reshape(faces, k, p + 1, q + 1, 3)
+        for array in (nets, counts, cond):
+            array.flags.writeable = False
+        self._remember(nets, fitted)
+        return ControlNets(config, nets, np.ascontiguousarray(counts), np.ascontiguousarray(cond))
+
+    def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
+        outline = None if nets.outline is None else self.to_device(nets.outline, self.wp.vec2)
+        maps = self.evaluate_arrays(self.device_nets(nets), nets.config, grid, channels, outline)
+        return maps.numpy()
+
+    def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
+        """Surface points (F, N, 3) float32 at uv (N, 2) or (F, N, 2)."""
+        wp = self.wp
+        nets_dev = self.device_nets(nets).nets
+        uv_dev = self.to_device(uv.reshape((-1,) + uv.shape[-2:]), wp.vec2)
+        out = wp.empty((nets.faces, uv.shape[-2]), dtype=wp.vec3, device=self.device)
+        kernels = self.kernels_eval.eval_kernels(*nets.config.degree)
+        wp.launch(
+            kernels.evaluate_points,
+            dim=out.shape,
+            inputs=[nets_dev, uv_dev, *self._blend_inputs(nets.config)],
+            outputs=[out],
+            device=self.device,
+        )
+        return out.numpy()
+
+    def measure(self, nets: ControlNets, uv: np.ndarray, points: np.ndarray):
+        """Errors |S(uv) - X| (F, L), RMSE (F,) and maximum error (F,), float32, in one kernel."""
+        wp = self.wp
+        uv_dev = self.to_device(uv.reshape((-1,) + uv.shape[-2:]), wp.vec2)
+        out = self.measure_arrays(
+            self.device_nets(nets).nets, nets.config, uv_dev, self.to_device(points, wp.vec3)
+        )
+        return tuple(a.numpy() for a in out)
+
+    # -- device interface ------------------------------------------------------------------
+
+    def to_device(self, array: np.ndarray, dtype):
+        """A float32 device copy of a host array; vector dtypes take the last axis."""
+        return self.wp.array(
+            np.ascontiguousarray(array, np.float32), dtype=dtype, device=self.device
+        )
+
+    def fit_arrays(self, uv, points, config: FitConfig, weights) -> DeviceNets:
+        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L)."""
+        wp = self.wp
+        faces = points.shape[0]
+        k, c = config.layout.count, config.coefficients
+        windows, penalty = self._fit_constants(config)
+        nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
+        counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
+        cond = wp.empty((faces, k), dtype=float, device=self.device)
+        wp.launch(
+            self.kernels_fit.fit_kernel(*config.degree),
+            dim=faces * k,
+            inputs=[uv, points, weights, windows, penalty, COND_ITERATIONS],
+            outputs=[nets, counts, cond],
+            device=self.device,
+        )
+        return DeviceNets(nets, counts, cond)
+
+    def shared_operator(
+        self, uv: np.ndarray, weights: np.ndarray, config: FitConfig
+    ) -> SharedOperator:
+        """The float64 regularised pseudo-inverse of a shared (L, 2) parameterisation, cached."""
+        key = (config.layout, config.degree, config.ridge, config.smoothness, _digest(uv, weights))
+        if key not in self._operators:
+            wp = self.wp
+            system, weighted, counts = reference.normal_matrices(uv, weights, config)
+            operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))  # (K, C, L)
+            inside = np.abs(weighted).sum(axis=-1) > 0  # (K, L)
+            size = max(1, int(inside.sum(axis=1).max()))
+            members = np.zeros((len(inside), size), np.int32)
+            table = np.zeros((len(inside), size, config.coefficients))
+            for k, row in enumerate(inside):
+                m = np.flatnonzero(row)
+                members[k, : m.size] = m
+                table[k, : m.size] = operator[k][:, m].T
+            self._operators[key] = SharedOperator(
+                wp.array(table.ravel(), dtype=wp.float64, device=self.device),
+                wp.array(members.ravel(), dtype=wp.int32, device=self.device),
+                wp.array(inside.sum(axis=1).astype(np.int32), dtype=wp.int32, device=self.device),
+                counts,
+                np.linalg.cond(system),
+            )
+        return self._operators[key]
+
+    def fit_shared_arrays(self, shared: SharedOperator, points, config: FitConfig):
+        """Shared-parameterisation fit of device points (F, L) vec3: nets (F, K, C)."""
+        wp = self.wp
+        faces = points.shape[0]
+        k, c = config.layout.count, config.coefficients
+        nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
+        wp.launch(
+            self.kernels_fit.fit_shared,
+            dim=faces * k * c,
+            inputs=[shared.operator, shared.members, shared.member_count, points, k, c],
+            outputs=[nets],
+            device=self.device,
+        )
+        return DeviceNets(nets, None, None)
+
+    def evaluate_arrays(
+        self, nets: DeviceNets, config: FitConfig, grid: GridSpec, channels, outline=None, out=None
+    ):
+        """Maps (F, H, W, channels) float32 on the device from device nets; ``outline`` (F or
+        1, B) vec2 on the device is needed for the mask; ``out`` may be given to reuse."""
+        wp = self.wp
+        kernels = self.kernels_eval.eval_kernels(*config.degree)
+        tables = self.grid_tables(config, grid)
+        faces, height, width = nets.nets.shape[0], grid.height, grid.width
+        cols, pp = config.layout.cols, config.degree[0] + 1
+        at = self._channel_slots(channels)
+        depth = reference.channel_width(channels)
+        mode = max(self.kernels_eval.MODES[name] for name in channels)
+        if "mask" in channels and outline is None:
+            raise ValueError(
+                "the mask channel needs the face outline: fit through bezier_batch.fit"
+            )
+        if out is None:
+            out = wp.empty((faces, height, width, depth), dtype=float, device=self.device)
+        crossings, crossing_count = self._crossings(outline, tables, height)
+        # rows: value (and v-derivative) coefficients per (face, row, patch column, i)
+        row_bytes = height * cols * pp * (4 if mode == 1 else 12 * (2 if mode == 3 else 1))
+        chunk = min(
+            faces, MAX_LAUNCH_ELEMENTS // (height * width * depth), ROWS_BUDGET // row_bytes
+        )
+        chunk = max(1, chunk)
+        span = width if self.device.is_cpu else 1
+        size = chunk * height * cols * pp
+        rows_depth = rows = drows = None
+        if mode == 1:
+            rows_depth = wp.empty(size, dtype=float, device=self.device)
+        elif mode >= 2:
+            rows = wp.empty(size, dtype=wp.vec3, device=self.device)
+            drows = wp.empty(size, dtype=wp.vec3, device=self.device) if mode == 3 else None
+        for f0 in range(0, faces, chunk):
+            n = min(chunk, faces - f0)
+            part = nets.nets[f0 : f0 + n]
+            row_dim = n * height * cols
+            if mode == 1:
+                wp.launch(
+                    kernels.blend_rows_depth,
+                    dim=row_dim,
+                    inputs=[part, tables.row_patch, tables.row_v, cols],
+                    outputs=[rows_depth],
+                    device=self.device,
+                )
+            elif mode >= 2:
+                wp.launch(
+                    kernels.blend_rows_derivative if mode == 3 else kernels.blend_rows,
+                    dim=row_dim,
+                    inputs=[part, tables.row_patch, tables.row_v, tables.row_dv, cols],
+                    outputs=[rows, drows],
+                    device=self.device,
+                )
+            wp.launch(
+                getattr(kernels, f"evaluate_grid_{mode}"),
+                dim=n * height * ((width + span - 1) // span),
+                inputs=[
+                    rows_depth,
+                    rows,
+                    drows,
+                    tables.col_patch,
+                    tables.col_u,
+                    tables.col_du,
+                    tables.col_alpha,
+                    tables.row_beta,
+                    tables.u_axis,
+                    crossings,
+                    crossing_count,
+                    f0,
+                    height,
+                    cols,
+                    span,
+                    depth,
+                    at["depth"],
+                    at["position"],
+                    at["normal"],
+                    at["mask"],
+                ],
+                outputs=[out[f0 : f0 + n].flatten()],
+                device=self.device,
+            )
+        return out
+
+    def measure_arrays(self, nets, config: FitConfig, uv, points):
+        """Device errors (F, L), RMSE (F,), maximum (F,) of device nets at uv (F or 1, L)."""
+        wp = self.wp
+        faces, count = points.shape
+        errors = wp.empty((faces, count), dtype=float, device=self.device)
+        rmse = wp.empty(faces, dtype=float, device=self.device)
+        largest = wp.empty(faces, dtype=float, device=self.device)
+        wp.launch(
+            self.kernels_eval.eval_kernels(*config.degree).measure_landmarks,
+            dim=faces,
+            inputs=[nets, uv, points, *self._blend_inputs(config)],
+            outputs=[errors, rmse, largest],
+            device=self.device,
+        )
+        return errors, rmse, largest
+
+    def device_nets(self, nets: ControlNets) -> DeviceNets:
+        """The device copy of ``nets``: the one fit left there, else an upload (remembered)."""
+        found = self._nets.get(id(nets.nets))
+        if found is not None and found[0]() is nets.nets:
+            return found[1]
+        flat = np.asarray(nets.nets).reshape(nets.faces, nets.config.layout.count, -1, 3)
+        device = DeviceNets(self.to_device(flat, self.wp.vec3), None, None)
+        if isinstance(nets.nets, np.ndarray) and not nets.nets.flags.writeable:
+            self._remember(nets.nets, device)
+        return device
+
+    def grid_tables(self, config: FitConfig, grid: GridSpec) -> GridTables:
+        """Column and row tables of ``grid`` for ``config``'s layout, degree and blend (cached)."""
+        key = (config.layout, config.degree, config.blend, config.sigma, grid)
+        if key not in self._tables:
+            wp = self.wp
+            u, v = grid.axes()
+            windows = config.layout.windows()
+            cols = config.layout.cols
+            p, q = config.degree
+            col_patch, col_u, col_du, alpha = axis_table(u, windows[:cols, :2], p, config)
+            row_patch, row_v, row_dv, beta = axis_table(v, windows[::cols, 2:], q, config)
+
+            def put(a, dtype=float):
+                return wp.array(np.ascontiguousarray(a), dtype=dtype, device=self.device)
+
+            self._tables[key] = GridTables(
+                put(col_patch, wp.int32),
+                put(col_u.astype(np.float32).ravel()),
+                put(col_du.astype(np.float32).ravel()),
+                put(alpha.astype(np.float32)),
+                put(row_patch, wp.int32),
+                put(row_v.astype(np.float32)),
+                put(row_dv.astype(np.float32)),
+                put(beta.astype(np.float32)),
+                put(u.astype(np.float32)),
+                put(v.astype(np.float32)),
+            )
+        return self._tables[key]
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _remember(self, host: np.ndarray, device: DeviceNets) -> None:
+        key = id(host)
+        self._nets[key] = (weakref.ref(host), device)
+        weakref.finalize(host, self._nets.pop, key, None)
+
+    def _fit_constants(self, config: FitConfig):
+        """(windows (K,) vec4d, penalty (C, C) float64) on the device, cached per config."""
+        key = (config.layout, config.degree, config.ridge, config.smoothness)
+        if key not in self._constants:
+            wp = self.wp
+            penalty = config.ridge * np.eye(config.coefficients)
+            penalty = penalty + config.smoothness * reference.smoothness_matrix(*config.degree)
+            self._constants[key] = (
+                wp.array(config.layout.windows(), dtype=wp.vec4d, device=self.device),
+                wp.array(penalty, dtype=wp.float64, device=self.device),
+            )
+        return self._constants[key]
+
+    def _blend_inputs(self, config: FitConfig) -> list:
+        windows = self.to_device(config.layout.windows(), self.wp.vec4)
+        return [windows, 0 if config.blend == "smooth" else 1, float(config.sigma)]
+
+    @staticmethod
+    def _channel_slots(channels) -> dict[str, int]:
+        at, slots = 0, dict.fromkeys(CHANNELS, -1)
+        for name in channels:
+            slots[name] = at
+            at += CHANNELS[name]
+        return slots
+
+    def _crossings(self, outline, tables: GridTables, height: int):
+        """Outline crossings (O, H, B) and counts (O, H) per grid row; a stub without mask."""
+        wp = self.wp
+        if outline is None:
+            return (
+                wp.zeros((1, 1, 1), dtype=float, device=self.device),
+                wp.zeros((1, 1), dtype=wp.int32, device=self.device),
+            )
+        count, size = outline.shape
+        crossings = wp.empty((count, height, size), dtype=float, device=self.device)
+        crossing_count = wp.empty((count, height), dtype=wp.int32, device=self.device)
+        wp.launch(
+            self.kernels_eval.cross_outline,
+            dim=(count, height),
+            inputs=[outline, tables.v_axis],
+            outputs=[crossings, crossing_count],
+            device=self.device,
+        )
+        return crossings, crossing_count

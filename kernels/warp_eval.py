@@ -1,0 +1,325 @@
+"""Warp kernels that evaluate blended surfaces (reference.evaluate and evaluate_points).
+
+Dense grids use separability. With column tables (per grid column j and covering patch column
+e: a_c(u) b_i^p(s) / A(u) and its u-derivative, A = sum_c a_c) and row tables (the same in v),
+``blend_rows*`` folds each face's nets into per-row coefficients (F, H, cols, p + 1) once, and
+``evaluate_grid_*`` forms each pixel as a short dot product of its column's table with its
+row's coefficients: S = sum U V, S_u = sum U' V - S A'/A, S_v = sum U V' - S B'/B. Every output
+element is written once, by one thread, in float32. Kernels specialised per degree (p, q) live
+in one module per degree; F faces, K patches, E covering patches per column or row.
+"""
+
+import functools
+import math
+from types import SimpleNamespace
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+#: what ``evaluate_grid_<mode>`` computes: the mask only, depth, positions, positions + normals.
+MODES = {"mask": 0, "depth": 1, "position": 2, "normal": 3}
+
+
+@wp.kernel
+def cross_outline(
+    outline: wp.array2d(dtype=wp.vec2),
+    v_axis: wp.array(dtype=float),
+    out_crossings: wp.array3d(dtype=float),
+    out_count: wp.array2d(dtype=wp.int32),
+):
+    """u of each crossing of outline (O, B) with row line v = v_axis[i] (H,): (O, H, B), count
+    (O, H); an edge crosses where exactly one end lies above v (reference's even-odd test)."""
+    o, i = wp.tid()
+    v = v_axis[i]
+    size = outline.shape[1]
+    n = int(0)  # noqa: UP018 (a dynamic variable)
+    for b in range(size):
+        a = outline[o, b]
+        c = outline[o, (b + 1) % size]
+        if (a[1] > v) != (c[1] > v):
+            out_crossings[o, i, n] = a[0] + (v - a[1]) * (c[0] - a[0]) / (c[1] - a[1])
+            n += 1
+    out_count[o, i] = n
+
+
+@wp.func
+def blend_weight(s: float, blend: int, sigma: float) -> float:
+    """a(s): 16 s^2 (1 - s)^2 (blend 0, smooth) or exp(-(s - 1/2)^2 / 2 sigma^2), 0 off [0, 1]."""
+    if s < 0.0 or s > 1.0:
+        return 0.0
+    if blend == 0:
+        r = s * (1.0 - s)
+        return 16.0 * r * r
+    d = s - 0.5
+    return wp.exp(-d * d / (2.0 * sigma * sigma))
+
+
+@functools.cache
+def eval_kernels(p: int, q: int) -> SimpleNamespace:
+    """Kernels for degree (p, q), compiled once per process in one module:
+    ``blend_rows_depth``, ``blend_rows``, ``blend_rows_derivative``, ``evaluate_grid_<mode>``
+    for each of MODES, ``evaluate_points`` and ``measure_landmarks``."""
+    P, Q = p + 1, q + 1
+    RowZ = wp.types.vector(length=P, dtype=float)
+    RowXYZ = wp.types.matrix(shape=(P, 3), dtype=float)
+    module = f"bezier_batch_warp_eval_p{p}_q{q}"
+    wp.set_module_options({"enable_backward": False}, module=module)
+
+    @wp.kernel(name="blend_rows_depth", module=module)
+    def blend_rows_depth(
+        nets: wp.array3d(dtype=wp.vec3),
+        row_patch: wp.array2d(dtype=wp.int32),
+        row_v: wp.array3d(dtype=float),
+        cols: int,
+        out_rows: wp.array(dtype=float),
+    ):
+        """z row coefficients (F, H, cols, P) = sum_e sum_j row_v[e, j, i] z[f, r_e cols + c, :, j]:
+        nets (F, K, C), row_patch (E, H) patch row r_e or -1, row_v (E, Q, H); thread per
+        (f, i, c)."""
+        tid = wp.tid()
+        c = tid % cols
+        fi = tid // cols
+        height = row_patch.shape[1]
+        i = fi % height
+        f = fi // height
+        acc = RowZ()
+        for e in range(row_patch.shape[0]):
+            r = row_patch[e, i]
+            if r >= 0:
+                k = r * cols + c
+                for jj in range(Q):
+                    b = row_v[e, jj, i]
+                    for ii in range(P):
+                        acc[ii] += b * nets[f, k, ii * Q + jj][2]
+        for ii in range(P):
+            out_rows[tid * P + ii] = acc[ii]
+
+    def rows_kernel(derivative: bool):
+        @wp.kernel(name="blend_rows_derivative" if derivative else "blend_rows", module=module)
+        def blend_rows(
+            nets: wp.array3d(dtype=wp.vec3),
+            row_patch: wp.array2d(dtype=wp.int32),
+            row_v: wp.array3d(dtype=float),
+            row_dv: wp.array3d(dtype=float),
+            cols: int,
+            out_rows: wp.array(dtype=wp.vec3),
+            out_drows: wp.array(dtype=wp.vec3),
+        ):
+            """xyz row coefficients (F, H, cols, P) as in blend_rows_depth; the derivative
+            variant also writes their v-derivatives from row_dv (E, Q, H)."""
+            tid = wp.tid()
+            c = tid % cols
+            fi = tid // cols
+            height = row_patch.shape[1]
+            i = fi % height
+            f = fi // height
+            acc = RowXYZ()
+            dacc = RowXYZ()
+            for e in range(row_patch.shape[0]):
+                r = row_patch[e, i]
+                if r >= 0:
+                    k = r * cols + c
+                    for jj in range(Q):
+                        b = row_v[e, jj, i]
+                        db = float(0.0)  # noqa: UP018 (a dynamic variable)
+                        if wp.static(derivative):
+                            db = row_dv[e, jj, i]
+                        for ii in range(P):
+                            x = nets[f, k, ii * Q + jj]
+                            for d in range(3):
+                                acc[ii, d] += b * x[d]
+                                if wp.static(derivative):
+                                    dacc[ii, d] += db * x[d]
+            for ii in range(P):
+                out_rows[tid * P + ii] = acc[ii]
+                if wp.static(derivative):
+                    out_drows[tid * P + ii] = dacc[ii]
+
+        return blend_rows
+
+    def grid_kernel(mode: int):
+        @wp.kernel(name=f"evaluate_grid_{mode}", module=module)
+        def evaluate_grid(
+            rows_depth: wp.array(dtype=float),
+            rows: wp.array(dtype=wp.vec3),
+            drows: wp.array(dtype=wp.vec3),
+            col_patch: wp.array2d(dtype=wp.int32),
+            col_u: wp.array(dtype=float),
+            col_du: wp.array(dtype=float),
+            col_alpha: wp.array(dtype=float),
+            row_beta: wp.array(dtype=float),
+            u_axis: wp.array(dtype=float),
+            crossings: wp.array3d(dtype=float),
+            crossing_count: wp.array2d(dtype=wp.int32),
+            face0: int,
+            height: int,
+            cols: int,
+            span: int,
+            channels: int,
+            at_depth: int,
+            at_position: int,
+            at_normal: int,
+            at_mask: int,
+            out_maps: wp.array(dtype=float),
+        ):
+            """Maps (F, H, W, channels), flat, channel slots at_* (-1 = absent).
+
+            rows* (F, H, cols, P) from blend_rows*, col_patch (E, W) patch column or -1,
+            col_u / col_du (E, P, W) flat, col_alpha A'/A (W,), row_beta B'/B (H,), u_axis
+            (W,); crossings (O, H, B) and crossing_count (O, H) of the outlines (O = 1: shared,
+            else face face0 + f). Thread per (f, i, run of ``span`` columns).
+            """
+            tid = wp.tid()
+            width = col_patch.shape[1]
+            per_row = (width + span - 1) // span
+            jt = tid % per_row
+            fi = tid // per_row
+            i = fi % height
+            f = fi // height
+            base = fi * cols * P
+            outline = 0
+            if crossings.shape[0] > 1:
+                outline = face0 + f
+            beta = float(0.0)  # noqa: UP018 (a dynamic variable)
+            if wp.static(mode == 3):
+                beta = row_beta[i]
+            ncross = int(0)  # noqa: UP018 (a dynamic variable)
+            if at_mask >= 0:
+                ncross = crossing_count[outline, i]
+            for j in range(jt * span, wp.min(jt * span + span, width)):
+                at = (fi * width + j) * channels
+                if wp.static(mode == 1):
+                    z = float(0.0)  # noqa: UP018 (a dynamic variable)
+                    for e in range(col_patch.shape[0]):
+                        c = col_patch[e, j]
+                        if c >= 0:
+                            rb = base + c * P
+                            cb = e * P * width + j
+                            for ii in range(P):
+                                z += col_u[cb + ii * width] * rows_depth[rb + ii]
+                    out_maps[at + at_depth] = z
+                if wp.static(mode >= 2):
+                    value = wp.vec3()
+                    d_u = wp.vec3()
+                    d_v = wp.vec3()
+                    for e in range(col_patch.shape[0]):
+                        c = col_patch[e, j]
+                        if c >= 0:
+                            rb = base + c * P
+                            cb = e * P * width + j
+                            for ii in range(P):
+                                cu = col_u[cb + ii * width]
+                                value += cu * rows[rb + ii]
+                                if wp.static(mode == 3):
+                                    d_u += col_du[cb + ii * width] * rows[rb + ii]
+                                    d_v += cu * drows[rb + ii]
+                    if at_depth >= 0:
+                        out_maps[at + at_depth] = value[2]
+                    if at_position >= 0:
+                        out_maps[at + at_position] = value[0]
+                        out_maps[at + at_position + 1] = value[1]
+                        out_maps[at + at_position + 2] = value[2]
+                    if wp.static(mode == 3):
+                        normal = wp.cross(d_u - value * col_alpha[j], d_v - value * beta)
+                        length = wp.length(normal)
+                        if length > 0.0:
+                            normal = normal / length
+                        else:
+                            normal = wp.vec3(0.0, 0.0, 1.0)
+                        out_maps[at + at_normal] = normal[0]
+                        out_maps[at + at_normal + 1] = normal[1]
+                        out_maps[at + at_normal + 2] = normal[2]
+                if at_mask >= 0:
+                    u = u_axis[j]
+                    inside = int(0)  # noqa: UP018 (a dynamic variable)
+                    for n in range(ncross):
+                        if u < crossings[outline, i, n]:
+                            inside = 1 - inside
+                    out_maps[at + at_mask] = float(inside)
+
+        return evaluate_grid
+
+    @wp.func
+    def blend_point(
+        nets: wp.array3d(dtype=wp.vec3),
+        f: int,
+        x: wp.vec2,
+        windows: wp.array(dtype=wp.vec4),
+        blend: int,
+        sigma: float,
+    ) -> wp.vec3:
+        """S = sum_k w_k S_k / sum_k w_k of face f at x in [0, 1]^2; windows (K,)."""
+        total = wp.vec3()
+        weight = float(0.0)  # noqa: UP018 (a dynamic variable)
+        for k in range(windows.shape[0]):
+            win = windows[k]
+            s = (x[0] - win[0]) / (win[1] - win[0])
+            t = (x[1] - win[2]) / (win[3] - win[2])
+            w = blend_weight(s, blend, sigma) * blend_weight(t, blend, sigma)
+            if w > 0.0:
+                value = wp.vec3()
+                for j in range(Q):
+                    bj = (
+                        float(wp.static(math.comb(q, j)))
+                        * wp.pow(t, float(j))
+                        * wp.pow(1.0 - t, float(q - j))
+                    )
+                    for ii in range(P):
+                        bi = (
+                            float(wp.static(math.comb(p, ii)))
+                            * wp.pow(s, float(ii))
+                            * wp.pow(1.0 - s, float(p - ii))
+                        )
+                        value += (bi * bj) * nets[f, k, ii * Q + j]
+                total += w * value
+                weight += w
+        return total / weight
+
+    @wp.kernel(name="evaluate_points", module=module)
+    def evaluate_points(
+        nets: wp.array3d(dtype=wp.vec3),
+        uv: wp.array2d(dtype=wp.vec2),
+        windows: wp.array(dtype=wp.vec4),
+        blend: int,
+        sigma: float,
+        out_points: wp.array2d(dtype=wp.vec3),
+    ):
+        """Surface points (F, N) at uv (F or 1, N); thread per (f, n)."""
+        f, n = wp.tid()
+        row = wp.min(f, uv.shape[0] - 1)
+        out_points[f, n] = blend_point(nets, f, uv[row, n], windows, blend, sigma)
+
+    @wp.kernel(name="measure_landmarks", module=module)
+    def measure_landmarks(
+        nets: wp.array3d(dtype=wp.vec3),
+        uv: wp.array2d(dtype=wp.vec2),
+        points: wp.array2d(dtype=wp.vec3),
+        windows: wp.array(dtype=wp.vec4),
+        blend: int,
+        sigma: float,
+        out_errors: wp.array2d(dtype=float),
+        out_rmse: wp.array(dtype=float),
+        out_max: wp.array(dtype=float),
+    ):
+        """|S(uv) - X| (F, L) at landmarks uv (F or 1, L), points (F, L), and per face the RMSE
+        and the maximum (F,); thread per face."""
+        f = wp.tid()
+        row = wp.min(f, uv.shape[0] - 1)
+        total = float(0.0)  # noqa: UP018 (a dynamic variable)
+        largest = float(0.0)  # noqa: UP018 (a dynamic variable)
+        for m in range(points.shape[1]):
+            error = wp.length(
+                blend_point(nets, f, uv[row, m], windows, blend, sigma) - points[f, m]
+            )
+            out_errors[f, m] = error
+            total += error * error
+            largest = wp.max(largest, error)
+        out_rmse[f] = wp.sqrt(total / float(points.shape[1]))
+        out_max[f] = largest
+
+    kernels = {"blend_rows_depth": blend_rows_depth, "blend_rows": rows_kernel(False)}
+    kernels["blend_rows_derivative"] = rows_kernel(True)
+    kernels.update({f"evaluate_grid_{mode}": grid_kernel(mode) for mode in MODES.values()})
+    kernels.update(evaluate_points=evaluate_points, measure_landmarks=measure_landmarks)
+    return SimpleNamespace(**kernels)

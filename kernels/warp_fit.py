@@ -1,0 +1,233 @@
+"""Warp kernels that fit the patches' control nets (reference.fit).
+
+``fit_patches`` (per-face parameterisation) is specialised per degree (p, q): its loops unroll
+and its accumulators stay in registers. ``fit_shared`` (one parameterisation for all faces)
+applies a precomputed float64 operator and takes sizes at run time. Shapes: F faces, L landmarks,
+K patches, C = (p + 1) * (q + 1) coefficients, c = i * (q + 1) + j.
+"""
+
+import functools
+import math
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def fit_shared(
+    pseudo_inverse: wp.array(dtype=wp.float64),
+    members: wp.array(dtype=wp.int32),
+    member_count: wp.array(dtype=wp.int32),
+    points: wp.array2d(dtype=wp.vec3),
+    patches: int,
+    coefficients: int,
+    out_nets: wp.array3d(dtype=wp.vec3),
+):
+    """Nets (F, K, C) = pseudo_inverse (K, M, C) . points (F, L, 3); thread per (f, k, c).
+
+    ``members`` (K, M) lists the landmarks of patch k (``member_count`` (K,) of them) and
+    ``pseudo_inverse`` the matching columns of the regularised pseudo-inverse, float64, M = the
+    largest count. Accumulates in float64.
+    """
+    tid = wp.tid()
+    c = tid % coefficients
+    fk = tid // coefficients
+    k = fk % patches
+    f = fk // patches
+    width = members.shape[0] // patches
+    acc = wp.vec3d()
+    for n in range(member_count[k]):
+        x = points[f, members[k * width + n]]
+        acc += pseudo_inverse[(k * width + n) * coefficients + c] * wp.vec3d(
+            wp.float64(x[0]), wp.float64(x[1]), wp.float64(x[2])
+        )
+    out_nets[f, k, c] = wp.vec3(float(acc[0]), float(acc[1]), float(acc[2]))
+
+
+@functools.cache
+def fit_kernel(p: int, q: int) -> wp.Kernel:
+    """``fit_patches`` for degree (p, q), compiled once per process (a module per degree)."""
+    P, Q = p + 1, q + 1
+    C = P * Q
+    NS, NT = 2 * p + 1, 2 * q + 1  # moments: Bernstein degree 2p x 2q
+    Moments = wp.types.vector(length=NS * NT, dtype=wp.float64)
+    PowS = wp.types.vector(length=NS, dtype=wp.float64)
+    PowT = wp.types.vector(length=NT, dtype=wp.float64)
+    Coeffs = wp.types.vector(length=C, dtype=wp.float64)
+    Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
+    System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
+    module = f"bezier_batch_warp_fit_p{p}_q{q}"
+    # unroll the moment loops (2p + 1 <= 17) and the solve up to bicubic size; larger nets loop
+    wp.set_module_options({"enable_backward": False, "max_unroll": 17}, module=module)
+
+    def gram_numerator(i: int, j: int, k: int, l: int) -> int:  # noqa: E741
+        """C(p, i) C(p, k) C(q, j) C(q, l): integer, exact as a float64 constant."""
+        return math.comb(p, i) * math.comb(p, k) * math.comb(q, j) * math.comb(q, l)
+
+    @wp.func
+    def multiply(chol: System, x: Coeffs) -> Coeffs:
+        """L L^T x for the lower Cholesky factor ``chol`` (C, C)."""
+        y = Coeffs()
+        for i in range(C):
+            acc = wp.float64(0.0)
+            for k in range(i, C):
+                acc += chol[k, i] * x[k]
+            y[i] = acc
+        z = Coeffs()
+        for i in range(C):
+            acc = wp.float64(0.0)
+            for k in range(i + 1):
+                acc += chol[i, k] * y[k]
+            z[i] = acc
+        return z
+
+    @wp.func
+    def solve(chol: System, b: Coeffs) -> Coeffs:
+        """(L L^T)^-1 b for the lower Cholesky factor ``chol`` (C, C)."""
+        y = Coeffs()
+        for i in range(C):
+            acc = b[i]
+            for k in range(i):
+                acc -= chol[i, k] * y[k]
+            y[i] = acc / chol[i, i]
+        x = Coeffs()
+        for ii in range(C):
+            i = C - 1 - ii
+            acc = y[i]
+            for k in range(i + 1, C):
+                acc -= chol[k, i] * x[k]
+            x[i] = acc / chol[i, i]
+        return x
+
+    @wp.kernel(name="fit_patches", module=module)
+    def fit_patches(
+        uv: wp.array2d(dtype=wp.vec2),
+        points: wp.array2d(dtype=wp.vec3),
+        weights: wp.array2d(dtype=float),
+        windows: wp.array(dtype=wp.vec4d),
+        penalty: wp.array2d(dtype=wp.float64),
+        iterations: int,
+        out_nets: wp.array3d(dtype=wp.vec3),
+        out_counts: wp.array2d(dtype=wp.int32),
+        out_cond: wp.array2d(dtype=float),
+    ):
+        """Regularised least squares of patch k of face f; one thread per (k, f), f fastest.
+
+        uv (F, L) in [0, 1]^2, points (F, L) prepared, weights (F, L), windows (K,) u0 u1 v0 v1,
+        penalty (C, C) = ridge I + smoothness D2^T D2. Writes nets (F, K, C), counts (F, K) and
+        the system's 2-norm condition number (F, K), estimated by ``iterations`` power and
+        inverse iterations (a lower bound). Gram entries come from moments of the landmarks in
+        the degree-2p x 2q Bernstein basis; all arithmetic in float64.
+        """
+        tid = wp.tid()
+        faces = uv.shape[0]
+        k = tid // faces
+        f = tid - k * faces
+        win = windows[k]
+        scale_u = wp.float64(1.0) / (win[1] - win[0])
+        scale_v = wp.float64(1.0) / (win[3] - win[2])
+        one = wp.float64(1.0)
+        moments = Moments()
+        rhs = Rhs()
+        total = wp.float64(0.0)
+        count = int(0)  # noqa: UP018 (a dynamic variable)
+        for m in range(uv.shape[1]):
+            w = wp.float64(weights[f, m])
+            total += w
+            x = uv[f, m]
+            s = (wp.float64(x[0]) - win[0]) * scale_u
+            t = (wp.float64(x[1]) - win[2]) * scale_v
+            zero = wp.float64(0.0)
+            if s >= zero and s <= one and t >= zero and t <= one and w != zero:
+                if w > zero:
+                    count += 1
+                # powers s^a, (1 - s)^a, t^b, (1 - t)^b up to 2p, 2q
+                ps = PowS()
+                qs = PowS()
+                pt = PowT()
+                qt = PowT()
+                ps[0] = one
+                qs[0] = one
+                pt[0] = one
+                qt[0] = one
+                for a in range(1, NS):
+                    ps[a] = ps[a - 1] * s
+                    qs[a] = qs[a - 1] * (one - s)
+                for b in range(1, NT):
+                    pt[b] = pt[b - 1] * t
+                    qt[b] = qt[b - 1] * (one - t)
+                # moments[a, b] += w B^{2p}_a(s) B^{2q}_b(t)
+                for a in range(NS):
+                    wu = w * wp.float64(wp.static(math.comb(2 * p, a))) * ps[a] * qs[NS - 1 - a]
+                    for b in range(NT):
+                        wv = wp.float64(wp.static(math.comb(2 * q, b))) * pt[b] * qt[NT - 1 - b]
+                        moments[a * NT + b] += wu * wv
+                # rhs[c] += w b^p_i(s) b^q_j(t) X
+                y = points[f, m]
+                wx = w * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
+                for i in range(P):
+                    wxi = wp.float64(wp.static(math.comb(p, i))) * ps[i] * qs[p - i] * wx
+                    for j in range(Q):
+                        bj = wp.float64(wp.static(math.comb(q, j))) * pt[j] * qt[q - j]
+                        for d in range(3):
+                            rhs[i * Q + j, d] += bj * wxi[d]
+        # A[(i, j), (k, l)] = c_ik c_jl M[i + k, j + l] + n_k penalty
+        n_ref = total * (win[1] - win[0]) * (win[3] - win[2])
+        system = System()
+        for i in range(P):
+            for j in range(Q):
+                for kk in range(P):
+                    for ll in range(Q):
+                        factor = wp.float64(wp.static(gram_numerator(i, j, kk, ll))) / wp.float64(
+                            wp.static(math.comb(2 * p, i + kk) * math.comb(2 * q, j + ll))
+                        )
+                        row = i * Q + j
+                        col = kk * Q + ll
+                        system[row, col] = (
+                            factor * moments[(i + kk) * NT + j + ll] + n_ref * penalty[row, col]
+                        )
+        # in-place lower Cholesky factor
+        tiny = wp.float64(1e-300)
+        for j in range(C):
+            diag = system[j, j]
+            for kk in range(j):
+                diag -= system[j, kk] * system[j, kk]
+            diag = wp.sqrt(wp.max(diag, tiny))
+            system[j, j] = diag
+            for i in range(j + 1, C):
+                acc = system[i, j]
+                for kk in range(j):
+                    acc -= system[i, kk] * system[j, kk]
+                system[i, j] = acc / diag
+        bx = Coeffs()
+        by = Coeffs()
+        bz = Coeffs()
+        for c in range(C):
+            bx[c] = rhs[c, 0]
+            by[c] = rhs[c, 1]
+            bz[c] = rhs[c, 2]
+        nx = solve(system, bx)
+        ny = solve(system, by)
+        nz = solve(system, bz)
+        for c in range(C):
+            out_nets[f, k, c] = wp.vec3(float(nx[c]), float(ny[c]), float(nz[c]))
+        # 2-norm condition number: power iteration on A, inverse iteration on A^-1
+        top = Coeffs()
+        low = Coeffs()
+        for i in range(P):
+            for j in range(Q):
+                # mixed smooth and oscillating starts: no eigenvector of an empty patch's system
+                top[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(0.5)
+                low[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(-0.5)
+        top = wp.normalize(top)
+        low = wp.normalize(low)
+        for _ in range(iterations):
+            top = wp.normalize(multiply(system, top))
+            low = wp.normalize(solve(system, low))
+        largest = wp.dot(top, multiply(system, top))
+        smallest = one / wp.dot(low, solve(system, low))
+        out_counts[f, k] = count
+        out_cond[f, k] = float(largest / smallest)
+
+    return fit_patches
