@@ -8,8 +8,11 @@ first device.
 
 Precision: grid evaluation is float32. The fit (normal equations, Cholesky solve), the shared
 operator product, local coordinates and the mask's edge crossings run in float64 where the device
-has cl_khr_fp64 (the mask then matches the reference bit for bit); elsewhere in float32, where a
-float32 Cholesky is followed by one step of iterative refinement.
+has cl_khr_fp64 (the mask then matches the reference bit for bit). Elsewhere they are float32:
+the fit then sums its normal equations in double-float pairs, factors them by a float32
+Cholesky and takes one step of iterative refinement with a double-float residual, which keeps
+fit + evaluate within 1e-4 of the reference for condition numbers up to about 1e6 (the paper's
+ridge of 1e-9 gives 1e7..1e8 and needs float64).
 """
 
 from __future__ import annotations
@@ -222,9 +225,9 @@ class OpenCLBackend:
 
     # -- device plumbing ---------------------------------------------------------------------
 
-    def _program(self, file: str, degree: tuple[int, int], *defines: str) -> Program:
-        options = (f"-DDEG_U={degree[0]}", f"-DDEG_V={degree[1]}", *defines)
-        options += ("-DBB_FP64",) if self.fp64 else ()
+    def _program(self, file: str, degree: tuple[int, int] | None, *defines: str) -> Program:
+        options = (f"-DDEG_U={degree[0]}", f"-DDEG_V={degree[1]}") if degree else ()
+        options += (*defines, "-DBB_FP64") if self.fp64 else defines
         return program(self._cl, self.context, self.device, file, options)
 
     def _buffer(self, key: str, nbytes: int):
@@ -341,69 +344,65 @@ class OpenCLBackend:
         config = nets.config
         faces, (height, width) = nets.faces, grid.shape
         rows, cols = config.layout.rows, config.layout.cols
-        nu = config.degree[0] + 1
-        offsets, width_ch = {}, 0
+        offsets, stacked = {}, 0
         for name in channels:
-            offsets[name], width_ch = width_ch, width_ch + CHANNELS[name]
-        defines = [f"-DNCH={width_ch}"] + [f"-DOFF_{n.upper()}={o}" for n, o in offsets.items()]
-        prog = self._program("evaluate_grid.cl", config.degree, *defines)
-        out = np.empty((faces, height, width, width_ch), np.float32)
+            offsets[name], stacked = stacked, stacked + CHANNELS[name]
+        defines = [f"-DNCH={stacked}"] + [f"-DOFF_{n.upper()}={o}" for n, o in offsets.items()]
+        stride = -(-width // LOCAL_SIZE) * LOCAL_SIZE  # tables padded to whole work-groups
+        u, v = grid.axes()
+        ucol, utab = _axis_table(config, "u", np.pad(u, (0, stride - width), mode="edge"))
+        utab[..., width:] = 0.0
+        vrow, vtab = _axis_table(config, "v", v)
+        defines.append(f"-DNSU={ucol.shape[0]}")
         surface = any(n in offsets for n in ("depth", "position", "normal"))
-        dims = 3 if "position" in offsets or "normal" in offsets else 1
-        nder = 2 if "normal" in offsets else 1
-        row_floats = height * cols * nder * nu * dims
-        ucol = utab = vrow = vtab = nsu = nsv = None
-        if surface:
-            u, v = grid.axes()
-            index, table = _axis_table(config, "u", u)
-            nsu = index.shape[0]
-            ucol = self._upload("ucol", index, np.int32)
-            utab = self._upload("utab", table, np.float32)
-            index, table = _axis_table(config, "v", v)
-            nsv = index.shape[0]
-            vrow = self._upload("vrow", index, np.int32)
-            vtab = self._upload("vtab", table, np.float32)
+        tables = [
+            self._upload("ucol", ucol, np.int32),
+            self._upload("utab", utab, np.float32),
+            self._upload("vrow", vrow, np.int32),
+            self._upload("vtab", vtab, np.float32),
+        ]
         mask = "mask" in offsets
         if mask and nets.outline is None:
             raise ValueError(
                 "the mask channel needs the face outline: fit through bezier_batch.fit"
             )
         shared_outline = mask and nets.outline.shape[0] == 1
-        size = np.dtype(self.real).itemsize
-        net_floats = config.layout.count * config.coefficients * 3
-        per_face = 4 * (height * width * width_ch + row_floats + net_floats)
-        if mask and not shared_outline:
-            per_face += height * nets.outline.shape[1] * size
-        crossings = counts = None
         vertices = nets.outline.shape[1] if mask else 0
+        rows_floats = height * cols * config.coefficients * 3  # at most, per face
+        net_floats = config.layout.count * config.coefficients * 3
+        per_face = 4 * (height * width * stacked + rows_floats + net_floats)
+        per_face += height * vertices * np.dtype(self.real).itemsize
+        crossings, most = None, 0
         if shared_outline:
-            crossings, counts = self._crossings(prog, nets.outline, height)
+            crossings, most = self._crossings(nets.outline, height)
+        out = np.empty((faces, height, width, stacked), np.float32)
         chunk = self._chunk(per_face)
         for lo in range(0, faces, chunk):
             n = min(chunk, faces - lo)
+            if mask and not shared_outline:
+                crossings, most = self._crossings(nets.outline[lo : lo + n], height)
+            prog = self._program("evaluate_grid.cl", config.degree, *defines, f"-DNCROSS={most}")
+            row = None
             if surface:
                 net = self._upload("nets32", nets.nets[lo : lo + n], np.float32)
-                row = self._buffer("rows", n * row_floats * 4)
+                row = self._buffer("rows", n * rows_floats * 4)
                 self._launch(
                     prog, "contract_rows", (n * height * cols,),
-                    n, height, rows, cols, nsv, vrow, vtab, net, row,
+                    n, height, rows, cols, vrow.shape[0], tables[2], tables[3], net, row,
                 )
-            else:
-                row = None
-            if mask and not shared_outline:
-                crossings, counts = self._crossings(prog, nets.outline[lo : lo + n], height)
-            result = self._buffer("maps", n * height * width * width_ch * 4)
+            result = self._buffer("maps", n * height * width * stacked * 4)
             self._launch(
-                prog, "evaluate_grid", (width, height, n),
-                n, height, width, cols, nsu or 0, ucol, utab, row, crossings, counts,
-                0 if shared_outline else 1, vertices, result,
+                prog, "evaluate_grid", (stride, height, n),
+                height, width, stride, cols, tables[0], tables[1], row, crossings, vertices,
+                0 if shared_outline else 1, result,
             )
             self._download(result, out[lo : lo + n])
         return out
 
-    def _crossings(self, prog: Program, outline: np.ndarray, height: int):
-        """Device buffers of the outlines' edge crossings (O, H, B) and their counts (O, H)."""
+    def _crossings(self, outline: np.ndarray, height: int):
+        """Device buffer of the outlines' edge crossings (O, H, B) and the most in any row."""
         count, vertices = outline.shape[:2]
+        prog = self._program("outline.cl", None)
         poly = self._upload("outline", outline, self.real)
         size = np.dtype(self.real).itemsize
         crossings = self._buffer("crossings", count * height * vertices * size)
@@ -412,7 +411,9 @@ class OpenCLBackend:
             prog, "outline_crossings", (count * height,),
             count, height, vertices, poly, crossings, counts,
         )
-        return crossings, counts
+        most = np.empty(count * height, np.int32)
+        self._download(counts, most)
+        return crossings, int(most.max())
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         """Blended surface (F, N, 3) float32 at (N, 2) or (F, N, 2) points in [0, 1]^2."""

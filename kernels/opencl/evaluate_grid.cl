@@ -4,8 +4,10 @@
  * contracted per row by contract_rows; derivatives use the tabulated d/du (U) and d/dv (M)
  * parts, so no pixel divides by the blend's total weight.
  *
- * Build options besides common.h's: -DNCH=C (stacked channels) and -DOFF_<CHANNEL>=offset for
- * each channel asked (DEPTH, POSITION, NORMAL, MASK). */
+ * Build options besides common.h's: -DNCH=C (stacked channels), -DOFF_<CHANNEL>=offset for each
+ * channel asked (DEPTH, POSITION, NORMAL, MASK), -DNSU=S (u slots per column) and -DNCROSS=X
+ * (edge crossings read per row). Loop bounds are compile-time constants and the body has no
+ * early exit, so CPU implementations can vectorise across work-items. */
 #include "common.h"
 
 #if defined(OFF_DEPTH) || defined(OFF_POSITION) || defined(OFF_NORMAL)
@@ -56,59 +58,32 @@ __kernel void contract_rows(const int faces, const int height, const int rows, c
                 out[(e * NU + ii) * DIMS + d] = m[e][ii][d];
 }
 
-/* Even-odd scanline data of the face outlines: for outline o and row i (v = 1 - (i + 0.5) / H),
- * the u of every edge that straddles v, computed as reference's inside_polygon does.
- * outline (O, B, 2); out_crossings (O, H, B), out_counts (O, H). */
-__kernel void outline_crossings(const int outlines, const int height, const int vertices,
-                                __global const real *outline, __global real *out_crossings,
-                                __global int *out_counts)
-{
-#pragma OPENCL FP_CONTRACT OFF
-    const int gid = get_global_id(0);
-    if (gid >= outlines * height)
-        return;
-    const int o = gid / height, i = gid - o * height;
-    const real v = (real)1 - ((real)i + (real)0.5) / (real)height;
-    __global const real *poly = outline + (size_t)o * vertices * 2;
-    __global real *out = out_crossings + (size_t)gid * vertices;
-    int n = 0;
-    for (int b = 0; b < vertices; ++b) {
-        const int e = b + 1 == vertices ? 0 : b + 1;
-        const real x0 = poly[2 * b], y0 = poly[2 * b + 1], x1 = poly[2 * e], y1 = poly[2 * e + 1];
-        if ((y0 > v) != (y1 > v))
-            out[n++] = x0 + (v - y0) * (x1 - x0) / (y1 - y0);
-    }
-    out_counts[gid] = n;
-}
-
-/* One work-item per pixel (column j, row i, face f): write its NCH stacked channels.
- * ucol (NSU, W) patch column of each slot, utab (NSU, 2, NU, W) the slot's normalised weight
- * times Bernstein_u and its d/du, rows (F, H, cols, NDER, NU, DIMS) from contract_rows;
- * crossings (O, H, B) and counts (O, H) from outline_crossings, outline o = f * outline_step;
- * out (F, H, W, NCH). */
-__kernel void evaluate_grid(const int faces, const int height, const int width, const int cols,
-                            const int nsu, __global const int *ucol, __global const float *utab,
+/* One work-item per pixel (column j < stride, row i, face f): write its NCH stacked channels
+ * if j < W. ucol (NSU, stride) patch column of each slot, utab (NSU, 2, NU, stride) the slot's
+ * normalised weight times Bernstein_u and its d/du (zero past W), rows (F, H, cols, NDER, NU,
+ * DIMS) from contract_rows; crossings (O, H, B) from outline_crossings (the first NCROSS of each
+ * row are read), outline o = f * outline_step; out (F, H, W, NCH). */
+__kernel void evaluate_grid(const int height, const int width, const int stride, const int cols,
+                            __global const int *ucol, __global const float *utab,
                             __global const float *rows, __global const real *crossings,
-                            __global const int *counts, const int outline_step,
-                            const int vertices, __global float *out)
+                            const int vertices, const int outline_step,
+                            __global float *out)
 {
     const int j = get_global_id(0), i = get_global_id(1), f = get_global_id(2);
-    if (j >= width)
-        return;
-    __global float *px = out + (((size_t)f * height + i) * width + j) * NCH;
+    float value[NCH];
 #ifdef WANT_SURFACE
     float s[DIMS], su[DIMS], sv[DIMS];
     for (int d = 0; d < DIMS; ++d)
         s[d] = su[d] = sv[d] = 0.0f;
     __global const float *row = rows + ((size_t)f * height + i) * cols * NDER * NU * DIMS;
-    for (int slot = 0; slot < nsu; ++slot) {
-        __global const float *m = row + ucol[slot * width + j] * NDER * NU * DIMS;
+    for (int slot = 0; slot < NSU; ++slot) {
+        __global const float *m = row + ucol[slot * stride + j] * NDER * NU * DIMS;
         for (int ii = 0; ii < NU; ++ii) {
-            const float b = utab[(slot * 2 * NU + ii) * width + j];
+            const float b = utab[(slot * 2 * NU + ii) * stride + j];
             for (int d = 0; d < DIMS; ++d)
                 s[d] += b * m[ii * DIMS + d];
 #ifdef OFF_NORMAL
-            const float db = utab[((slot * 2 + 1) * NU + ii) * width + j];
+            const float db = utab[((slot * 2 + 1) * NU + ii) * stride + j];
             for (int d = 0; d < DIMS; ++d) {
                 su[d] += db * m[ii * DIMS + d];
                 sv[d] += b * m[(NU + ii) * DIMS + d];
@@ -118,28 +93,35 @@ __kernel void evaluate_grid(const int faces, const int height, const int width, 
     }
 #endif
 #ifdef OFF_DEPTH
-    px[OFF_DEPTH] = s[DIMS - 1];
+    value[OFF_DEPTH] = s[DIMS - 1];
 #endif
 #ifdef OFF_POSITION
-    px[OFF_POSITION] = s[0];
-    px[OFF_POSITION + 1] = s[1];
-    px[OFF_POSITION + 2] = s[2];
+    value[OFF_POSITION] = s[0];
+    value[OFF_POSITION + 1] = s[1];
+    value[OFF_POSITION + 2] = s[2];
 #endif
 #ifdef OFF_NORMAL
-    const float3 n = cross((float3)(su[0], su[1], su[2]), (float3)(sv[0], sv[1], sv[2]));
-    const float len = length(n);
-    const float3 unit = len > 0.0f ? n / len : (float3)(0.0f, 0.0f, 1.0f);
-    px[OFF_NORMAL] = unit.x;
-    px[OFF_NORMAL + 1] = unit.y;
-    px[OFF_NORMAL + 2] = unit.z;
+    const float nx = su[1] * sv[2] - su[2] * sv[1];
+    const float ny = su[2] * sv[0] - su[0] * sv[2];
+    const float nz = su[0] * sv[1] - su[1] * sv[0];
+    const float len = sqrt(nx * nx + ny * ny + nz * nz);
+    const int regular = len > 0.0f;
+    const float scale = regular ? 1.0f / len : 0.0f;
+    value[OFF_NORMAL] = nx * scale;
+    value[OFF_NORMAL + 1] = ny * scale;
+    value[OFF_NORMAL + 2] = regular ? nz * scale : 1.0f;
 #endif
 #ifdef OFF_MASK
-    const int at = f * outline_step * height + i;
     const real u = ((real)j + (real)0.5) / (real)width;
-    __global const real *x = crossings + (size_t)at * vertices;
+    __global const real *x = crossings + ((size_t)f * outline_step * height + i) * vertices;
     int inside = 0;
-    for (int e = 0; e < counts[at]; ++e)
+    for (int e = 0; e < NCROSS; ++e)
         inside ^= u < x[e];
-    px[OFF_MASK] = (float)inside;
+    value[OFF_MASK] = (float)inside;
 #endif
+    if (j < width) {
+        __global float *px = out + (((size_t)f * height + i) * width + j) * NCH;
+        for (int c = 0; c < NCH; ++c)
+            px[c] = value[c];
+    }
 }
