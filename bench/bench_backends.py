@@ -34,6 +34,7 @@ from bezier_batch.synth import synthetic_faces  # noqa: E402
 
 ALL = tuple(bb.CHANNELS)
 BASE_FACES = 1024  # distinct synthetic faces; larger batches repeat them
+HOST_FACES = 65536  # faces of a host round-trip fit
 
 
 def available_backends() -> list[str]:
@@ -134,9 +135,11 @@ def bench_fit(backend, name: str, faces: int, repeats: int) -> dict:
     for param in ("bbox", "canonical"):
         config = bb.FitConfig(param=param)
         uv, points, _ = prepared(faces, config)
-        row = {"faces": faces}
-        host = median_time(lambda: backend.fit(uv, points, config), backend, repeats)  # noqa: B023
-        row["host_faces_per_s"] = faces / host
+        few = min(faces, HOST_FACES)  # the host round trip converts float64 on the host
+        row = {"faces": faces, "host_faces": few}
+        uv_few = uv if uv.ndim == 2 else uv[:few]
+        host = median_time(lambda: backend.fit(uv_few, points[:few], config), backend, repeats)  # noqa: B023
+        row["host_faces_per_s"] = few / host
         if hasattr(backend, "fit_arrays"):
             wp = backend.wp
             points_dev = backend.to_device(points, wp.vec3)

@@ -168,7 +168,8 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
             rows* (F, H, cols, P) from blend_rows*, col_patch (E, W) patch column or -1,
             col_u / col_du (E, P, W) flat, col_alpha A'/A (W,), row_beta B'/B (H,), u_axis
             (W,); crossings (O, H, B) and crossing_count (O, H) of the outlines (O = 1: shared,
-            else face face0 + f). Thread per (f, i, run of ``span`` columns).
+            else face face0 + f). Thread per (f, i, t) for columns j = t, t + T, ... (T threads a
+            row, each with ``span`` columns): contiguous with T = 1 (CPU), coalesced on a GPU.
             """
             tid = wp.tid()
             width = col_patch.shape[1]
@@ -187,7 +188,7 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
             ncross = int(0)  # noqa: UP018 (a dynamic variable)
             if at_mask >= 0:
                 ncross = crossing_count[outline, i]
-            for j in range(jt * span, wp.min(jt * span + span, width)):
+            for j in range(jt, width, per_row):
                 at = (fi * width + j) * channels
                 if wp.static(mode == 1):
                     z = float(0.0)  # noqa: UP018 (a dynamic variable)

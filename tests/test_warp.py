@@ -80,6 +80,8 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     whole = cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS))
     monkeypatch.setattr(warp_backend, "ROWS_BUDGET", 1)  # one face per launch
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+    monkeypatch.setattr(cpu, "span", 4)  # the GPU's strided columns, 8 threads a row
+    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
 
 
 def test_measure_is_the_fused_landmark_error(cpu, real_face):

@@ -29,6 +29,7 @@ from . import BackendUnavailable
 COND_ITERATIONS = 12  # power / inverse iterations of the condition-number estimate
 ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
+GPU_SPAN = 4  # pixels per GPU thread (strided, so a warp's stores stay coalesced)
 
 
 def _warp():
@@ -159,6 +160,7 @@ class WarpBackend:
         self.device = self.wp.get_device(device)
         self.kernels_fit = load_module("warp_fit")
         self.kernels_eval = load_module("warp_eval")
+        self.span = None  # pixels per evaluate thread: a whole row on the CPU, GPU_SPAN on GPUs
         self._nets: dict[int, tuple[weakref.ref, DeviceNets]] = {}
         self._tables: dict[tuple, GridTables] = {}
         self._operators: dict[tuple, SharedOperator] = {}
@@ -319,7 +321,7 @@ class WarpBackend:
             faces, MAX_LAUNCH_ELEMENTS // (height * width * depth), ROWS_BUDGET // row_bytes
         )
         chunk = max(1, chunk)
-        span = width if self.device.is_cpu else 1
+        span = self.span or (width if self.device.is_cpu else GPU_SPAN)
         size = chunk * height * cols * pp
         rows_depth = rows = drows = None
         if mode == 1:
