@@ -5,7 +5,9 @@
 Each case times ``bb.fit(landmarks, config, backend=...)`` followed by ``result.evaluate(grid,
 channels)``: the NumPy reference once, each OpenCL device (``--backends``, default every device
 that ``device_names()`` lists) after a warm-up run that builds its programs, best of
-``--repeat``. Prints one line per case and optionally writes the results as JSON.
+``--repeat``. It also times evaluation alone, through the host (``evaluate``) and with the maps
+left on the device (``evaluate_device``, comparable with Warp's device-resident timings).
+Prints one line per case and optionally writes the results as JSON.
 """
 
 from __future__ import annotations
@@ -29,6 +31,17 @@ def run(landmarks, config, backend, grid, channels) -> float:
     return time.perf_counter() - start
 
 
+def best_of(repeat: int, fn, *args) -> float:
+    """Shortest of ``repeat`` timed calls after one warm-up call."""
+    fn(*args)
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn(*args)
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--faces", type=int, default=100)
@@ -40,6 +53,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
 
+    load = [round(x, 2) for x in os.getloadavg()]  # other work on the machine skews timings
     names = [n for n in args.backends.split(",") if n] or device_names()
     backends = [bb.get_backend(name) for name in names]
     landmarks = synthetic_faces(args.faces, seed=0)
@@ -55,6 +69,9 @@ def main() -> None:
                 best = min(
                     run(landmarks, config, backend, grid, channels) for _ in range(args.repeat)
                 )
+                fitted = bb.fit(landmarks, config, backend=backend)
+                host = best_of(args.repeat, backend.evaluate, fitted.nets, grid, channels)
+                device = best_of(args.repeat, backend.evaluate_device, fitted.nets, grid, channels)
                 case = {
                     "param": param,
                     "channels": list(channels),
@@ -64,11 +81,14 @@ def main() -> None:
                     "numpy_s": round(numpy_s, 4),
                     "opencl_s": round(best, 4),
                     "speedup": round(numpy_s / best, 1),
+                    "evaluate_host_s": round(host, 4),
+                    "evaluate_device_s": round(device, 4),
                 }
                 cases.append(case)
                 print(
                     f"{param:9s} {','.join(channels):27s} {backend.name:22s} numpy {numpy_s:7.3f}s"
-                    f"  opencl {best:6.3f}s  x{case['speedup']}"
+                    f"  opencl {best:6.3f}s  x{case['speedup']}  (evaluate: host {host:.3f}s,"
+                    f" device {device:.3f}s)"
                 )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -76,8 +96,12 @@ def main() -> None:
             "what": f"bb.fit + FitResult.evaluate of {args.faces} synthetic faces at "
             f"{args.grid}^2, default FitConfig per param; OpenCL best of {args.repeat} after a "
             "warm-up, NumPy reference once, same process",
-            "host": {"machine": platform.machine(), "cpus": os.cpu_count(),
-                     "python": platform.python_version()},
+            "host": {
+                "machine": platform.machine(),
+                "cpus": os.cpu_count(),
+                "python": platform.python_version(),
+                "load_average_at_start": load,
+            },
             "cases": cases,
         }
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -178,6 +178,9 @@ def test_chunks_reuse_buffers_and_agree(cl_backend, faces):
     np.testing.assert_array_equal(small.evaluate(nets, grid, ALL), pieces)
     assert all(small._buffers[k] is v for k, v in buffers.items())
     np.testing.assert_array_equal(pieces, whole)
+    resident = np.empty_like(whole)
+    cl_backend._download(cl_backend.evaluate_device(nets, grid, ALL), resident)
+    np.testing.assert_array_equal(resident, whole)
     uv = np.random.default_rng(0).random((faces.shape[0], 50, 2))
     np.testing.assert_array_equal(
         small.evaluate_points(nets, uv), cl_backend.evaluate_points(nets, uv)

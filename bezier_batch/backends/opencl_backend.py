@@ -341,6 +341,20 @@ class OpenCLBackend:
 
     def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
         """Blended maps (F, H, W, C) float32, channels stacked in the order given."""
+        out = np.empty((nets.faces, *grid.shape, reference.channel_width(channels)), np.float32)
+        self._evaluate(nets, grid, channels, out)
+        return out
+
+    def evaluate_device(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]):
+        """The maps of ``evaluate`` left on the device: a buffer of (F, H, W, C) float32, all
+        faces in one chunk (for chaining on the device and device-side timing)."""
+        buffer = self._evaluate(nets, grid, channels, None)
+        self.queue.finish()
+        return buffer
+
+    def _evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...], out):
+        """Run the grid kernels chunk by chunk, downloading each into ``out`` (F, H, W, C), or
+        with ``out`` None in one chunk; returns the maps' device buffer."""
         config = nets.config
         faces, (height, width) = nets.faces, grid.shape
         rows, cols = config.layout.rows, config.layout.cols
@@ -375,8 +389,7 @@ class OpenCLBackend:
         crossings, most = None, 0
         if shared_outline:
             crossings, most = self._crossings(nets.outline, height)
-        out = np.empty((faces, height, width, stacked), np.float32)
-        chunk = self._chunk(per_face)
+        chunk = self._chunk(per_face) if out is not None else max(faces, 1)
         for lo in range(0, faces, chunk):
             n = min(chunk, faces - lo)
             if mask and not shared_outline:
@@ -396,8 +409,9 @@ class OpenCLBackend:
                 height, width, stride, cols, tables[0], tables[1], row, crossings, vertices,
                 0 if shared_outline else 1, result,
             )
-            self._download(result, out[lo : lo + n])
-        return out
+            if out is not None:
+                self._download(result, out[lo : lo + n])
+        return self._buffer("maps", 0)
 
     def _crossings(self, outline: np.ndarray, height: int):
         """Device buffer of the outlines' edge crossings (O, H, B) and the most in any row."""
