@@ -12,6 +12,7 @@ from .backends import Backend, BackendUnavailable, available, get_backend
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec, PatchLayout, parse_channels
 from .params import FaceError, sample_faces
 from .reference import ControlNets
+from .synth import synthetic_faces
 
 __all__ = [
     "__version__",
@@ -32,4 +33,5 @@ __all__ = [
     "parse_channels",
     "sample_faces",
     "split_channels",
+    "synthetic_faces",
 ]

@@ -215,11 +215,20 @@ def _convex_hull(points: np.ndarray) -> np.ndarray:
 
 
 def inside_polygon(u: np.ndarray, v: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Even-odd test: bool array of u's broadcast shape, True where (u, v) is inside (B, 2)."""
+    """Even-odd test on a grid: (H, W) bool, True where (u[j], v[i]) is inside the (B, 2) polygon.
+
+    u (W,) must be increasing. Each polygon edge that straddles row i's v crosses it at one x;
+    a pixel is inside when an odd number of crossings lie left of it. Counting crossings by a
+    histogram of their column positions and a cumulative sum costs O(H B + H W), not O(H W B).
+    """
     x0, y0 = polygon[:, 0], polygon[:, 1]
     x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
-    u, v = u[..., None], v[..., None]
-    straddles = (y0 > v) != (y1 > v)
+    rows = v[:, None]
+    straddles = (y0 > rows) != (y1 > rows)  # (H, B)
     with np.errstate(divide="ignore", invalid="ignore"):
-        cross_x = x0 + (v - y0) * (x1 - x0) / (y1 - y0)
-    return np.count_nonzero(straddles & (u < cross_x), axis=-1) % 2 == 1
+        cross_x = x0 + (rows - y0) * (x1 - x0) / (y1 - y0)
+    first_right = np.searchsorted(u, np.where(straddles, cross_x, np.inf), side="right")
+    counts = np.zeros((v.size, u.size + 1), np.int64)
+    row_index = np.broadcast_to(np.arange(v.size)[:, None], first_right.shape)
+    np.add.at(counts, (row_index[straddles], first_right[straddles]), 1)
+    return np.cumsum(counts, axis=1)[:, :-1] % 2 == 1

@@ -234,11 +234,14 @@ def evaluate(nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np
     u, v = grid.axes()
     need_derivatives = "normal" in channels
     need_surface = need_derivatives or "depth" in channels or "position" in channels
+    # depth alone needs z only; position and normals need all three coordinates.
+    coords = slice(0, 3) if need_derivatives or "position" in channels else slice(2, 3)
     out = []
-    for lo in range(0, nets.faces, max(1, FACE_CHUNK // 8)):
-        part = nets.nets[lo : lo + max(1, FACE_CHUNK // 8)]
+    step = max(1, FACE_CHUNK // 8)
+    for lo in range(0, nets.faces, step):
+        part = nets.nets[lo : lo + step, ..., coords]
         f = part.shape[0]
-        shape = (f, grid.height, grid.width, 3)
+        shape = (f, grid.height, grid.width, part.shape[-1])
         total = [np.zeros(shape) for _ in range(3 if need_derivatives else 1)]
         weight = [np.zeros(shape[1:3]) for _ in range(3 if need_derivatives else 1)]
         for k in range(config.layout.count if need_surface else 0):
@@ -251,15 +254,14 @@ def evaluate(nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np
                 continue
             region = np.ix_(rows, cols)
             bu, bv = bernstein(p, s[cols]), bernstein(q, t[rows])
-            value = np.einsum("wi,fijd,hj->fhwd", bu, part[:, k], bv)
+            value = _separable(bu, part[:, k], bv)
             w = b[rows, None] * a[None, cols]
             total[0][:, rows[:, None], cols[None, :]] += w[..., None] * value
             weight[0][region] += w
             if need_derivatives:
                 su, sv = 1.0 / (u1 - u0), 1.0 / (v1 - v0)
-                dbu, dbv = bernstein_derivative(p, s[cols]), bernstein_derivative(q, t[rows])
-                d_s = np.einsum("wi,fijd,hj->fhwd", dbu, part[:, k], bv)
-                d_t = np.einsum("wi,fijd,hj->fhwd", bu, part[:, k], dbv)
+                d_s = _separable(bernstein_derivative(p, s[cols]), part[:, k], bv)
+                d_t = _separable(bu, part[:, k], bernstein_derivative(q, t[rows]))
                 w_u = b[rows, None] * da[None, cols] * su
                 w_v = db[rows, None] * a[None, cols] * sv
                 total[1][:, rows[:, None], cols[None, :]] += (
@@ -276,7 +278,7 @@ def evaluate(nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np
         maps = {}
         for name in channels:
             if name == "depth":
-                maps[name] = surface[..., 2:3]
+                maps[name] = surface[..., -1:]
             elif name == "position":
                 maps[name] = surface
             elif name == "normal":
@@ -285,6 +287,11 @@ def evaluate(nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np
                 maps[name] = grid_mask(nets.outline, lo, f, grid)[..., None]
         out.append(np.concatenate([maps[name] for name in channels], axis=-1))
     return np.concatenate(out) if out else np.zeros((0, *grid.shape, channel_width(channels)))
+
+
+def _separable(bu: np.ndarray, nets_k: np.ndarray, bv: np.ndarray) -> np.ndarray:
+    """(W, p+1), (F, p+1, q+1, D), (H, q+1) -> (F, H, W, D): sum_ij bv[h, j] bu[w, i] P[f, i, j]."""
+    return np.einsum("hj,fijd,wi->fhwd", bv, nets_k, bu, optimize=True)
 
 
 def channel_width(channels: tuple[str, ...]) -> int:
@@ -297,9 +304,8 @@ def grid_mask(outline: np.ndarray | None, lo: int, count: int, grid: GridSpec) -
     if outline is None:
         raise ValueError("the mask channel needs the face outline: fit through bezier_batch.fit")
     u, v = grid.axes()
-    uu, vv = np.meshgrid(u, v)
     polygons = outline if outline.shape[0] == 1 else outline[lo : lo + count]
-    masks = np.stack([inside_polygon(uu, vv, poly) for poly in polygons]).astype(np.float64)
+    masks = np.stack([inside_polygon(u, v, poly) for poly in polygons]).astype(np.float64)
     return np.broadcast_to(masks, (count,) + grid.shape)
 
 

@@ -241,3 +241,28 @@ def test_normalisation_is_recorded(real_face, normalise):
     if normalise == "interocular":
         a, b = params.EYE_CORNERS
         assert abs(np.linalg.norm(result.points[0, a] - result.points[0, b]) - 1.0) < 1e-12
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    vertices=st.integers(3, 40),
+    h=st.integers(1, 40),
+    w=st.integers(1, 40),
+)
+def test_grid_polygon_test_matches_a_per_pixel_crossing_count(seed, vertices, h, w):
+    rng = np.random.default_rng(seed)
+    angles = np.sort(rng.uniform(0, 2 * np.pi, vertices))
+    radius = rng.uniform(0.1, 0.5, vertices)
+    polygon = 0.5 + radius[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
+    u, v = bb.GridSpec(h, w).axes()
+    expected = np.zeros((h, w), bool)
+    for i in range(h):
+        for j in range(w):
+            crossings = 0
+            for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+                if (a[1] > v[i]) != (b[1] > v[i]):
+                    x = a[0] + (v[i] - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
+                    crossings += u[j] < x
+            expected[i, j] = crossings % 2 == 1
+    np.testing.assert_array_equal(params.inside_polygon(u, v, polygon), expected)

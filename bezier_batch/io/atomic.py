@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -14,11 +15,12 @@ TEMP_SUFFIX = ".partial"
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path to write; on success it replaces ``path`` in one rename.
 
-    An interrupted write leaves only ``.<name>.<pid>.partial`` (never a half-written ``path``);
+    An interrupted write leaves only ``.<name>.<pid>.<thread>.partial`` (never a half-written
+    ``path``);
     ``remove_partials`` clears such leftovers.
     """
     path = Path(path)
-    temp = path.with_name(f".{path.name}.{os.getpid()}{TEMP_SUFFIX}")
+    temp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_native_id()}{TEMP_SUFFIX}")
     try:
         yield temp
         os.replace(temp, path)

@@ -1,0 +1,239 @@
+"""The dataset-scale dispatcher: thousands of faces, kills, bad faces, flat memory, workers."""
+
+from __future__ import annotations
+
+import errno
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+
+import bezier_batch as bb
+from bezier_batch import dispatch
+from bezier_batch.io import manifest
+from bezier_batch.io.outputs import OutputOptions
+from bezier_batch.synth import write_synthetic
+
+FIT = [sys.executable, "-m", "bezier_batch.cli", "fit"]
+SMALL = ["--grid", "24", "--outputs", "exr", "--chunk", "128", "-q"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    """2,000 synthetic faces with 20 bad ones mixed in (NaN, degenerate)."""
+    path = tmp_path_factory.mktemp("data") / "faces.npy"
+    write_synthetic(path, 2000, seed=7)
+    faces = np.load(path, mmap_mode="r+")
+    faces[100::100, 5, 0] = np.nan  # 19 faces with a NaN
+    faces[1999, :, 0] = 0.5  # one degenerate face
+    faces.flush()
+    return path
+
+
+def rows_of(directory: Path) -> list[dict]:
+    return [json.loads(line) for line in (directory / "manifest.jsonl").read_text().splitlines()]
+
+
+def check_complete(directory: Path, count: int, bad: set[str]) -> None:
+    """Every face has exactly one row; ok faces have valid EXRs; bad ones failed with a reason."""
+    rows = rows_of(directory)
+    ids = [row["id"] for row in rows]
+    assert len(ids) == len(set(ids)) == count
+    for row in rows:
+        if row["id"] in bad:
+            assert row["status"] == "failed" and row["reason"], row
+            continue
+        assert row["status"] == "ok", row
+        for name in row["files"]:
+            with OpenEXR.File(str(directory / name), separate_channels=True) as exr:
+                assert exr.channels()["Y"].pixels.shape == (24, 24)
+    exrs = {p.name for p in directory.glob("*.exr")}
+    assert exrs == {f"faces_{i}.exr" for i in range(count) if f"faces#{i}" not in bad}
+    assert not list(directory.glob(".*partial"))
+
+
+BAD = {f"faces#{i}" for i in range(100, 2000, 100)} | {"faces#1999"}
+
+
+def test_two_thousand_faces_through_the_cli(dataset, tmp_path):
+    out = tmp_path / "out"
+    done = subprocess.run(
+        [*FIT, str(dataset), "-o", str(out), *SMALL], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    check_complete(out, 2000, BAD)
+    assert "1980 face(s)" in done.stdout and "20 failed" in done.stdout
+
+
+def test_killed_runs_resume_to_a_complete_consistent_result(dataset, tmp_path):
+    out = tmp_path / "out"
+    rng = np.random.default_rng(3)
+    command = [*FIT, str(dataset), "-o", str(out), *SMALL]
+    for _ in range(3):
+        child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(1.0, 4.0))
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    check_complete(out, 2000, BAD)
+
+
+def peak_rss_kib(count: int, tmp_path: Path) -> int:
+    path = tmp_path / f"faces{count}.npy"
+    write_synthetic(path, count, seed=count)
+    script = (
+        "import resource, sys; from bezier_batch.cli import main; "
+        f"code = main(['fit', {str(path)!r}, '-o', {str(tmp_path / f'o{count}')!r}, "
+        "'--grid', '64', '--outputs', 'exr', '--chunk', '64', '-q']); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(code)"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    return int(done.stdout.strip().splitlines()[-1])
+
+
+def test_memory_stays_flat_with_the_dataset_size(tmp_path):
+    small, large = peak_rss_kib(500, tmp_path), peak_rss_kib(2000, tmp_path)
+    assert large <= small + 40 * 1024, (small, large)  # 4x the faces, at most 40 MiB more
+
+
+def test_several_workers_share_the_faces(tmp_path):
+    faces = bb.synthetic_faces(300, seed=1)
+    summary = dispatch.run(
+        dispatch.faces_from_array(faces),
+        tmp_path,
+        options=OutputOptions(outputs=()),
+        devices="cpu,cpu,cpu",
+        chunk=16,
+        progress=False,
+    )
+    assert summary.ok == 300 and summary.backends == ["numpy"] * 3
+    reference = bb.fit(faces).rmse
+    got = {row["id"]: row["rmse"] for row in manifest.read(tmp_path)}
+    np.testing.assert_allclose([got[str(i)] for i in range(300)], reference, rtol=1e-12)
+
+
+def test_worker_names():
+    assert dispatch.worker_backends("numpy", None) == ["numpy"]
+    assert dispatch.worker_backends("numpy", "cuda:0,cuda:1") == ["warp-cuda:0", "warp-cuda:1"]
+    assert dispatch.worker_backends("warp-cuda", "cpu,opencl:Portable:0") == [
+        "warp-cpu",
+        "opencl:Portable:0",
+    ]
+    with pytest.raises(bb.ConfigError):
+        dispatch.worker_backends("numpy", ",")
+
+
+def test_chunks_follow_the_memory_budget():
+    options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(512), channels="all")
+    per_face = 512 * 512 * 8 * 8
+    assert dispatch.faces_per_chunk(options, 256, 10 * per_face * 3, workers=1) == 10
+    assert dispatch.faces_per_chunk(options, 4, 1 << 40, workers=1) == 4
+    assert dispatch.faces_per_chunk(OutputOptions(outputs=()), 64, 1, workers=1) == 64
+
+
+def test_write_errors_are_retried_then_recorded(tmp_path):
+    calls = {}
+
+    def flaky(directory, face, options):
+        calls[face.id] = calls.get(face.id, 0) + 1
+        if face.id == "1" or (face.id == "2" and calls["2"] < 3):
+            raise OSError(errno.EIO, "simulated I/O error")
+        return []
+
+    summary = dispatch.run(
+        dispatch.faces_from_array(bb.synthetic_faces(4)),
+        tmp_path,
+        progress=False,
+        options=OutputOptions(outputs=("exr",), grid=bb.GridSpec(8)),
+        writer=flaky,
+    )
+    rows = manifest.latest(tmp_path)
+    assert rows["1"]["status"] == "failed" and "after 3 attempts" in rows["1"]["reason"]
+    assert rows["2"]["status"] == "ok" and calls["2"] == 3
+    assert (summary.ok, summary.failed) == (3, 1)
+
+
+def test_a_full_disk_stops_the_run_with_a_consistent_manifest(tmp_path):
+    written = []
+
+    def fills_up(directory, face, options):
+        if len(written) >= 5:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        written.append(face.id)
+        return []
+
+    with pytest.raises(dispatch.DiskFullError, match="disk full"):
+        dispatch.run(
+            dispatch.faces_from_array(bb.synthetic_faces(40)),
+            tmp_path,
+            progress=False,
+            options=OutputOptions(outputs=("exr",), grid=bb.GridSpec(8)),
+            writer=fills_up,
+            chunk=8,
+            writers=1,
+        )
+    rows = manifest.read(tmp_path)
+    assert sorted(r["id"] for r in rows) == sorted(written)
+    assert all(r["status"] == "ok" for r in rows)
+    # Space again: the same run resumes and finishes the rest.
+    summary = dispatch.run(
+        dispatch.faces_from_array(bb.synthetic_faces(40)),
+        tmp_path,
+        progress=False,
+        options=OutputOptions(outputs=("exr",), grid=bb.GridSpec(8)),
+        writer=lambda *a: [],
+    )
+    assert (summary.skipped, summary.ok) == (5, 35)
+    assert len(manifest.read(tmp_path)) == 40
+
+
+def test_another_configuration_is_refused_unless_overwriting(tmp_path, real_face):
+    np.save(tmp_path / "face.npy", real_face)
+    args = [
+        "fit",
+        str(tmp_path / "face.npy"),
+        "-o",
+        str(tmp_path / "o"),
+        "--outputs",
+        "exr",
+        "--grid",
+        "16",
+        "-q",
+    ]
+    from bezier_batch.cli import main
+
+    assert main(args) == 0
+    assert main(args + ["--degree", "2"]) == 2
+    assert main(args + ["--degree", "2", "--overwrite"]) == 0
+
+
+def test_progress_logs_plain_lines_when_not_a_terminal(capsys, monkeypatch, tmp_path):
+    monkeypatch.setattr(dispatch.Progress, "LOG_EVERY", 0.0)
+    summary = dispatch.run(
+        dispatch.faces_from_array(bb.synthetic_faces(3)),
+        tmp_path,
+        options=OutputOptions(outputs=()),
+        total=3,
+        progress=True,
+    )
+    err = capsys.readouterr().err
+    assert summary.ok == 3 and "fitting: 3/3 faces (100.0%)" in err and "faces/s" in err
+
+
+def test_synth_command(tmp_path):
+    from bezier_batch.cli import main
+
+    assert main(["synth", "10", "-o", str(tmp_path / "s.npy"), "--seed", "4"]) == 0
+    faces = np.load(tmp_path / "s.npy")
+    assert faces.shape == (10, 468, 3) and np.isfinite(faces).all()
+    assert bb.fit(faces).rmse.max() < 0.05
