@@ -229,7 +229,11 @@ def test_accuracy_sweep(cl_backend, faces, param, blend, degree, patches, overla
     assert_close(cl_backend.evaluate(want_fit.nets, grid, ALL), want, ALL, EVAL_TOL)
     assert_close(got_fit.backend.evaluate(got_fit.nets, grid, ALL), want, ALL, FIT_TOL)
     np.testing.assert_array_equal(got_fit.nets.counts, want_fit.nets.counts)
-    np.testing.assert_allclose(got_fit.nets.cond, want_fit.nets.cond, rtol=1e-3)
+    if param == "canonical":  # one float64 host solve for all faces
+        np.testing.assert_allclose(got_fit.nets.cond, want_fit.nets.cond, rtol=1e-9)
+    else:  # an on-device estimate from below
+        assert np.all(got_fit.nets.cond <= want_fit.nets.cond * (1 + 1e-3))
+        assert np.all(got_fit.nets.cond >= 0.5 * want_fit.nets.cond)
     extent = want_fit.extent[:, None]
     assert np.abs(got_fit.errors - want_fit.errors).max() / extent.min() < FIT_TOL
     points = want_fit.evaluate_points(want_fit.uv)

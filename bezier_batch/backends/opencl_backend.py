@@ -12,7 +12,8 @@ has cl_khr_fp64 (the mask then matches the reference bit for bit). Elsewhere the
 the fit then sums its normal equations in double-float pairs, factors them by a float32
 Cholesky and takes one step of iterative refinement with a double-float residual, which keeps
 fit + evaluate within 1e-4 of the reference for condition numbers up to about 1e6 (the paper's
-ridge of 1e-9 gives 1e7..1e8 and needs float64).
+ridge of 1e-9 gives 1e7..1e8 and needs float64). Per-face fits report ``cond`` as an estimate
+from below (power iterations on A and A^-1 with the Cholesky factor, within a factor 2).
 """
 
 from __future__ import annotations
@@ -195,14 +196,6 @@ def _axis_table(config: FitConfig, axis: str, x: np.ndarray) -> tuple[np.ndarray
     return index, table
 
 
-def _condition(systems: np.ndarray, size: int) -> np.ndarray:
-    """2-norm condition numbers (...) of packed lower-triangular SPD systems (..., P)."""
-    full = np.zeros(systems.shape[:-1] + (size, size))
-    full[(..., *np.tril_indices(size))] = systems
-    eigen = np.abs(np.linalg.eigvalsh(full))  # reads the lower triangle
-    return eigen.max(-1) / eigen.min(-1)
-
-
 class OpenCLBackend:
     """Fit and evaluate with OpenCL kernels on one device (see the module docstring).
 
@@ -305,7 +298,6 @@ class OpenCLBackend:
         """Normal equations and Cholesky solves of every (face, patch) on the device."""
         faces, landmarks = points.shape[:2]
         k, c = config.layout.count, config.coefficients
-        packed = c * (c + 1) // 2
         p, q = config.degree
         windows = config.layout.windows()
         area = (windows[:, 1] - windows[:, 0]) * (windows[:, 3] - windows[:, 2])
@@ -314,9 +306,9 @@ class OpenCLBackend:
         win = self._upload("windows", windows, self.real)
         pen = self._upload("penalty", penalty[np.tril_indices(c)], self.real)
         size = np.dtype(self.real).itemsize
-        chunk = self._chunk(landmarks * 6 * size + k * (c * 3 + packed + 2) * size)
+        chunk = self._chunk(landmarks * 6 * size + k * (c * 3 + 2) * size)
         nets = np.empty((faces, k, c, 3), self.real)
-        systems = np.empty((faces, k, packed), self.real)
+        cond = np.empty((faces, k), self.real)
         counts = np.empty((faces, k), np.int32)
         for lo in range(0, faces, chunk):
             sl = slice(lo, lo + chunk)
@@ -329,13 +321,13 @@ class OpenCLBackend:
                 pen,
                 self._upload("scale", weights[sl].sum(-1)[:, None] * area, self.real),
                 self._buffer("nets", nets[sl].nbytes),
-                self._buffer("systems", systems[sl].nbytes),
+                self._buffer("cond", cond[sl].nbytes),
                 self._buffer("counts", counts[sl].nbytes),
             ]
             self._launch(prog, "fit_patches", (n * k,), n, landmarks, k, *args)
-            for buffer, out in zip(args[-3:], (nets, systems, counts), strict=True):
+            for buffer, out in zip(args[-3:], (nets, cond, counts), strict=True):
                 self._download(buffer, out[sl])
-        return nets.astype(np.float64), counts.astype(np.int64), _condition(systems, c)
+        return nets.astype(np.float64), counts.astype(np.int64), cond.astype(np.float64)
 
     # -- evaluation --------------------------------------------------------------------------
 

@@ -63,17 +63,87 @@ inline float2 sum_add(const float2 acc, const float a, const float b)
 #define SUM_VALUE(acc) ((acc).x + (acc).y)
 #endif
 
+#define COND_ITERATIONS 12  /* power and inverse iterations of the condition estimate */
+
+/* y = L L^T x for the packed lower-triangular L. */
+inline void factor_multiply(const real *l, const real *x, real *y)
+{
+    real t[NC];
+    for (int i = 0; i < NC; ++i) {
+        real sum = 0;
+        for (int k = i; k < NC; ++k)
+            sum += l[PACK(k, i)] * x[k];
+        t[i] = sum;
+    }
+    for (int i = 0; i < NC; ++i) {
+        real sum = 0;
+        for (int k = 0; k <= i; ++k)
+            sum += l[PACK(i, k)] * t[k];
+        y[i] = sum;
+    }
+}
+
+/* Solve L L^T x = b for one right-hand side, in place. */
+inline void cholesky_solve1(const real *l, real *x)
+{
+    for (int i = 0; i < NC; ++i) {
+        real y = x[i];
+        for (int k = 0; k < i; ++k)
+            y -= l[PACK(i, k)] * x[k];
+        x[i] = y / l[PACK(i, i)];
+    }
+    for (int i = NC - 1; i >= 0; --i) {
+        real y = x[i];
+        for (int k = i + 1; k < NC; ++k)
+            y -= l[PACK(k, i)] * x[k];
+        x[i] = y / l[PACK(i, i)];
+    }
+}
+
+/* Estimate of the 2-norm condition number of A = L L^T: Rayleigh quotients of COND_ITERATIONS
+ * power iterations on A and on A^-1, so 0 < estimate <= cond(A). */
+inline real condition_estimate(const real *l)
+{
+    real x[NC], z[NC], y[NC], w[NC];
+    for (int c = 0; c < NC; ++c)
+        x[c] = z[c] = (real)1 + (real)0.5 * sin((real)1.7 * c + (real)0.3);
+    real largest = 0, inverse = 0;
+    for (int it = 0; it < COND_ITERATIONS; ++it) {
+        factor_multiply(l, x, y);
+        for (int c = 0; c < NC; ++c)
+            w[c] = z[c];
+        cholesky_solve1(l, w);
+        real xx = 0, xy = 0, yy = 0, zz = 0, zw = 0, ww = 0;
+        for (int c = 0; c < NC; ++c) {
+            xx += x[c] * x[c];
+            xy += x[c] * y[c];
+            yy += y[c] * y[c];
+            zz += z[c] * z[c];
+            zw += z[c] * w[c];
+            ww += w[c] * w[c];
+        }
+        largest = xy / xx;
+        inverse = zw / zz;
+        const real ny = rsqrt(yy), nw = rsqrt(ww);
+        for (int c = 0; c < NC; ++c) {
+            x[c] = y[c] * ny;
+            z[c] = w[c] * nw;
+        }
+    }
+    return largest * inverse;
+}
+
 /* One work-item per (face f, patch k), k fastest: assemble the regularised normal equations
  * A = sum_m w_m b(s_m, t_m) b^T + n_k penalty over the landmarks inside window k and solve
  * A P = sum_m w_m b X_m by Cholesky (float32: plus one step of iterative refinement).
  * uv (F, L, 2), points (F, L, 3), weights (F, L), windows (K, 4) u0 u1 v0 v1, penalty (NPACK,)
- * ridge I + smoothness D2^T D2, scale (F, K) n_k; out_nets (F, K, NC, 3), out_systems
- * (F, K, NPACK) the assembled A, out_counts (F, K) landmarks inside with weight > 0. */
+ * ridge I + smoothness D2^T D2, scale (F, K) n_k; out_nets (F, K, NC, 3), out_cond (F, K) an
+ * estimate of cond(A), out_counts (F, K) landmarks inside with weight > 0. */
 __kernel void fit_patches(const int faces, const int landmarks, const int patches,
                           __global const real *uv, __global const real *points,
                           __global const real *weights, __global const real *windows,
                           __global const real *penalty, __global const real *scale,
-                          __global real *out_nets, __global real *out_systems,
+                          __global real *out_nets, __global real *out_cond,
                           __global int *out_counts)
 {
     const int gid = get_global_id(0);
@@ -116,13 +186,13 @@ __kernel void fit_patches(const int faces, const int landmarks, const int patche
     for (int e = 0; e < NPACK; ++e) {
         a[e] = SUM_ADD(a[e], n, penalty[e]);
         l[e] = SUM_VALUE(a[e]);
-        out_systems[(size_t)gid * NPACK + e] = l[e];
     }
     out_counts[gid] = count;
     for (int c = 0; c < NC; ++c)
         for (int d = 0; d < 3; ++d)
             p[c][d] = SUM_VALUE(rhs[c][d]);
     cholesky(l);
+    out_cond[gid] = condition_estimate(l);
     cholesky_solve(l, p);
 #ifndef BB_FP64
     /* refinement: P += A^-1 (B - A P), the residual in double-float */
