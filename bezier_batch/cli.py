@@ -19,7 +19,9 @@ from .dispatch import (
     faces_from_files,
     run,
 )
+from .extract import ExtractionUnavailable, FaceMesh, expand_images, extract
 from .io import exr, mesh
+from .io import landmarks as landmark_io
 from .io.outputs import OUTPUTS, OutputOptions
 from .params import sample_faces
 from .synth import write_synthetic
@@ -31,7 +33,9 @@ manifest of per-face metrics (manifest.jsonl).
 
 Start here:
   bezier-batch demo                     fit the bundled faces into ./bezier-batch-demo
-  bezier-batch fit faces.npy -o out     fit your own landmarks (.npy/.npz, (L, 3) or (F, L, 3))
+  bezier-batch fit faces.npy -o out     fit your own landmarks (.npy/.npz/.csv/.json/.parquet)
+  bezier-batch landmarks photos/ -o faces.npz
+                                        find the landmarks in photographs (mediapipe extra)
   bezier-batch info                     versions, backends and devices on this machine
 """
 
@@ -48,6 +52,20 @@ Each face gets one manifest row (id, status ok/failed, reason, rmse, max_error, 
 are recorded as failed and the others still finish; the exit code is 1 only with --strict or
 when every face failed. Re-running the same command skips faces already done (--overwrite redoes
 them). config.json beside the outputs records the effective configuration.
+"""
+
+LANDMARKS_DESCRIPTION = """\
+Find MediaPipe Face Mesh landmarks in photographs: 468 per face (478 with --refine), several
+faces per image (ids IMAGE#k, k counting faces from the left). The file keeps the landmarks in
+MediaPipe's normalised image coordinates with each face's id, image size and source path (relative
+to the file's folder); images without a face are recorded with the reason.
+
+Needs pip install "bezier-batch[mediapipe]": mediapipe 0.10.21, the newest release that bundles the
+Face Mesh model (so it runs offline), pins numpy<2, so install it in a virtual environment of its
+own if this one needs numpy 2, and fit the file anywhere.
+
+example:
+  bezier-batch landmarks photos/ -o faces.npz && bezier-batch fit faces.npz -o out
 """
 
 
@@ -236,9 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
     fit = commands.add_parser(
         "fit",
         help="fit landmark files and write maps, meshes, previews",
-        description="Fit landmark files: .npy/.npz arrays of shape (L, 3) or "
-        "(F, L, 3) in MediaPipe's normalised image coordinates "
-        "(an .npz may hold 'ids'), or directories of them.",
+        description="Fit landmark files in MediaPipe's normalised image coordinates: "
+        ".npy/.npz arrays of shape (L, 3) or (F, L, 3) (an .npz may hold 'ids'), CSV (a row "
+        "per face: id, x0, y0, z0, x1, ...; or id, index, x, y, z), JSON (a list of faces, "
+        "each a list of {x, y, z}), Parquet (needs pyarrow), or directories of them. "
+        "`bezier-batch landmarks` makes them from photographs.",
         epilog=FIT_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -261,6 +281,34 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise", type=float, default=1e-3, help="landmark noise, image units (default 1e-3)"
     )
 
+    marks = commands.add_parser(
+        "landmarks",
+        help="find Face Mesh landmarks in photographs (needs the mediapipe extra)",
+        description=LANDMARKS_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    marks.add_argument("images", nargs="+", metavar="IMAGE", help="image files or folders")
+    marks.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        required=True,
+        help="landmark file: .npz, .json, .parquet or .csv (they keep ids, sizes and sources)",
+    )
+    marks.add_argument(
+        "--refine", action="store_true", help="478 landmarks: the 468 and 10 around the irises"
+    )
+    marks.add_argument(
+        "--max-faces", type=int, default=4, metavar="N", help="most faces per image (default 4)"
+    )
+    marks.add_argument(
+        "--min-confidence",
+        type=float,
+        default=0.5,
+        metavar="X",
+        help="face detection threshold in (0, 1] (default 0.5)",
+    )
+
     commands.add_parser("info", help="versions, backends and devices available here")
     return parser
 
@@ -272,10 +320,12 @@ def main(argv: list[str] | None = None) -> int:
             return _demo(args)
         if args.command == "fit":
             return _fit(args)
+        if args.command == "landmarks":
+            return _landmarks(args)
         if args.command == "synth":
             return _synth(args)
         return _info()
-    except (ConfigError, backends.BackendUnavailable) as exc:
+    except (ConfigError, backends.BackendUnavailable, ExtractionUnavailable) as exc:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
         return 2
     except DiskFullError as exc:
@@ -334,6 +384,45 @@ def _fit(args: argparse.Namespace) -> int:
         return 1
     every_new_failed = summary.failed > 0 and summary.ok == 0 and summary.skipped == 0
     return 1 if every_new_failed or (args.strict and summary.failed) else 0
+
+
+def _landmarks(args: argparse.Namespace) -> int:
+    if args.output.suffix.lower() not in (".npz", ".json", ".parquet", ".csv"):
+        raise ConfigError(
+            f"-o {args.output}: use .npz, .json, .parquet or .csv (an .npy would lose the ids, "
+            "image sizes and sources)"
+        )
+    try:
+        mesh = FaceMesh(
+            refine=args.refine, max_faces=args.max_faces, min_confidence=args.min_confidence
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    images = expand_images(args.images)
+    with mesh:
+        found = extract(images, mesh, relative_to=args.output.parent)
+    for source, reason in found.skipped.items():
+        print(f"  {source}: {reason}", file=sys.stderr)
+    if not found.ids:
+        print(
+            f"bezier-batch: error: no face found in {len(images)} image(s); nothing written",
+            file=sys.stderr,
+        )
+        return 1
+    landmark_io.write(
+        args.output,
+        found.landmarks,
+        found.ids,
+        image_sizes=found.image_sizes,
+        sources=found.sources,
+        skipped=found.skipped,
+    )
+    print(
+        f"wrote {len(found.ids)} face(s) of {len(images) - len(found.skipped)} image(s) to "
+        f"{args.output} ({len(found.skipped)} image(s) without a face); next: "
+        f"bezier-batch fit {args.output} -o OUT"
+    )
+    return 0
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -1,34 +1,32 @@
 """Extract the bundled sample landmarks from scikit-image's astronaut photograph.
 
-Run in a separate virtual environment (mediapipe pins numpy<2):
+Run in a virtual environment with the mediapipe extra (mediapipe 0.10.21 pins numpy<2):
 
-    python -m venv /tmp/mpenv
-    /tmp/mpenv/bin/pip install mediapipe==0.10.21 scikit-image
-    /tmp/mpenv/bin/python scripts/extract_sample_landmarks.py
+    python3 -m venv mp-env
+    mp-env/bin/pip install ".[mediapipe]" scikit-image
+    mp-env/bin/python scripts/extract_sample_landmarks.py
 
 Writes ``bezier_batch/data/astronaut_landmarks.npy``: (468, 3) float64, MediaPipe's normalised
-image coordinates (x right, y down in [0, 1] of the 512x512 image, z relative depth).
+image coordinates (x right, y down in [0, 1] of the 512x512 image, z relative depth). The same
+extraction from a file: ``bezier-batch landmarks astronaut.png -o astronaut.npz``.
 """
 
 from pathlib import Path
 
-import mediapipe as mp
 import numpy as np
 from skimage import data
+
+from bezier_batch.extract import FaceMesh
 
 OUT = Path(__file__).resolve().parent.parent / "bezier_batch" / "data" / "astronaut_landmarks.npy"
 
 
 def main() -> None:
-    image = data.astronaut()  # (512, 512, 3) uint8 RGB, public domain
-    with mp.solutions.face_mesh.FaceMesh(
-        static_image_mode=True, max_num_faces=1, refine_landmarks=False
-    ) as mesh:
-        result = mesh.process(image)
-    if not result.multi_face_landmarks:
+    with FaceMesh(max_faces=1) as mesh:
+        faces = mesh.landmarks(data.astronaut())  # (512, 512, 3) uint8 RGB, public domain
+    if not len(faces):
         raise SystemExit("MediaPipe found no face in the astronaut photograph")
-    marks = result.multi_face_landmarks[0].landmark
-    points = np.array([[p.x, p.y, p.z] for p in marks], dtype=np.float64)
+    points = faces[0]
     assert points.shape == (468, 3), points.shape
     np.save(OUT, points)
     print(
