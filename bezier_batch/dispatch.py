@@ -72,14 +72,17 @@ class Summary:
 
 
 def faces_from_files(inputs: Iterable[str | Path]) -> Iterator[Face]:
-    """Faces of landmark files and directories, one file at a time; an unreadable file yields
-    one failed Face named after it."""
+    """Faces of landmark files and directories, one file at a time (``.npy`` memory-mapped).
+    An unreadable file yields one failed Face named after it; so does each image in which the
+    landmark extraction found no face."""
     for path in expand(list(inputs)):
         try:
             batch = read(path)
         except LandmarkFileError as exc:
             yield Face(Path(path).stem, problem=str(exc))
             continue
+        for face_id, reason in batch.skipped.items():
+            yield Face(face_id, problem=reason)
         for face_id, landmarks in zip(batch.ids, batch.landmarks, strict=True):
             yield Face(face_id, np.asarray(landmarks, np.float64))
 
@@ -268,10 +271,21 @@ class _Pipeline:
 
     def _read(self, faces: Iterable[Face]) -> None:
         batch: list[Face] = []
+        seen: set[str] = set()
         try:
             for face in faces:
                 if self.stop.is_set():
                     break
+                if face.id in seen:
+                    reason = (
+                        f"duplicate face id {face.id!r}: an earlier input has it too; rename "
+                        "one file or give distinct ids"
+                    )
+                    self.out.put(
+                        {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
+                    )
+                    continue
+                seen.add(face.id)
                 if face.id in self.done:
                     self.out.put({"id": face.id, "status": "skipped"})
                     continue

@@ -237,3 +237,17 @@ def test_synth_command(tmp_path):
     faces = np.load(tmp_path / "s.npy")
     assert faces.shape == (10, 468, 3) and np.isfinite(faces).all()
     assert bb.fit(faces).rmse.max() < 0.05
+
+
+def test_duplicate_ids_are_recorded_not_merged(tmp_path, real_face):
+    from bezier_batch.io.landmarks import write
+
+    np.save(tmp_path / "a.npy", real_face)
+    write(tmp_path / "a.csv", real_face[None] * 1.1, ids=["a"])
+    summary = dispatch.run(
+        dispatch.faces_from_files([tmp_path / "a.npy", tmp_path / "a.csv"]), tmp_path / "out",
+        options=OutputOptions(outputs=()), progress=False,
+    )
+    rows = manifest.latest(tmp_path / "out")
+    assert rows["a"]["status"] == "ok" and summary.failed == 1
+    assert "duplicate face id 'a'" in rows["a (duplicate)"]["reason"]
