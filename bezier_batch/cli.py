@@ -175,19 +175,28 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "--layout",
         choices=exr.LAYOUTS,
         default="texture",
-        help="texture: Y + A (Blender reads it); compositing: Z, A, P.*, N.* (Nuke)",
+        help="texture: Y + A, normal/position in RGB files (Blender textures); compositing: Z, "
+        "A, P.*, N.* in one file (Nuke); multilayer: one part per map (Blender multilayer)",
     )
     out.add_argument(
         "--compression",
         choices=tuple(exr.COMPRESSIONS),
-        default="zip",
-        help="EXR compression (default zip)",
+        default=exr.DEFAULT_COMPRESSION,
+        help=f"EXR compression (default {exr.DEFAULT_COMPRESSION}; zstd needs OpenEXR >= 3.5 "
+        "and htj2k >= 3.4 to read: not Blender 5.0; docs/exr-codecs.md)",
+    )
+    out.add_argument(
+        "--data-window",
+        choices=exr.DATA_WINDOWS,
+        default="full",
+        help="EXR pixels stored: full grid, or the mask's bounding box (default full)",
     )
     out.add_argument(
         "--mesh-format",
-        choices=mesh.FORMATS,
         default="glb",
-        help="glb: surface + control net + net lines + landmarks; ply/obj: surface",
+        metavar="LIST",
+        help=f"comma list of {', '.join(mesh.FORMATS)}: glb, a scene of the surface, control "
+        "net, net lines and landmarks; ply, obj: the surface (default glb)",
     )
     out.add_argument(
         "--mesh-grid",
@@ -361,6 +370,7 @@ def _fit(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         layout=args.layout,
         compression=args.compression,
+        data_window=args.data_window,
         mesh_format=args.mesh_format,
         mesh_grid=GridSpec(*args.mesh_grid),
     )
@@ -427,7 +437,7 @@ def _landmarks(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     faces = sample_faces()
-    options = OutputOptions(channels=("depth", "mask", "normal"))
+    options = OutputOptions(channels="all", mesh_format=mesh.FORMATS)
     summary = run(
         faces_from_array(list(faces.values()), list(faces)),
         args.output,

@@ -85,7 +85,7 @@ def test_demo_mesh_and_preview(demo_dir):
     assert len(scene.geometry["surface"].faces) > 1000
     assert len(scene.geometry["landmarks"].vertices) == 468
     with Image.open(demo_dir / "astronaut.png") as png:
-        assert png.format == "PNG" and png.size == (1100, 500)
+        assert png.format == "PNG" and png.size == (1500, 500)  # Fig. 2, Fig. 3, depth
         assert np.asarray(png.convert("L")).std() > 10  # not a blank picture
 
 
