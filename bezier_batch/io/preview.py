@@ -15,7 +15,8 @@ Panels, each ``PANEL_PIXELS`` square, side by side in one PNG (``render``):
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,24 +81,23 @@ def render(
         raise ValueError(f"unknown panels {bad or list(panels)}: choose from {', '.join(PANELS)}")
     if "photo" in panels and photo is None:
         raise ValueError("the photo panel needs the photograph: pass photo=Photo(image, landmarks)")
-    plt = _pyplot()
-    fig = plt.figure(figsize=(PANEL_INCHES * len(panels), PANEL_INCHES), dpi=DPI)
-    inside = maps["mask"] > 0.5
-    position = np.where(inside[..., None], maps["position"], np.nan)
-    for index, panel in enumerate(panels, start=1):
-        three_d = {"projection": "3d"} if panel in ("landmarks", "surface") else {}
-        ax = fig.add_subplot(1, len(panels), index, **three_d)
-        if panel == "photo":
-            _draw_photo(ax, photo, position, landmarks, net_every)
-        elif panel == "landmarks":
-            _draw_landmarks(ax, landmarks)
-        elif panel == "surface":
-            _draw_surface(ax, position, maps["normal"], landmarks, net_every)
-        else:
-            _draw_depth(fig, ax, np.where(inside, maps["depth"], np.nan), depth_label)
-    if title:
-        fig.suptitle(title)
-    return _png(fig)
+    with _figure(len(panels)) as fig:
+        inside = maps["mask"] > 0.5
+        position = np.where(inside[..., None], maps["position"], np.nan)
+        for index, panel in enumerate(panels, start=1):
+            three_d = {"projection": "3d"} if panel in ("landmarks", "surface") else {}
+            ax = fig.add_subplot(1, len(panels), index, **three_d)
+            if panel == "photo":
+                _draw_photo(ax, photo, position, landmarks, net_every)
+            elif panel == "landmarks":
+                _draw_landmarks(ax, landmarks)
+            elif panel == "surface":
+                _draw_surface(ax, position, maps["normal"], landmarks, net_every)
+            else:
+                _draw_depth(fig, ax, np.where(inside, maps["depth"], np.nan), depth_label)
+        if title:
+            fig.suptitle(title)
+        return _png(fig)
 
 
 def write(
@@ -128,25 +128,27 @@ def render_mesh(path: str | Path, title: str | None = None) -> bytes:
     surface = loaded.geometry.get("surface", surfaces[0])
     triangles = surface.triangles
     shade = np.clip(surface.face_normals @ LIGHT, 0.0, 1.0)
-    plt = _pyplot()
-    fig = plt.figure(figsize=(PANEL_INCHES, PANEL_INCHES), dpi=DPI)
-    ax = fig.add_subplot(projection="3d")
-    ax.computed_zorder = False  # the net lines over the surface
-    colours = plt.get_cmap("bone")(0.25 + 0.7 * shade)
-    ax.add_collection3d(
-        Poly3DCollection(triangles, facecolors=colours, edgecolors=colours, linewidths=0.2)
-    )
-    drawn = [surface.vertices]
-    for name, colour, width in (("net_lines", "tab:blue", 0.6), ("control_net", "tab:orange", 0.8)):
-        lines = loaded.geometry.get(name)
-        if lines is not None:
-            pairs = np.asarray(lines.vertices).reshape(-1, 2, 3)  # glTF LINES: vertex pairs
-            ax.add_collection3d(Line3DCollection(pairs, colors=colour, linewidths=width))
-            drawn.append(lines.vertices)
-    _frame(ax, np.concatenate(drawn))
-    if title:
-        ax.set_title(title)
-    return _png(fig)
+    with _figure(1) as fig:
+        ax = fig.add_subplot(projection="3d")
+        ax.computed_zorder = False  # the net lines over the surface
+        colours = _pyplot().get_cmap("bone")(0.25 + 0.7 * shade)
+        ax.add_collection3d(
+            Poly3DCollection(triangles, facecolors=colours, edgecolors=colours, linewidths=0.2)
+        )
+        drawn = [surface.vertices]
+        for name, colour, width in (
+            ("net_lines", "tab:blue", 0.6),
+            ("control_net", "tab:orange", 0.8),
+        ):
+            lines = loaded.geometry.get(name)
+            if lines is not None:
+                pairs = np.asarray(lines.vertices).reshape(-1, 2, 3)  # glTF LINES: vertex pairs
+                ax.add_collection3d(Line3DCollection(pairs, colors=colour, linewidths=width))
+                drawn.append(lines.vertices)
+        _frame(ax, np.concatenate(drawn))
+        if title:
+            ax.set_title(title)
+        return _png(fig)
 
 
 def contact_sheet(
@@ -285,8 +287,18 @@ def _pyplot():
     return plt
 
 
+@contextmanager
+def _figure(panels: int) -> Iterator:
+    """A matplotlib figure ``panels`` panels wide, closed however its drawing ends."""
+    plt = _pyplot()
+    fig = plt.figure(figsize=(PANEL_INCHES * panels, PANEL_INCHES), dpi=DPI)
+    try:
+        yield fig
+    finally:
+        plt.close(fig)
+
+
 def _png(fig) -> bytes:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
-    _pyplot().close(fig)
     return buffer.getvalue()
