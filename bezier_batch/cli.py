@@ -274,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("inputs", nargs="+", metavar="INPUT", help="landmark files or directories")
     fit.add_argument("-o", "--output", type=Path, required=True, help="output directory")
     fit.add_argument("--strict", action="store_true", help="exit 1 if any face failed")
+    fit.add_argument(
+        "--images",
+        type=Path,
+        metavar="DIR",
+        help="photographs, for previews that draw the landmarks over them (the paper's Fig. 1); "
+        "default: the paths kept in the landmark files",
+    )
     _add_fit_options(fit)
 
     synth = commands.add_parser(
@@ -375,7 +382,7 @@ def _fit(args: argparse.Namespace) -> int:
         mesh_grid=GridSpec(*args.mesh_grid),
     )
     summary = run(
-        faces_from_files(args.inputs),
+        faces_from_files(args.inputs, args.images),
         args.output,
         config,
         options,

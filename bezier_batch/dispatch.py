@@ -33,8 +33,9 @@ from .api import fit
 from .backends import Backend, get_backend
 from .config import CHANNELS, ConfigError, FitConfig
 from .io import atomic, manifest
-from .io.landmarks import LandmarkFileError, expand, read
-from .io.outputs import FaceOutput, OutputOptions, write_face
+from .io.landmarks import LandmarkFileError, expand, image_paths, read
+from .io.outputs import FaceOutput, OutputOptions, write_contact_sheet, write_face
+from .io.preview import Photo
 from .params import FaceError, check_face
 
 WRITE_ATTEMPTS = 3
@@ -47,11 +48,13 @@ class DiskFullError(OSError):
 
 @dataclass(frozen=True)
 class Face:
-    """One face to process: ``landmarks`` (L, 3), or ``problem`` when it could not be read."""
+    """One face to process: ``landmarks`` (L, 3) as given (MediaPipe's normalised image
+    coordinates), or ``problem`` when it could not be read; ``photo`` its photograph, if known."""
 
     id: str
     landmarks: np.ndarray | None = None
     problem: str | None = None
+    photo: Path | None = None
 
 
 @dataclass
@@ -71,10 +74,13 @@ class Summary:
         return self.ok + self.failed + self.skipped
 
 
-def faces_from_files(inputs: Iterable[str | Path]) -> Iterator[Face]:
+def faces_from_files(
+    inputs: Iterable[str | Path], images: str | Path | None = None
+) -> Iterator[Face]:
     """Faces of landmark files and directories, one file at a time (``.npy`` memory-mapped).
     An unreadable file yields one failed Face named after it; so does each image in which the
-    landmark extraction found no face."""
+    landmark extraction found no face. Photographs (for the preview's Fig. 1) come from the
+    ``images`` folder, else from the paths kept in the landmark files."""
     for path in expand(list(inputs)):
         try:
             batch = read(path)
@@ -83,8 +89,9 @@ def faces_from_files(inputs: Iterable[str | Path]) -> Iterator[Face]:
             continue
         for face_id, reason in batch.skipped.items():
             yield Face(face_id, problem=reason)
-        for face_id, landmarks in zip(batch.ids, batch.landmarks, strict=True):
-            yield Face(face_id, np.asarray(landmarks, np.float64))
+        photos = image_paths(batch, images)
+        for face_id, landmarks, photo in zip(batch.ids, batch.landmarks, photos, strict=True):
+            yield Face(face_id, np.asarray(landmarks, np.float64), photo=photo)
 
 
 def faces_from_array(
@@ -210,6 +217,8 @@ def run(
                     summary.failed += 1
             bar.update(summary)
     bar.close(summary)
+    if "preview" in options.outputs:
+        write_contact_sheet(directory, manifest.latest(directory).values())
     summary.seconds = time.perf_counter() - started
     if pipeline.disk_full is not None:
         raise pipeline.disk_full
@@ -330,10 +339,10 @@ class _Pipeline:
             reason = f"backend {engine.name} failed: {exc}"
             self.out.put({"id": batch[0].id, "status": "failed", "reason": reason})
             return
-        for index, face_id in enumerate(result.ids):
+        for index, face in enumerate(batch):
             metrics = result.metrics(index)
             maps = {k: {c: m[index] for c, m in ms.items()} for k, ms in evaluated.items()}
-            self.jobs.put((_face_output(result, index, face_id, metrics, maps), metrics))
+            self.jobs.put((_face_output(result, index, face, metrics, maps), metrics))
 
     def _write(self) -> None:
         while (job := self.jobs.get()) is not None:
@@ -361,15 +370,16 @@ class _Pipeline:
         return None
 
 
-def _face_output(result, index: int, face_id: str, metrics: dict, maps: dict) -> FaceOutput:
+def _face_output(result, index: int, face: Face, metrics: dict, maps: dict) -> FaceOutput:
     return FaceOutput(
-        id=face_id,
-        stem=safe_name(face_id),
+        id=face.id,
+        stem=safe_name(face.id),
         maps=maps,
         nets=result.nets.nets[index],
         landmarks=result.points[index],
+        photo=Photo(face.photo, face.landmarks) if face.photo is not None else None,
         attributes={
-            "face_id": face_id,
+            "face_id": face.id,
             "config": result.config.to_dict(),
             "metrics": metrics,
             "software": f"bezier-batch {__version__}",

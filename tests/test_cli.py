@@ -182,3 +182,21 @@ def test_help_teaches():
     assert done.returncode == 0
     for text in ("--patches", "--blend", "examples:", "manifest", "--strict", "canonical"):
         assert text in done.stdout
+
+
+def test_images_put_the_photograph_in_the_preview_and_a_contact_sheet_is_written(
+    tmp_path, real_face
+):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    gradient = np.linspace(0, 255, 512 * 512 * 3).reshape(512, 512, 3).astype(np.uint8)
+    Image.fromarray(gradient).save(photos / "astronaut.png")
+    np.save(tmp_path / "astronaut.npy", real_face)
+    np.save(tmp_path / "other.npy", real_face * 1.02)
+    out = tmp_path / "out"
+    args = ["fit", str(tmp_path / "astronaut.npy"), str(tmp_path / "other.npy"), "-o", str(out)]
+    assert main([*args, "--images", str(photos), "--outputs", "preview", "-q"]) == 0
+    with Image.open(out / "astronaut.png") as with_photo, Image.open(out / "other.png") as plain:
+        assert with_photo.size[0] > plain.size[0]  # the extra Fig. 1 panel
+    with Image.open(out / "contact_sheet.png") as sheet:
+        assert sheet.size[0] > 0 and np.asarray(sheet.convert("L")).std() > 10
