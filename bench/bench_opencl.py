@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import time
 from pathlib import Path
 
@@ -29,6 +30,17 @@ def run(landmarks, config, backend, grid, channels) -> float:
     start = time.perf_counter()
     bb.fit(landmarks, config, backend=backend).evaluate(grid, channels)
     return time.perf_counter() - start
+
+
+def commit() -> str:
+    """The checkout's commit (the reference's speed changes with it), or 'unknown'."""
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+            cwd=Path(__file__).parent,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def best_of(repeat: int, fn, *args) -> float:
@@ -96,6 +108,7 @@ def main() -> None:
             "what": f"bb.fit + FitResult.evaluate of {args.faces} synthetic faces at "
             f"{args.grid}^2, default FitConfig per param; OpenCL best of {args.repeat} after a "
             "warm-up, NumPy reference once, same process",
+            "commit": commit(),
             "host": {
                 "machine": platform.machine(),
                 "cpus": os.cpu_count(),
