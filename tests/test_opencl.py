@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -164,7 +165,29 @@ def test_programs_built_once_per_context(cl_backend, faces):
     options = next(k for k in built if k[0] is cl_backend.context and k[1] == "fit.cl")[2]
     program = ob.program(cl_backend._cl, cl_backend.context, cl_backend.device, "fit.cl", options)
     assert program is built[(cl_backend.context, "fit.cl", options)]
-    assert set(program.kernels) == {"fit_patches", "apply_operator"}
+    assert set(program.local) == {"fit_patches", "apply_operator"}
+    handles = dict(cl_backend._kernels)
+    bb.fit(faces, config, backend=cl_backend)
+    assert all(cl_backend._kernels[k] is v for k, v in handles.items())  # kernel handles kept
+
+
+def test_backends_on_one_device_run_in_parallel_threads(cl_backend, faces):
+    """As the dispatcher's workers do: one backend per thread, sharing context and programs."""
+    config = bb.FitConfig(patches=(3, 3))
+    grid = bb.GridSpec(64)
+    expected = bb.fit(faces, config, backend=cl_backend)
+    expected_maps = cl_backend.evaluate(expected.nets, grid, ALL)
+    backends = [ob.OpenCLBackend(cl_backend.name) for _ in range(3)]
+
+    def work(backend):
+        result = bb.fit(faces, config, backend=backend)
+        return result.nets.nets, backend.evaluate(result.nets, grid, ALL)
+
+    with ThreadPoolExecutor(len(backends)) as pool:
+        for _ in range(2):  # each backend in one thread at a time
+            for nets, maps in pool.map(work, backends):
+                np.testing.assert_array_equal(nets, expected.nets.nets)
+                np.testing.assert_array_equal(maps, expected_maps)
 
 
 def test_chunks_reuse_buffers_and_agree(cl_backend, faces):

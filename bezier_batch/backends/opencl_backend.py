@@ -129,21 +129,19 @@ def select_device(cl, spec: str | None):
 
 @dataclass
 class Program:
-    """A built program and its kernel handles, with each kernel's work-group size."""
+    """A built program with each kernel's work-group size (``local``: name -> size)."""
 
     program: object
-    kernels: dict
     local: dict
 
 
-_CONTEXTS: dict = {}  # device -> (context, queue)
+_CONTEXTS: dict = {}  # device -> context, shared by every backend on the device
 _PROGRAMS: dict = {}  # (context, file, options) -> Program: built once per context
 
 
 def _context(cl, device):
     if device not in _CONTEXTS:
-        context = cl.Context([device])
-        _CONTEXTS[device] = (context, cl.CommandQueue(context, device))
+        _CONTEXTS[device] = cl.Context([device])
     return _CONTEXTS[device]
 
 
@@ -155,13 +153,13 @@ def program(cl, context, device, file: str, options: tuple[str, ...]) -> Program
         built = cl.Program(context, (folder / file).read_text()).build(
             options=[f"-I{folder}", *options]
         )
-        kernels = {k.function_name: k for k in built.all_kernels()}
         info = cl.kernel_work_group_info.WORK_GROUP_SIZE
         local = {
-            name: 1 << (min(LOCAL_SIZE, k.get_work_group_info(info, device)).bit_length() - 1)
-            for name, k in kernels.items()
+            k.function_name: 1
+            << (min(LOCAL_SIZE, k.get_work_group_info(info, device)).bit_length() - 1)
+            for k in built.all_kernels()
         }
-        _PROGRAMS[key] = Program(built, kernels, local)
+        _PROGRAMS[key] = Program(built, local)
     return _PROGRAMS[key]
 
 
@@ -201,6 +199,9 @@ class OpenCLBackend:
 
     ``device``: ``<platform substring>[:<index>]`` or None; ``fp64``: None uses float64 where
     the device has it, False forces the float32 path; ``chunk_bytes``: device memory per chunk.
+    Backends on one device share its context and built programs; each has its own queue,
+    kernel handles and buffers, so several can run in parallel threads (one instance is not
+    thread-safe).
     """
 
     def __init__(self, device: str | None = None, *, fp64: bool | None = None,
@@ -212,9 +213,11 @@ class OpenCLBackend:
             raise BackendUnavailable(f"{self.device.name} has no cl_khr_fp64 (float64)")
         self.fp64 = has_fp64 if fp64 is None else fp64
         self.real = np.float64 if self.fp64 else np.float32
-        self.context, self.queue = _context(cl, self.device)
+        self.context = _context(cl, self.device)
+        self.queue = cl.CommandQueue(self.context, self.device)
         self.chunk_bytes = chunk_bytes
         self._buffers: dict = {}
+        self._kernels: dict = {}  # (program, name) -> kernel handle
 
     # -- device plumbing ---------------------------------------------------------------------
 
@@ -245,7 +248,10 @@ class OpenCLBackend:
         local = (prog.local[name],) + (1,) * (len(shape) - 1)
         padded = (-(-shape[0] // local[0]) * local[0],) + tuple(shape[1:])
         args = [np.int32(a) if isinstance(a, int) else a for a in args]
-        prog.kernels[name](self.queue, padded, local, *args)
+        key = (id(prog), name)  # programs live as long as the process
+        if key not in self._kernels:
+            self._kernels[key] = self._cl.Kernel(prog.program, name)
+        self._kernels[key](self.queue, padded, local, *args)
 
     def _chunk(self, per_face: int) -> int:
         return max(1, self.chunk_bytes // max(per_face, 1))
