@@ -19,7 +19,7 @@ typedef float real;
 
 /* Bernstein basis of degree n at t by de Casteljau's recurrence: b[0..n]. */
 #define DEFINE_BERNSTEIN(T)                                                    \
-    inline void bernstein_##T(const int n, const T t, T *b)                    \
+    void bernstein_##T(const int n, const T t, T *b)                           \
     {                                                                          \
         const T s = (T)1 - t;                                                  \
         b[0] = (T)1;                                                           \

@@ -7,7 +7,7 @@
 #define MAX_COVER 4  /* windows covering a point along one axis: overlap <= 1 gives at most 4 */
 
 /* One factor a(s) of the blend weight; the caller keeps s inside [0, 1]. */
-inline real blend_factor(const real s, const real sigma)
+real blend_factor(const real s, const real sigma)
 {
 #ifdef BLEND_GAUSSIAN
     const real d = s - (real)0.5;
@@ -20,7 +20,7 @@ inline real blend_factor(const real s, const real sigma)
 
 /* The windows covering x along one axis: n of `patches` windows (lo, hi) at windows[4 p + at],
  * with their index and local coordinate. */
-inline int covering(const real x, const int patches, const int stride,
+int covering(const real x, const int patches, const int stride,
                     __global const real *windows, int index[MAX_COVER], real coord[MAX_COVER])
 {
     int n = 0;

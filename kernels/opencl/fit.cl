@@ -6,7 +6,7 @@
 #define PACK(r, c) ((r) * ((r) + 1) / 2 + (c)) /* element (r, c), c <= r, row-major */
 
 /* Cholesky factor L (L L^T = a) of the packed SPD matrix a, in place. */
-inline void cholesky(real *a)
+void cholesky(real *a)
 {
     for (int j = 0; j < NC; ++j) {
         real d = a[PACK(j, j)];
@@ -24,7 +24,7 @@ inline void cholesky(real *a)
 }
 
 /* Solve L L^T x = b for three right-hand sides b (NC, 3), in place. */
-inline void cholesky_solve(const real *l, real x[NC][3])
+void cholesky_solve(const real *l, real x[NC][3])
 {
     for (int i = 0; i < NC; ++i)
         for (int d = 0; d < 3; ++d) {
@@ -50,7 +50,7 @@ typedef double sum_t;                       /* an accumulator */
 /* Without float64, sums are double-float pairs (hi + lo): error-free products and sums keep the
  * assembled system and the refinement's residual accurate to about float32 epsilon squared. */
 typedef float2 sum_t;
-inline float2 sum_add(const float2 acc, const float a, const float b)
+float2 sum_add(const float2 acc, const float a, const float b)
 {
 #pragma OPENCL FP_CONTRACT OFF
     const float p = a * b, pe = fma(a, b, -p);
@@ -66,7 +66,7 @@ inline float2 sum_add(const float2 acc, const float a, const float b)
 #define COND_ITERATIONS 12  /* power and inverse iterations of the condition estimate */
 
 /* y = L L^T x for the packed lower-triangular L. */
-inline void factor_multiply(const real *l, const real *x, real *y)
+void factor_multiply(const real *l, const real *x, real *y)
 {
     real t[NC];
     for (int i = 0; i < NC; ++i) {
@@ -84,7 +84,7 @@ inline void factor_multiply(const real *l, const real *x, real *y)
 }
 
 /* Solve L L^T x = b for one right-hand side, in place. */
-inline void cholesky_solve1(const real *l, real *x)
+void cholesky_solve1(const real *l, real *x)
 {
     for (int i = 0; i < NC; ++i) {
         real y = x[i];
@@ -102,7 +102,7 @@ inline void cholesky_solve1(const real *l, real *x)
 
 /* Estimate of the 2-norm condition number of A = L L^T: Rayleigh quotients of COND_ITERATIONS
  * power iterations on A and on A^-1, so 0 < estimate <= cond(A). */
-inline real condition_estimate(const real *l)
+real condition_estimate(const real *l)
 {
     real x[NC], z[NC], y[NC], w[NC];
     for (int c = 0; c < NC; ++c)
