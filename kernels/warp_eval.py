@@ -19,6 +19,8 @@ wp.set_module_options({"enable_backward": False})
 
 #: what ``evaluate_grid_<mode>`` computes: the mask only, depth, positions, positions + normals.
 MODES = {"mask": 0, "depth": 1, "position": 2, "normal": 3}
+#: most patch columns (or rows) that cover one grid column: windows span at most 3 cells
+MAX_SLOTS = 4
 
 
 @wp.kernel
@@ -59,10 +61,12 @@ def blend_weight(s: float, blend: int, sigma: float) -> float:
 def eval_kernels(p: int, q: int) -> SimpleNamespace:
     """Kernels for degree (p, q), compiled once per process in one module:
     ``blend_rows_depth``, ``blend_rows``, ``blend_rows_derivative``, ``evaluate_grid_<mode>``
-    for each of MODES, ``evaluate_points`` and ``measure_landmarks``."""
+    for each of MODES, ``evaluate_points``, ``measure_landmarks``; and the table types
+    ``Coeffs`` (p + 1 floats) and ``CoeffsXYZ`` ((p + 1) x 3)."""
     P, Q = p + 1, q + 1
-    RowZ = wp.types.vector(length=P, dtype=float)
-    RowXYZ = wp.types.matrix(shape=(P, 3), dtype=float)
+    Coeffs = wp.types.vector(length=P, dtype=float)
+    CoeffsXYZ = wp.types.matrix(shape=(P, 3), dtype=float)
+    SlotCoeffs = wp.types.matrix(shape=(MAX_SLOTS, P), dtype=float)
     module = f"bezier_batch_warp_eval_p{p}_q{q}"
     wp.set_module_options({"enable_backward": False}, module=module)
 
@@ -72,18 +76,18 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
         row_patch: wp.array2d(dtype=wp.int32),
         row_v: wp.array3d(dtype=float),
         cols: int,
-        out_rows: wp.array(dtype=float),
+        out_rows: wp.array(dtype=Coeffs),
     ):
-        """z row coefficients (F, H, cols, P) = sum_e sum_j row_v[e, j, i] z[f, r_e cols + c, :, j]:
-        nets (F, K, C), row_patch (E, H) patch row r_e or -1, row_v (E, Q, H); thread per
-        (f, i, c)."""
+        """z row coefficients (F, H, cols) of Coeffs: sum_e sum_j row_v[e, j, i] z[f, r_e cols + c,
+        :, j] with nets (F, K, C), row_patch (E, H) patch row r_e or -1, row_v (E, Q, H); thread
+        per (f, i, c)."""
         tid = wp.tid()
         c = tid % cols
         fi = tid // cols
         height = row_patch.shape[1]
         i = fi % height
         f = fi // height
-        acc = RowZ()
+        acc = Coeffs()
         for e in range(row_patch.shape[0]):
             r = row_patch[e, i]
             if r >= 0:
@@ -92,8 +96,7 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
                     b = row_v[e, jj, i]
                     for ii in range(P):
                         acc[ii] += b * nets[f, k, ii * Q + jj][2]
-        for ii in range(P):
-            out_rows[tid * P + ii] = acc[ii]
+        out_rows[tid] = acc
 
     def rows_kernel(derivative: bool):
         @wp.kernel(name="blend_rows_derivative" if derivative else "blend_rows", module=module)
@@ -103,19 +106,19 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
             row_v: wp.array3d(dtype=float),
             row_dv: wp.array3d(dtype=float),
             cols: int,
-            out_rows: wp.array(dtype=wp.vec3),
-            out_drows: wp.array(dtype=wp.vec3),
+            out_rows: wp.array(dtype=CoeffsXYZ),
+            out_drows: wp.array(dtype=CoeffsXYZ),
         ):
-            """xyz row coefficients (F, H, cols, P) as in blend_rows_depth; the derivative
-            variant also writes their v-derivatives from row_dv (E, Q, H)."""
+            """xyz row coefficients (F, H, cols) of CoeffsXYZ as in blend_rows_depth; the
+            derivative variant also writes their v-derivatives from row_dv (E, Q, H)."""
             tid = wp.tid()
             c = tid % cols
             fi = tid // cols
             height = row_patch.shape[1]
             i = fi % height
             f = fi // height
-            acc = RowXYZ()
-            dacc = RowXYZ()
+            acc = CoeffsXYZ()
+            dacc = CoeffsXYZ()
             for e in range(row_patch.shape[0]):
                 r = row_patch[e, i]
                 if r >= 0:
@@ -131,31 +134,32 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
                                 acc[ii, d] += b * x[d]
                                 if wp.static(derivative):
                                     dacc[ii, d] += db * x[d]
-            for ii in range(P):
-                out_rows[tid * P + ii] = acc[ii]
-                if wp.static(derivative):
-                    out_drows[tid * P + ii] = dacc[ii]
+            out_rows[tid] = acc
+            if wp.static(derivative):
+                out_drows[tid] = dacc
 
         return blend_rows
 
     def grid_kernel(mode: int):
         @wp.kernel(name=f"evaluate_grid_{mode}", module=module)
         def evaluate_grid(
-            rows_depth: wp.array(dtype=float),
-            rows: wp.array(dtype=wp.vec3),
-            drows: wp.array(dtype=wp.vec3),
-            col_patch: wp.array2d(dtype=wp.int32),
-            col_u: wp.array(dtype=float),
-            col_du: wp.array(dtype=float),
+            rows_depth: wp.array(dtype=Coeffs),
+            rows: wp.array(dtype=CoeffsXYZ),
+            drows: wp.array(dtype=CoeffsXYZ),
+            col_patch: wp.array(dtype=wp.int32),
+            col_u: wp.array(dtype=Coeffs),
+            col_du: wp.array(dtype=Coeffs),
             col_alpha: wp.array(dtype=float),
             row_beta: wp.array(dtype=float),
             u_axis: wp.array(dtype=float),
-            crossings: wp.array3d(dtype=float),
-            crossing_count: wp.array2d(dtype=wp.int32),
+            crossings: wp.array(dtype=float),
+            crossing_count: wp.array(dtype=wp.int32),
+            outlines: int,
             face0: int,
             height: int,
             cols: int,
             span: int,
+            rows_per_thread: int,
             channels: int,
             at_depth: int,
             at_position: int,
@@ -165,79 +169,85 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
         ):
             """Maps (F, H, W, channels), flat, channel slots at_* (-1 = absent).
 
-            rows* (F, H, cols, P) from blend_rows*, col_patch (E, W) patch column or -1,
-            col_u / col_du (E, P, W) flat, col_alpha A'/A (W,), row_beta B'/B (H,), u_axis
-            (W,); crossings (O, H, B) and crossing_count (O, H) of the outlines (O = 1: shared,
-            else face face0 + f). Thread per (f, i, t) for columns j = t, t + T, ... (T threads a
-            row, each with ``span`` columns): contiguous with T = 1 (CPU), coalesced on a GPU.
+            rows* (F, H, cols) from blend_rows*; col_patch (E, W) patch column or -1 and
+            col_u / col_du (E, W) of Coeffs, flat, E <= MAX_SLOTS; col_alpha A'/A (W,),
+            row_beta B'/B (H,), u_axis (W,); crossings (O, H, B) and crossing_count (O, H),
+            flat, of the ``outlines`` O outlines (1: shared, else face face0 + f). Thread per
+            (f, group of ``rows_per_thread`` rows, t) for columns j = t, t + T, ... (T threads a
+            row, each with ``span`` columns): whole rows with T = 1 on the CPU; one column
+            of several rows on a GPU, coalesced, with the column's tables loaded once.
             """
             tid = wp.tid()
-            width = col_patch.shape[1]
+            width = u_axis.shape[0]
+            slots = col_patch.shape[0] // width
             per_row = (width + span - 1) // span
+            groups = (height + rows_per_thread - 1) // rows_per_thread
             jt = tid % per_row
-            fi = tid // per_row
-            i = fi % height
-            f = fi // height
-            base = fi * cols * P
-            outline = 0
-            if crossings.shape[0] > 1:
+            fg = tid // per_row
+            f = fg // groups
+            i0 = (fg % groups) * rows_per_thread
+            i1 = wp.min(i0 + rows_per_thread, height)
+            outline = int(0)  # noqa: UP018 (a dynamic variable)
+            if outlines > 1:
                 outline = face0 + f
-            beta = float(0.0)  # noqa: UP018 (a dynamic variable)
-            if wp.static(mode == 3):
-                beta = row_beta[i]
-            ncross = int(0)  # noqa: UP018 (a dynamic variable)
-            if at_mask >= 0:
-                ncross = crossing_count[outline, i]
+            stride = crossings.shape[0] // (outlines * height)
             for j in range(jt, width, per_row):
-                at = (fi * width + j) * channels
-                if wp.static(mode == 1):
-                    z = float(0.0)  # noqa: UP018 (a dynamic variable)
-                    for e in range(col_patch.shape[0]):
-                        c = col_patch[e, j]
-                        if c >= 0:
-                            rb = base + c * P
-                            cb = e * P * width + j
-                            for ii in range(P):
-                                z += col_u[cb + ii * width] * rows_depth[rb + ii]
-                    out_maps[at + at_depth] = z
-                if wp.static(mode >= 2):
-                    value = wp.vec3()
-                    d_u = wp.vec3()
-                    d_v = wp.vec3()
-                    for e in range(col_patch.shape[0]):
-                        c = col_patch[e, j]
-                        if c >= 0:
-                            rb = base + c * P
-                            cb = e * P * width + j
-                            for ii in range(P):
-                                cu = col_u[cb + ii * width]
-                                value += cu * rows[rb + ii]
+                # the column's covering patches and tables, for every row of the thread
+                patch = wp.vec4i(-1)
+                u = SlotCoeffs()
+                du = SlotCoeffs()
+                for e in range(wp.static(MAX_SLOTS)):
+                    if e < slots:
+                        patch[e] = col_patch[e * width + j]
+                        u[e] = col_u[e * width + j]
+                        if wp.static(mode == 3):
+                            du[e] = col_du[e * width + j]
+                alpha = float(0.0)  # noqa: UP018 (a dynamic variable)
+                if wp.static(mode == 3):
+                    alpha = col_alpha[j]
+                for i in range(i0, i1):
+                    fi = f * height + i
+                    at = (fi * width + j) * channels
+                    if wp.static(mode == 1):
+                        acc = Coeffs()  # p + 1 independent partial sums
+                        for e in range(wp.static(MAX_SLOTS)):
+                            if patch[e] >= 0:
+                                acc += wp.cw_mul(u[e], rows_depth[fi * cols + patch[e]])
+                        out_maps[at + at_depth] = wp.dot(acc, Coeffs(1.0))
+                    if wp.static(mode >= 2):
+                        value = wp.vec3()
+                        d_u = wp.vec3()
+                        d_v = wp.vec3()
+                        for e in range(wp.static(MAX_SLOTS)):
+                            if patch[e] >= 0:
+                                row = rows[fi * cols + patch[e]]
+                                value += u[e] * row
                                 if wp.static(mode == 3):
-                                    d_u += col_du[cb + ii * width] * rows[rb + ii]
-                                    d_v += cu * drows[rb + ii]
-                    if at_depth >= 0:
-                        out_maps[at + at_depth] = value[2]
-                    if at_position >= 0:
-                        out_maps[at + at_position] = value[0]
-                        out_maps[at + at_position + 1] = value[1]
-                        out_maps[at + at_position + 2] = value[2]
-                    if wp.static(mode == 3):
-                        normal = wp.cross(d_u - value * col_alpha[j], d_v - value * beta)
-                        length = wp.length(normal)
-                        if length > 0.0:
-                            normal = normal / length
-                        else:
-                            normal = wp.vec3(0.0, 0.0, 1.0)
-                        out_maps[at + at_normal] = normal[0]
-                        out_maps[at + at_normal + 1] = normal[1]
-                        out_maps[at + at_normal + 2] = normal[2]
-                if at_mask >= 0:
-                    u = u_axis[j]
-                    inside = int(0)  # noqa: UP018 (a dynamic variable)
-                    for n in range(ncross):
-                        if u < crossings[outline, i, n]:
-                            inside = 1 - inside
-                    out_maps[at + at_mask] = float(inside)
+                                    d_u += du[e] * row
+                                    d_v += u[e] * drows[fi * cols + patch[e]]
+                        if at_depth >= 0:
+                            out_maps[at + at_depth] = value[2]
+                        if at_position >= 0:
+                            out_maps[at + at_position] = value[0]
+                            out_maps[at + at_position + 1] = value[1]
+                            out_maps[at + at_position + 2] = value[2]
+                        if wp.static(mode == 3):
+                            normal = wp.cross(d_u - value * alpha, d_v - value * row_beta[i])
+                            length = wp.length(normal)
+                            if length > 0.0:
+                                normal = normal / length
+                            else:
+                                normal = wp.vec3(0.0, 0.0, 1.0)
+                            out_maps[at + at_normal] = normal[0]
+                            out_maps[at + at_normal + 1] = normal[1]
+                            out_maps[at + at_normal + 2] = normal[2]
+                    if at_mask >= 0:
+                        line = outline * height + i
+                        inside = int(0)  # noqa: UP018 (a dynamic variable)
+                        for n in range(crossing_count[line]):
+                            if u_axis[j] < crossings[line * stride + n]:
+                                inside = 1 - inside
+                        out_maps[at + at_mask] = float(inside)
 
         return evaluate_grid
 
@@ -323,4 +333,5 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
     kernels["blend_rows_derivative"] = rows_kernel(True)
     kernels.update({f"evaluate_grid_{mode}": grid_kernel(mode) for mode in MODES.values()})
     kernels.update(evaluate_points=evaluate_points, measure_landmarks=measure_landmarks)
+    kernels.update(Coeffs=Coeffs, CoeffsXYZ=CoeffsXYZ)
     return SimpleNamespace(**kernels)

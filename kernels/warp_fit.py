@@ -65,7 +65,7 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
         """C(p, i) C(p, k) C(q, j) C(q, l): integer, exact as a float64 constant."""
         return math.comb(p, i) * math.comb(p, k) * math.comb(q, j) * math.comb(q, l)
 
-    @wp.func
+    @wp.func(module=module, inline=True)
     def multiply(chol: System, x: Coeffs) -> Coeffs:
         """L L^T x for the lower Cholesky factor ``chol`` (C, C)."""
         y = Coeffs()
@@ -82,22 +82,22 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
             z[i] = acc
         return z
 
-    @wp.func
-    def solve(chol: System, b: Coeffs) -> Coeffs:
-        """(L L^T)^-1 b for the lower Cholesky factor ``chol`` (C, C)."""
+    @wp.func(module=module, inline=True)
+    def solve(chol: System, inverse: Coeffs, b: Coeffs) -> Coeffs:
+        """(L L^T)^-1 b for the lower Cholesky factor ``chol`` (C, C), ``inverse`` 1 / diag L."""
         y = Coeffs()
         for i in range(C):
             acc = b[i]
             for k in range(i):
                 acc -= chol[i, k] * y[k]
-            y[i] = acc / chol[i, i]
+            y[i] = acc * inverse[i]
         x = Coeffs()
         for ii in range(C):
             i = C - 1 - ii
             acc = y[i]
             for k in range(i + 1, C):
                 acc -= chol[k, i] * x[k]
-            x[i] = acc / chol[i, i]
+            x[i] = acc * inverse[i]
         return x
 
     @wp.kernel(name="fit_patches", module=module)
@@ -116,9 +116,9 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
 
         uv (F, L) in [0, 1]^2, points (F, L) prepared, weights (F, L), windows (K,) u0 u1 v0 v1,
         penalty (C, C) = ridge I + smoothness D2^T D2. Writes nets (F, K, C), counts (F, K) and
-        the system's 2-norm condition number (F, K), estimated by ``iterations`` power and
-        inverse iterations (a lower bound). Gram entries come from moments of the landmarks in
-        the degree-2p x 2q Bernstein basis; all arithmetic in float64.
+        the system's 2-norm condition number (F, K), estimated by ``iterations`` inverse and
+        half as many power iterations (a lower bound). Gram entries come from moments of the
+        landmarks in the degree-2p x 2q Bernstein basis; all arithmetic in float64.
         """
         tid = wp.tid()
         faces = uv.shape[0]
@@ -187,32 +187,36 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
                         system[row, col] = (
                             factor * moments[(i + kk) * NT + j + ll] + n_ref * penalty[row, col]
                         )
-        # in-place lower Cholesky factor
+        # in-place lower Cholesky factor and the reciprocal of its diagonal
         tiny = wp.float64(1e-300)
+        inverse = Coeffs()
         for j in range(C):
             diag = system[j, j]
             for kk in range(j):
                 diag -= system[j, kk] * system[j, kk]
             diag = wp.sqrt(wp.max(diag, tiny))
             system[j, j] = diag
+            inverse[j] = one / diag
             for i in range(j + 1, C):
                 acc = system[i, j]
                 for kk in range(j):
                     acc -= system[i, kk] * system[j, kk]
-                system[i, j] = acc / diag
-        bx = Coeffs()
-        by = Coeffs()
-        bz = Coeffs()
-        for c in range(C):
-            bx[c] = rhs[c, 0]
-            by[c] = rhs[c, 1]
-            bz[c] = rhs[c, 2]
-        nx = solve(system, bx)
-        ny = solve(system, by)
-        nz = solve(system, bz)
-        for c in range(C):
-            out_nets[f, k, c] = wp.vec3(float(nx[c]), float(ny[c]), float(nz[c]))
-        # 2-norm condition number: power iteration on A, inverse iteration on A^-1
+                system[i, j] = acc * inverse[j]
+        # the three coordinates at once: L y = rhs, then L^T x = y
+        for i in range(C):
+            xyz = rhs[i]
+            for kk in range(i):
+                xyz -= system[i, kk] * rhs[kk]
+            rhs[i] = xyz * inverse[i]
+        for ii in range(C):
+            i = C - 1 - ii
+            xyz = rhs[i]
+            for kk in range(i + 1, C):
+                xyz -= system[kk, i] * rhs[kk]
+            xyz = xyz * inverse[i]
+            rhs[i] = xyz
+            out_nets[f, k, i] = wp.vec3(float(xyz[0]), float(xyz[1]), float(xyz[2]))
+        # 2-norm condition number: power iteration on A, inverse iteration on A^-1 (slower)
         top = Coeffs()
         low = Coeffs()
         for i in range(P):
@@ -222,11 +226,12 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
                 low[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(-0.5)
         top = wp.normalize(top)
         low = wp.normalize(low)
-        for _ in range(iterations):
+        for _ in range(iterations // 2 + 1):
             top = wp.normalize(multiply(system, top))
-            low = wp.normalize(solve(system, low))
+        for _ in range(iterations):
+            low = wp.normalize(solve(system, inverse, low))
         largest = wp.dot(top, multiply(system, top))
-        smallest = one / wp.dot(low, solve(system, low))
+        smallest = one / wp.dot(low, solve(system, inverse, low))
         out_counts[f, k] = count
         out_cond[f, k] = float(largest / smallest)
 

@@ -80,7 +80,10 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     whole = cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS))
     monkeypatch.setattr(warp_backend, "ROWS_BUDGET", 1)  # one face per launch
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
-    monkeypatch.setattr(cpu, "span", 4)  # the GPU's strided columns, 8 threads a row
+    monkeypatch.setattr(cpu, "span", 1)  # the GPU's threads: one column of 3 rows each
+    monkeypatch.setattr(cpu, "rows_per_thread", 3)
+    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+    monkeypatch.setattr(cpu, "span", 4)  # strided columns, several a thread
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
 
 

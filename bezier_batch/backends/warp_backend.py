@@ -14,7 +14,9 @@ vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float
 from __future__ import annotations
 
 import hashlib
+import os
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cache
 
@@ -26,10 +28,10 @@ from ..kernel_sources import load_module
 from ..reference import ControlNets
 from . import BackendUnavailable
 
-COND_ITERATIONS = 12  # power / inverse iterations of the condition-number estimate
+COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
 ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
-GPU_SPAN = 4  # pixels per GPU thread (strided, so a warp's stores stay coalesced)
+GPU_ROWS = 4  # rows per GPU evaluate thread (one column each: a warp's stores stay coalesced)
 
 
 def _warp():
@@ -88,8 +90,8 @@ class DeviceNets:
 class GridTables:
     """Separable column and row tables of one (config, grid) on the device (see warp_eval)."""
 
-    col_patch: object  # (E, W) int32
-    col_u: object  # (E, P, W) flat
+    col_patch: object  # (E, W) int32, flat
+    col_u: object  # (E, W) of Coeffs (P floats), flat
     col_du: object
     col_alpha: object  # (W,)
     row_patch: object  # (E, H) int32
@@ -160,7 +162,11 @@ class WarpBackend:
         self.device = self.wp.get_device(device)
         self.kernels_fit = load_module("warp_fit")
         self.kernels_eval = load_module("warp_eval")
-        self.span = None  # pixels per evaluate thread: a whole row on the CPU, GPU_SPAN on GPUs
+        # evaluate threads: whole rows on the CPU; one column of GPU_ROWS rows on GPUs
+        self.span = None
+        self.rows_per_thread = None
+        self.threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        self._pool = ThreadPoolExecutor(self.threads) if self.device.is_cpu else None
         self._nets: dict[int, tuple[weakref.ref, DeviceNets]] = {}
         self._tables: dict[tuple, GridTables] = {}
         self._operators: dict[tuple, SharedOperator] = {}
@@ -245,13 +251,25 @@ class WarpBackend:
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
         counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
         cond = wp.empty((faces, k), dtype=float, device=self.device)
-        wp.launch(
-            self.kernels_fit.fit_kernel(*config.degree),
-            dim=faces * k,
-            inputs=[uv, points, weights, windows, penalty, COND_ITERATIONS],
-            outputs=[nets, counts, cond],
-            device=self.device,
-        )
+        kernel = self.kernels_fit.fit_kernel(*config.degree)
+
+        def run(lo: int, hi: int) -> None:
+            wp.launch(
+                kernel,
+                dim=(hi - lo) * k,
+                inputs=[
+                    uv[lo:hi],
+                    points[lo:hi],
+                    weights[lo:hi],
+                    windows,
+                    penalty,
+                    COND_ITERATIONS,
+                ],
+                outputs=[nets[lo:hi], counts[lo:hi], cond[lo:hi]],
+                device=self.device,
+            )
+
+        self._split(kernel, faces, run)
         return DeviceNets(nets, counts, cond)
 
     def shared_operator(
@@ -286,13 +304,19 @@ class WarpBackend:
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
-        wp.launch(
-            self.kernels_fit.fit_shared,
-            dim=faces * k * c,
-            inputs=[shared.operator, shared.members, shared.member_count, points, k, c],
-            outputs=[nets],
-            device=self.device,
-        )
+        kernel = self.kernels_fit.fit_shared
+        inputs = [shared.operator, shared.members, shared.member_count]
+
+        def run(lo: int, hi: int) -> None:
+            wp.launch(
+                kernel,
+                dim=(hi - lo) * k * c,
+                inputs=[*inputs, points[lo:hi], k, c],
+                outputs=[nets[lo:hi]],
+                device=self.device,
+            )
+
+        self._split(kernel, faces, run)
         return DeviceNets(nets, None, None)
 
     def evaluate_arrays(
@@ -316,67 +340,90 @@ class WarpBackend:
             out = wp.empty((faces, height, width, depth), dtype=float, device=self.device)
         crossings, crossing_count = self._crossings(outline, tables, height)
         # rows: value (and v-derivative) coefficients per (face, row, patch column, i)
-        row_bytes = height * cols * pp * (4 if mode == 1 else 12 * (2 if mode == 3 else 1))
+        row_bytes = height * cols * pp * (4 if mode == 1 else 24 if mode == 3 else 12)
         chunk = min(
             faces, MAX_LAUNCH_ELEMENTS // (height * width * depth), ROWS_BUDGET // row_bytes
         )
         chunk = max(1, chunk)
-        span = self.span or (width if self.device.is_cpu else GPU_SPAN)
-        size = chunk * height * cols * pp
-        rows_depth = rows = drows = None
-        if mode == 1:
-            rows_depth = wp.empty(size, dtype=float, device=self.device)
-        elif mode >= 2:
-            rows = wp.empty(size, dtype=wp.vec3, device=self.device)
-            drows = wp.empty(size, dtype=wp.vec3, device=self.device) if mode == 3 else None
-        for f0 in range(0, faces, chunk):
-            n = min(chunk, faces - f0)
-            part = nets.nets[f0 : f0 + n]
-            row_dim = n * height * cols
-            if mode == 1:
+        span = self.span or (width if self.device.is_cpu else 1)
+        rows_per_thread = self.rows_per_thread or (1 if self.device.is_cpu else GPU_ROWS)
+        threads = ((height + rows_per_thread - 1) // rows_per_thread) * ((width + span - 1) // span)
+        if tables.col_patch.shape[0] > self.kernels_eval.MAX_SLOTS * width:
+            raise ValueError(f"more than {self.kernels_eval.MAX_SLOTS} patches cover a column")
+        grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
+        shared_inputs = [
+            tables.col_patch,
+            tables.col_u,
+            tables.col_du,
+            tables.col_alpha,
+            tables.row_beta,
+            tables.u_axis,
+            crossings.flatten(),
+            crossing_count.flatten(),
+            crossings.shape[0],
+        ]
+
+        def run(lo: int, hi: int) -> None:
+            scratch = {"size": 0}  # (n, H, cols) row coefficients, reused by later chunks
+            for f0 in range(lo, hi, chunk):
+                n = min(chunk, hi - f0)
+                size = n * height * cols
+                if scratch["size"] < size:
+                    scratch.update(size=size, rows_depth=None, rows=None, drows=None)
+                    if mode == 1:
+                        scratch["rows_depth"] = wp.empty(
+                            size, dtype=kernels.Coeffs, device=self.device
+                        )
+                    elif mode >= 2:
+                        scratch["rows"] = wp.empty(
+                            size, dtype=kernels.CoeffsXYZ, device=self.device
+                        )
+                    if mode == 3:
+                        scratch["drows"] = wp.empty(
+                            size, dtype=kernels.CoeffsXYZ, device=self.device
+                        )
+                rows_depth, rows, drows = scratch["rows_depth"], scratch["rows"], scratch["drows"]
+                part = nets.nets[f0 : f0 + n]
+                if mode == 1:
+                    wp.launch(
+                        kernels.blend_rows_depth,
+                        dim=size,
+                        inputs=[part, tables.row_patch, tables.row_v, cols],
+                        outputs=[rows_depth],
+                        device=self.device,
+                    )
+                elif mode >= 2:
+                    wp.launch(
+                        kernels.blend_rows_derivative if mode == 3 else kernels.blend_rows,
+                        dim=size,
+                        inputs=[part, tables.row_patch, tables.row_v, tables.row_dv, cols],
+                        outputs=[rows, drows],
+                        device=self.device,
+                    )
                 wp.launch(
-                    kernels.blend_rows_depth,
-                    dim=row_dim,
-                    inputs=[part, tables.row_patch, tables.row_v, cols],
-                    outputs=[rows_depth],
+                    grid_kernel,
+                    dim=n * threads,
+                    inputs=[
+                        rows_depth,
+                        rows,
+                        drows,
+                        *shared_inputs,
+                        f0,
+                        height,
+                        cols,
+                        span,
+                        rows_per_thread,
+                        depth,
+                        at["depth"],
+                        at["position"],
+                        at["normal"],
+                        at["mask"],
+                    ],
+                    outputs=[out[f0 : f0 + n].flatten()],
                     device=self.device,
                 )
-            elif mode >= 2:
-                wp.launch(
-                    kernels.blend_rows_derivative if mode == 3 else kernels.blend_rows,
-                    dim=row_dim,
-                    inputs=[part, tables.row_patch, tables.row_v, tables.row_dv, cols],
-                    outputs=[rows, drows],
-                    device=self.device,
-                )
-            wp.launch(
-                getattr(kernels, f"evaluate_grid_{mode}"),
-                dim=n * height * ((width + span - 1) // span),
-                inputs=[
-                    rows_depth,
-                    rows,
-                    drows,
-                    tables.col_patch,
-                    tables.col_u,
-                    tables.col_du,
-                    tables.col_alpha,
-                    tables.row_beta,
-                    tables.u_axis,
-                    crossings,
-                    crossing_count,
-                    f0,
-                    height,
-                    cols,
-                    span,
-                    depth,
-                    at["depth"],
-                    at["position"],
-                    at["normal"],
-                    at["mask"],
-                ],
-                outputs=[out[f0 : f0 + n].flatten()],
-                device=self.device,
-            )
+
+        self._split(grid_kernel, faces, run)
         return out
 
     def measure_arrays(self, nets, config: FitConfig, uv, points):
@@ -421,10 +468,14 @@ class WarpBackend:
             def put(a, dtype=float):
                 return wp.array(np.ascontiguousarray(a), dtype=dtype, device=self.device)
 
+            def coeffs(table):  # (E, P, W) -> (E * W) of Coeffs
+                return put(np.swapaxes(table, 1, 2).astype(np.float32), kernels.Coeffs).flatten()
+
+            kernels = self.kernels_eval.eval_kernels(p, q)
             self._tables[key] = GridTables(
-                put(col_patch, wp.int32),
-                put(col_u.astype(np.float32).ravel()),
-                put(col_du.astype(np.float32).ravel()),
+                put(col_patch.ravel(), wp.int32),
+                coeffs(col_u),
+                coeffs(col_du),
                 put(alpha.astype(np.float32)),
                 put(row_patch, wp.int32),
                 put(row_v.astype(np.float32)),
@@ -436,6 +487,18 @@ class WarpBackend:
         return self._tables[key]
 
     # -- helpers ---------------------------------------------------------------------------
+
+    def _split(self, kernel, faces: int, run) -> None:
+        """run(lo, hi) over faces [0, faces): at once on a GPU; on the CPU, whose Warp launches
+        run on one thread each, in one contiguous range per core, concurrently (a launch
+        releases the GIL)."""
+        parts = min(self.threads, faces) if self.device.is_cpu else 1
+        if parts <= 1:
+            run(0, faces)
+            return
+        self.wp.load_module(kernel.module, device=self.device)  # compile before the threads
+        edges = [faces * i // parts for i in range(parts + 1)]
+        list(self._pool.map(run, edges[:-1], edges[1:]))
 
     def _remember(self, host: np.ndarray, device: DeviceNets) -> None:
         key = id(host)
