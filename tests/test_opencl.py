@@ -165,7 +165,7 @@ def test_programs_built_once_per_context(cl_backend, faces):
     options = next(k for k in built if k[0] is cl_backend.context and k[1] == "fit.cl")[2]
     program = ob.program(cl_backend._cl, cl_backend.context, cl_backend.device, "fit.cl", options)
     assert program is built[(cl_backend.context, "fit.cl", options)]
-    assert set(program.local) == {"fit_patches", "apply_operator"}
+    assert set(program.local) == {"fit_patches", "fit_shared"}
     handles = dict(cl_backend._kernels)
     bb.fit(faces, config, backend=cl_backend)
     assert all(cl_backend._kernels[k] is v for k, v in handles.items())  # kernel handles kept

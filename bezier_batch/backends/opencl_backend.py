@@ -294,7 +294,7 @@ class OpenCLBackend:
             n = part.shape[0]
             x = self._upload("points", part, self.real)
             out = self._buffer("nets", n * rows * 3 * size)
-            self._launch(prog, "apply_operator", (n * rows,), n, rows, landmarks, op, x, out)
+            self._launch(prog, "fit_shared", (n * rows,), n, rows, landmarks, op, x, out)
             self._download(out, nets[lo : lo + n])
         shape = (faces, config.layout.count)
         cond = np.broadcast_to(np.linalg.cond(system), shape).copy()
@@ -398,7 +398,7 @@ class OpenCLBackend:
                 net = self._upload("nets32", nets.nets[lo : lo + n], np.float32)
                 row = self._buffer("rows", n * rows_floats * 4)
                 self._launch(
-                    prog, "contract_rows", (n * height * cols,),
+                    prog, "blend_rows", (n * height * cols,),
                     n, height, rows, cols, vrow.shape[0], tables[2], tables[3], net, row,
                 )
             result = self._buffer("maps", n * height * width * stacked * 4)
@@ -420,7 +420,7 @@ class OpenCLBackend:
         crossings = self._buffer("crossings", count * height * vertices * size)
         counts = self._buffer("crossing_counts", count * height * 4)
         self._launch(
-            prog, "outline_crossings", (count * height,),
+            prog, "cross_outline", (count * height,),
             count, height, vertices, poly, crossings, counts,
         )
         most = np.empty(count * height, np.int32)

@@ -1,7 +1,7 @@
 /* Blended surfaces on an H x W grid (reference.evaluate), using separability: a pixel's
  * surface is S(i, j) = sum_c sum_ii U_c[j, ii] M_c[i, ii] with U_c = (a_c / sum a) * Bernstein_u
  * tabulated per column on the host, and M_c[i] = sum_r (b_r / sum b) * Bernstein_v(i) . P_rc
- * contracted per row by contract_rows; derivatives use the tabulated d/du (U) and d/dv (M)
+ * contracted per row by blend_rows; derivatives use the tabulated d/du (U) and d/dv (M)
  * parts, so no pixel divides by the blend's total weight.
  *
  * Build options besides common.h's: -DNCH=C (stacked channels), -DOFF_<CHANNEL>=offset for each
@@ -27,9 +27,9 @@
 /* One work-item per (face f, row i, patch column c), c fastest.
  * vrow (NSV, H) patch row of each slot, vtab (NSV, 2, NV, H) the slot's normalised weight times
  * Bernstein_v and its d/dv, nets (F, R * cols, NU, NV, 3); out_rows (F, H, cols, NDER, NU, DIMS). */
-__kernel void contract_rows(const int faces, const int height, const int rows, const int cols,
-                            const int nsv, __global const int *vrow, __global const float *vtab,
-                            __global const float *nets, __global float *out_rows)
+__kernel void blend_rows(const int faces, const int height, const int rows, const int cols,
+                         const int nsv, __global const int *vrow, __global const float *vtab,
+                         __global const float *nets, __global float *out_rows)
 {
     const int gid = get_global_id(0);
     if (gid >= faces * height * cols)
@@ -61,7 +61,7 @@ __kernel void contract_rows(const int faces, const int height, const int rows, c
 /* One work-item per pixel (column j < stride, row i, face f): write its NCH stacked channels
  * if j < W. ucol (NSU, stride) patch column of each slot, utab (NSU, 2, NU, stride) the slot's
  * normalised weight times Bernstein_u and its d/du (zero past W), rows (F, H, cols, NDER, NU,
- * DIMS) from contract_rows; crossings (O, H, B) from outline_crossings (the first NCROSS of each
+ * DIMS) from blend_rows; crossings (O, H, B) from cross_outline (the first NCROSS of each
  * row are read), outline o = f * outline_step; out (F, H, W, NCH). */
 __kernel void evaluate_grid(const int height, const int width, const int stride, const int cols,
                             __global const int *ucol, __global const float *utab,

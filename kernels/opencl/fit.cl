@@ -1,5 +1,5 @@
 /* Fit kernels: per-face normal equations and their solves (fit_patches), and the product of a
- * shared least-squares operator with every face's landmarks (apply_operator). */
+ * shared least-squares operator with every face's landmarks (fit_shared). */
 #include "common.h"
 
 #define NPACK (NC * (NC + 1) / 2)           /* packed lower triangle of a (NC, NC) system */
@@ -220,9 +220,9 @@ __kernel void fit_patches(const int faces, const int landmarks, const int patche
 /* out_nets[f, r, d] = sum_l operator_t[l, r] points[f, l, d] for rows r of the (K * NC) shared
  * operator. operator_t (L, K * NC), points (F, L, 3), out_nets (F, K * NC, 3); one work-item per
  * (face, row), row fastest. */
-__kernel void apply_operator(const int faces, const int rows, const int landmarks,
-                             __global const real *operator_t, __global const real *points,
-                             __global real *out_nets)
+__kernel void fit_shared(const int faces, const int rows, const int landmarks,
+                         __global const real *operator_t, __global const real *points,
+                         __global real *out_nets)
 {
     const int gid = get_global_id(0);
     if (gid >= faces * rows)

@@ -5,9 +5,9 @@
 /* Even-odd scanline data of the face outlines: for outline o and row i (v = 1 - (i + 0.5) / H),
  * the u of every edge that straddles v, computed as reference's inside_polygon does, padded with
  * -inf. outline (O, B, 2); out_crossings (O, H, B), out_counts (O, H) crossings per row. */
-__kernel void outline_crossings(const int outlines, const int height, const int vertices,
-                                __global const real *outline, __global real *out_crossings,
-                                __global int *out_counts)
+__kernel void cross_outline(const int outlines, const int height, const int vertices,
+                            __global const real *outline, __global real *out_crossings,
+                            __global int *out_counts)
 {
 #pragma OPENCL FP_CONTRACT OFF
     const int gid = get_global_id(0);
