@@ -266,3 +266,16 @@ def test_grid_polygon_test_matches_a_per_pixel_crossing_count(seed, vertices, h,
                     crossings += u[j] < x
             expected[i, j] = crossings % 2 == 1
     np.testing.assert_array_equal(params.inside_polygon(u, v, polygon), expected)
+
+
+def test_other_landmark_sets_use_their_convex_hull(rng):
+    corners = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.8], [0.1, 0.8]])
+    uv = np.concatenate([corners, rng.uniform(0.1, 0.8, (60, 2))])
+    hull = params.outline(uv)[0]
+    assert {tuple(p) for p in hull} == {tuple(p) for p in corners}
+    mask = bb.fit(rng.normal(size=(64, 3)), bb.FitConfig(param="given"), uv=uv).evaluate(
+        40, "mask"
+    )["mask"][0]
+    u, v = bb.GridSpec(40).axes()
+    inside = (u[None, :] > 0.1) & (u[None, :] < 0.9) & (v[:, None] > 0.1) & (v[:, None] < 0.8)
+    np.testing.assert_array_equal(mask > 0.5, inside)
