@@ -367,6 +367,9 @@ class _Pipeline:
                     reason = f"write error after {WRITE_ATTEMPTS} attempts: {exc}"
                     return {"id": face.id, "status": "failed", "reason": reason, **metrics}
                 time.sleep(0.05 * 4**attempt)
+            except Exception as exc:  # noqa: BLE001 (any other error fails this face only)
+                reason = f"could not write its outputs: {type(exc).__name__}: {exc}"
+                return {"id": face.id, "status": "failed", "reason": reason, **metrics}
         return None
 
 

@@ -148,6 +148,8 @@ def test_write_errors_are_retried_then_recorded(tmp_path):
         calls[face.id] = calls.get(face.id, 0) + 1
         if face.id == "1" or (face.id == "2" and calls["2"] < 3):
             raise OSError(errno.EIO, "simulated I/O error")
+        if face.id == "3":
+            raise ModuleNotFoundError("No module named 'scipy'")
         return []
 
     summary = dispatch.run(
@@ -160,7 +162,9 @@ def test_write_errors_are_retried_then_recorded(tmp_path):
     rows = manifest.latest(tmp_path)
     assert rows["1"]["status"] == "failed" and "after 3 attempts" in rows["1"]["reason"]
     assert rows["2"]["status"] == "ok" and calls["2"] == 3
-    assert (summary.ok, summary.failed) == (3, 1)
+    assert rows["3"]["status"] == "failed" and "No module named 'scipy'" in rows["3"]["reason"]
+    assert calls["3"] == 1  # not an I/O error: not retried
+    assert (summary.ok, summary.failed) == (2, 2)
 
 
 def test_a_full_disk_stops_the_run_with_a_consistent_manifest(tmp_path):
