@@ -58,8 +58,9 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
     Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
     System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
     module = f"bezier_batch_warp_fit_p{p}_q{q}"
-    # unroll the moment loops (2p + 1 <= 17) and the solve up to bicubic size; larger nets loop
-    wp.set_module_options({"enable_backward": False, "max_unroll": 17}, module=module)
+    # unroll the moment loops (2p + 1 <= 17) and the system up to bicubic size; larger nets loop
+    UNROLLED = 17
+    wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
 
     def gram_numerator(i: int, j: int, k: int, l: int) -> int:  # noqa: E741
         """C(p, i) C(p, k) C(q, j) C(q, l): integer, exact as a float64 constant."""
@@ -106,7 +107,7 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
         points: wp.array2d(dtype=wp.vec3),
         weights: wp.array2d(dtype=float),
         windows: wp.array(dtype=wp.vec4d),
-        penalty: wp.array2d(dtype=wp.float64),
+        gram: wp.array(dtype=wp.vec3d),
         iterations: int,
         out_nets: wp.array3d(dtype=wp.vec3),
         out_counts: wp.array2d(dtype=wp.int32),
@@ -115,7 +116,8 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
         """Regularised least squares of patch k of face f; one thread per (k, f), f fastest.
 
         uv (F, L) in [0, 1]^2, points (F, L) prepared, weights (F, L), windows (K,) u0 u1 v0 v1,
-        penalty (C, C) = ridge I + smoothness D2^T D2. Writes nets (F, K, C), counts (F, K) and
+        gram (C, C) flat: the moment factor c_ik c_jl, the moment index and the penalty
+        ridge I + smoothness D2^T D2 of each entry of A. Writes nets (F, K, C), counts (F, K) and
         the system's 2-norm condition number (F, K), estimated by ``iterations`` inverse and
         half as many power iterations (a lower bound). Gram entries come from moments of the
         landmarks in the degree-2p x 2q Bernstein basis; all arithmetic in float64.
@@ -175,18 +177,26 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
         # A[(i, j), (k, l)] = c_ik c_jl M[i + k, j + l] + n_k penalty
         n_ref = total * (win[1] - win[0]) * (win[3] - win[2])
         system = System()
-        for i in range(P):
-            for j in range(Q):
-                for kk in range(P):
-                    for ll in range(Q):
-                        factor = wp.float64(wp.static(gram_numerator(i, j, kk, ll))) / wp.float64(
-                            wp.static(math.comb(2 * p, i + kk) * math.comb(2 * q, j + ll))
-                        )
-                        row = i * Q + j
-                        col = kk * Q + ll
-                        system[row, col] = (
-                            factor * moments[(i + kk) * NT + j + ll] + n_ref * penalty[row, col]
-                        )
+        if wp.static(C <= UNROLLED):
+            for i in range(P):
+                for j in range(Q):
+                    for kk in range(P):
+                        for ll in range(Q):
+                            factor = wp.float64(wp.static(gram_numerator(i, j, kk, ll)))
+                            factor /= wp.float64(
+                                wp.static(math.comb(2 * p, i + kk) * math.comb(2 * q, j + ll))
+                            )
+                            row = i * Q + j
+                            col = kk * Q + ll
+                            system[row, col] = (
+                                factor * moments[(i + kk) * NT + j + ll]
+                                + n_ref * gram[row * C + col][2]
+                            )
+        else:  # large nets: a loop over the table, quick to compile
+            for row in range(C):
+                for col in range(C):
+                    g = gram[row * C + col]
+                    system[row, col] = g[0] * moments[int(g[1])] + n_ref * g[2]
         # in-place lower Cholesky factor and the reciprocal of its diagonal
         tiny = wp.float64(1e-300)
         inverse = Coeffs()

@@ -14,6 +14,7 @@ vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import weakref
 from concurrent.futures import ThreadPoolExecutor
@@ -247,7 +248,7 @@ class WarpBackend:
         wp = self.wp
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
-        windows, penalty = self._fit_constants(config)
+        windows, gram = self._fit_constants(config)
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
         counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
         cond = wp.empty((faces, k), dtype=float, device=self.device)
@@ -262,7 +263,7 @@ class WarpBackend:
                     points[lo:hi],
                     weights[lo:hi],
                     windows,
-                    penalty,
+                    gram,
                     COND_ITERATIONS,
                 ],
                 outputs=[nets[lo:hi], counts[lo:hi], cond[lo:hi]],
@@ -493,6 +494,8 @@ class WarpBackend:
         run on one thread each, in one contiguous range per core, concurrently (a launch
         releases the GIL)."""
         parts = min(self.threads, faces) if self.device.is_cpu else 1
+        if faces == 0:
+            return
         if parts <= 1:
             run(0, faces)
             return
@@ -506,15 +509,24 @@ class WarpBackend:
         weakref.finalize(host, self._nets.pop, key, None)
 
     def _fit_constants(self, config: FitConfig):
-        """(windows (K,) vec4d, penalty (C, C) float64) on the device, cached per config."""
+        """(windows (K,) vec4d, gram (C * C,) vec3d) on the device, cached per config: for each
+        entry of A, the factor c_ik c_jl of its moment, the moment's index (see warp_fit) and
+        the penalty ridge I + smoothness D2^T D2."""
         key = (config.layout, config.degree, config.ridge, config.smoothness)
         if key not in self._constants:
             wp = self.wp
+            p, q = config.degree
+            i, j = np.divmod(np.arange(config.coefficients), q + 1)
+            ik, jl = i[:, None] + i[None, :], j[:, None] + j[None, :]
+            comb = np.vectorize(math.comb)
+            factor = comb(p, i)[:, None] * comb(p, i)[None, :] * comb(q, j)[:, None]
+            factor = factor * comb(q, j)[None, :] / (comb(2 * p, ik) * comb(2 * q, jl))
             penalty = config.ridge * np.eye(config.coefficients)
-            penalty = penalty + config.smoothness * reference.smoothness_matrix(*config.degree)
+            penalty = penalty + config.smoothness * reference.smoothness_matrix(p, q)
+            gram = np.stack([factor, ik * (2 * q + 1) + jl, penalty], axis=-1).reshape(-1, 3)
             self._constants[key] = (
                 wp.array(config.layout.windows(), dtype=wp.vec4d, device=self.device),
-                wp.array(penalty, dtype=wp.float64, device=self.device),
+                wp.array(gram, dtype=wp.vec3d, device=self.device),
             )
         return self._constants[key]
 
