@@ -231,3 +231,43 @@ def test_evaluate_accepts_nets_from_elsewhere(backend, real_face):
     np.testing.assert_array_equal(a, backend.evaluate(copied, grid, ("position",)))
     uv = params.parameterise(result.points, result.config)
     assert backend.evaluate_points(copied, uv).shape == (1, 468, 3)
+
+
+@pytest.mark.parametrize("degree", [(1, 1), (3, 3)])
+def test_polynomials_of_the_fitted_degree_are_reproduced(backend, degree, rng):
+    p, q = degree
+    uv = rng.uniform(0, 1, (3000, 2))
+    config = bb.FitConfig(patches=(2, 3), degree=degree, ridge=1e-12, smoothness=0.0, param="given")
+    coeffs = rng.normal(size=(p + 1, q + 1, 3))
+    powers = uv[:, :1] ** np.arange(p + 1), uv[:, 1:] ** np.arange(q + 1)
+    surface = np.einsum("ni,nj,ijd->nd", *powers, coeffs)
+    nets = backend.fit(uv, surface[None], config)
+    probe = rng.uniform(0, 1, (500, 2))
+    truth = np.einsum(
+        "ni,nj,ijd->nd", probe[:, :1] ** np.arange(p + 1), probe[:, 1:] ** np.arange(q + 1), coeffs
+    )
+    error = np.abs(backend.evaluate_points(nets, probe)[0] - truth).max()
+    assert error <= FIT_TOL * np.ptp(truth), error
+
+
+def test_pipeline_is_invariant_to_image_translation_and_scale(backend, real_face):
+    moved = real_face * 1.7 + np.array([0.1, -0.2, 0.05])
+    a, b = bb.fit(real_face, backend=backend), bb.fit(moved, backend=backend)
+    np.testing.assert_allclose(b.nets.nets, 1.7 * a.nets.nets, atol=1e-6)
+    np.testing.assert_allclose(b.rmse, 1.7 * a.rmse, rtol=1e-4)
+
+
+def test_duplicating_every_landmark_changes_nothing(backend, rng):
+    uv = rng.uniform(0, 1, (468, 2))
+    points = rng.normal(size=(1, 468, 3))
+    config = bb.FitConfig(param="given", ridge=1e-3, smoothness=1e-2)
+    once = backend.fit(uv, points, config).nets
+    tenfold = backend.fit(np.tile(uv, (10, 1)), np.tile(points, (1, 10, 1)), config).nets
+    np.testing.assert_allclose(tenfold, once, atol=1e-5)
+
+
+def test_iris_landmarks_are_ignored(backend, real_face):
+    iris = np.concatenate([real_face, real_face[:10] + 0.01])
+    np.testing.assert_array_equal(
+        bb.fit(iris, backend=backend).nets.nets, bb.fit(real_face, backend=backend).nets.nets
+    )
