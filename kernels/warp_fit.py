@@ -1,53 +1,24 @@
 """Warp kernels that fit the patches' control nets (reference.fit).
 
-``fit_patches`` (per-face parameterisation) is specialised per degree (p, q): its loops unroll
-and its accumulators stay in registers. ``fit_shared`` (one parameterisation for all faces)
-applies a precomputed float64 operator and takes sizes at run time. Shapes: F faces, L landmarks,
+``fit_patches`` (per-face parameterisation) and ``fit_shared`` (one parameterisation for all
+faces: a precomputed float64 operator applied to each face) are specialised per degree (p, q):
+their loops unroll and their accumulators stay in registers. Shapes: F faces, L landmarks,
 K patches, C = (p + 1) * (q + 1) coefficients, c = i * (q + 1) + j.
 """
 
 import functools
 import math
+from types import SimpleNamespace
 
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
 
-@wp.kernel
-def fit_shared(
-    pseudo_inverse: wp.array(dtype=wp.float64),
-    members: wp.array(dtype=wp.int32),
-    member_count: wp.array(dtype=wp.int32),
-    points: wp.array2d(dtype=wp.vec3),
-    patches: int,
-    coefficients: int,
-    out_nets: wp.array3d(dtype=wp.vec3),
-):
-    """Nets (F, K, C) = pseudo_inverse (K, M, C) . points (F, L, 3); thread per (f, k, c).
-
-    ``members`` (K, M) lists the landmarks of patch k (``member_count`` (K,) of them) and
-    ``pseudo_inverse`` the matching columns of the regularised pseudo-inverse, float64, M = the
-    largest count. Accumulates in float64.
-    """
-    tid = wp.tid()
-    c = tid % coefficients
-    fk = tid // coefficients
-    k = fk % patches
-    f = fk // patches
-    width = members.shape[0] // patches
-    acc = wp.vec3d()
-    for n in range(member_count[k]):
-        x = points[f, members[k * width + n]]
-        acc += pseudo_inverse[(k * width + n) * coefficients + c] * wp.vec3d(
-            wp.float64(x[0]), wp.float64(x[1]), wp.float64(x[2])
-        )
-    out_nets[f, k, c] = wp.vec3(float(acc[0]), float(acc[1]), float(acc[2]))
-
-
 @functools.cache
-def fit_kernel(p: int, q: int) -> wp.Kernel:
-    """``fit_patches`` for degree (p, q), compiled once per process (a module per degree)."""
+def fit_kernels(p: int, q: int) -> SimpleNamespace:
+    """``fit_patches``, ``fit_shared`` and the latter's ``Column`` type (C float64) for degree
+    (p, q), compiled once per process in one module per degree."""
     P, Q = p + 1, q + 1
     C = P * Q
     NS, NT = 2 * p + 1, 2 * q + 1  # moments: Bernstein degree 2p x 2q
@@ -57,6 +28,7 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
     Coeffs = wp.types.vector(length=C, dtype=wp.float64)
     Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
     System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
+    Column = wp.types.vector(length=C, dtype=wp.float64)
     module = f"bezier_batch_warp_fit_p{p}_q{q}"
     # unroll the moment loops (2p + 1 <= 17) and the system up to bicubic size; larger nets loop
     UNROLLED = 17
@@ -245,4 +217,35 @@ def fit_kernel(p: int, q: int) -> wp.Kernel:
         out_counts[f, k] = count
         out_cond[f, k] = float(largest / smallest)
 
-    return fit_patches
+    @wp.kernel(name="fit_shared", module=module)
+    def fit_shared(
+        pseudo_inverse: wp.array(dtype=Column),
+        members: wp.array(dtype=wp.int32),
+        member_count: wp.array(dtype=wp.int32),
+        points: wp.array2d(dtype=wp.vec3),
+        out_nets: wp.array3d(dtype=wp.vec3),
+    ):
+        """Nets (F, K, C) = pseudo_inverse (K, M) of Column . points (F, L); thread per (k, f),
+        f fastest.
+
+        ``members`` (K, M) lists the landmarks of patch k (``member_count`` (K,) of them) and
+        ``pseudo_inverse`` the matching columns of the regularised pseudo-inverse, float64, M =
+        the largest count. Accumulates in float64.
+        """
+        tid = wp.tid()
+        faces = points.shape[0]
+        k = tid // faces
+        f = tid - k * faces
+        width = members.shape[0] // out_nets.shape[1]
+        acc = Rhs()
+        for n in range(member_count[k]):
+            x = points[f, members[k * width + n]]
+            xyz = wp.vec3d(wp.float64(x[0]), wp.float64(x[1]), wp.float64(x[2]))
+            column = pseudo_inverse[k * width + n]
+            for c in range(C):
+                for d in range(3):
+                    acc[c, d] += column[c] * xyz[d]
+        for c in range(C):
+            out_nets[f, k, c] = wp.vec3(float(acc[c, 0]), float(acc[c, 1]), float(acc[c, 2]))
+
+    return SimpleNamespace(fit_patches=fit_patches, fit_shared=fit_shared, Column=Column)

@@ -69,7 +69,7 @@ def test_fitted_nets_stay_on_the_device(cpu, real_face, monkeypatch):
 
 
 def test_kernels_compile_once_per_degree(cpu):
-    assert cpu.kernels_fit.fit_kernel(3, 3) is cpu.kernels_fit.fit_kernel(3, 3)
+    assert cpu.kernels_fit.fit_kernels(3, 3) is cpu.kernels_fit.fit_kernels(3, 3)
     assert cpu.kernels_eval.eval_kernels(2, 4) is cpu.kernels_eval.eval_kernels(2, 4)
 
 

@@ -105,8 +105,8 @@ class GridTables:
 
 @dataclass(frozen=True)
 class SharedOperator:
-    """Regularised pseudo-inverse of a shared parameterisation, per patch: operator (K, M, C)
-    float64 on the landmarks ``members`` (K, M) inside each window; counts and cond (K,)."""
+    """Regularised pseudo-inverse of a shared parameterisation, per patch: operator (K, M) of
+    C float64 on the landmarks ``members`` (K, M) inside each window; counts and cond (K,)."""
 
     operator: object
     members: object
@@ -252,7 +252,7 @@ class WarpBackend:
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
         counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
         cond = wp.empty((faces, k), dtype=float, device=self.device)
-        kernel = self.kernels_fit.fit_kernel(*config.degree)
+        kernel = self.kernels_fit.fit_kernels(*config.degree).fit_patches
 
         def run(lo: int, hi: int) -> None:
             wp.launch(
@@ -290,8 +290,9 @@ class WarpBackend:
                 m = np.flatnonzero(row)
                 members[k, : m.size] = m
                 table[k, : m.size] = operator[k][:, m].T
+            column = self.kernels_fit.fit_kernels(*config.degree).Column
             self._operators[key] = SharedOperator(
-                wp.array(table.ravel(), dtype=wp.float64, device=self.device),
+                wp.array(table.reshape(-1, config.coefficients), dtype=column, device=self.device),
                 wp.array(members.ravel(), dtype=wp.int32, device=self.device),
                 wp.array(inside.sum(axis=1).astype(np.int32), dtype=wp.int32, device=self.device),
                 counts,
@@ -305,14 +306,14 @@ class WarpBackend:
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
-        kernel = self.kernels_fit.fit_shared
+        kernel = self.kernels_fit.fit_kernels(*config.degree).fit_shared
         inputs = [shared.operator, shared.members, shared.member_count]
 
         def run(lo: int, hi: int) -> None:
             wp.launch(
                 kernel,
-                dim=(hi - lo) * k * c,
-                inputs=[*inputs, points[lo:hi], k, c],
+                dim=(hi - lo) * k,
+                inputs=[*inputs, points[lo:hi]],
                 outputs=[nets[lo:hi]],
                 device=self.device,
             )
