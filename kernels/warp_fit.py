@@ -14,6 +14,9 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
+#: condition numbers below this are estimated in float32 (relative error ~1e-7 x cond)
+FLOAT32_CONDITION = 1e4
+
 
 @functools.cache
 def fit_kernels(p: int, q: int) -> SimpleNamespace:
@@ -29,6 +32,8 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
     Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
     System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
     Column = wp.types.vector(length=C, dtype=wp.float64)
+    Coeffs32 = wp.types.vector(length=C, dtype=float)
+    Packed32 = wp.types.vector(length=C * (C + 1) // 2, dtype=float)
     module = f"bezier_batch_warp_fit_p{p}_q{q}"
     # unroll the moment loops (2p + 1 <= 17) and the system up to bicubic size; larger nets loop
     UNROLLED = 17
@@ -72,6 +77,79 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
                 acc -= chol[k, i] * x[k]
             x[i] = acc * inverse[i]
         return x
+
+    @wp.func(module=module, inline=True)
+    def condition(chol: System, inverse: Coeffs, iterations: int) -> wp.float64:
+        """lambda_max / lambda_min of L L^T: ``iterations`` inverse and iterations / 2 + 1 power
+        iterations from mixed smooth and oscillating starts (no eigenvector of an empty
+        patch's system), then Rayleigh quotients: a lower bound of the condition number."""
+        top = Coeffs()
+        low = Coeffs()
+        for i in range(P):
+            for j in range(Q):
+                top[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(0.5)
+                low[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(-0.5)
+        top = wp.normalize(top)
+        low = wp.normalize(low)
+        for _ in range(iterations // 2 + 1):
+            top = wp.normalize(multiply(chol, top))
+        for _ in range(iterations):
+            low = wp.normalize(solve(chol, inverse, low))
+        largest = wp.dot(top, multiply(chol, top))
+        return largest * wp.dot(low, solve(chol, inverse, low))
+
+    @wp.func(module=module, inline=True)
+    def multiply32(tri: Packed32, x: Coeffs32) -> Coeffs32:
+        """``multiply`` in float32 on the packed factor tri[i (i + 1) / 2 + k] = L[i, k]."""
+        y = Coeffs32()
+        for i in range(C):
+            acc = float(0.0)  # noqa: UP018 (a dynamic variable)
+            for k in range(i, C):
+                acc += tri[k * (k + 1) // 2 + i] * x[k]
+            y[i] = acc
+        z = Coeffs32()
+        for i in range(C):
+            acc = float(0.0)  # noqa: UP018 (a dynamic variable)
+            for k in range(i + 1):
+                acc += tri[i * (i + 1) // 2 + k] * y[k]
+            z[i] = acc
+        return z
+
+    @wp.func(module=module, inline=True)
+    def solve32(tri: Packed32, inverse: Coeffs32, b: Coeffs32) -> Coeffs32:
+        """``solve`` in float32 on the packed factor ``tri``."""
+        y = Coeffs32()
+        for i in range(C):
+            acc = b[i]
+            for k in range(i):
+                acc -= tri[i * (i + 1) // 2 + k] * y[k]
+            y[i] = acc * inverse[i]
+        x = Coeffs32()
+        for ii in range(C):
+            i = C - 1 - ii
+            acc = y[i]
+            for k in range(i + 1, C):
+                acc -= tri[k * (k + 1) // 2 + i] * x[k]
+            x[i] = acc * inverse[i]
+        return x
+
+    @wp.func(module=module, inline=True)
+    def condition32(tri: Packed32, inverse: Coeffs32, iterations: int) -> float:
+        """``condition`` in float32 on the packed factor: small enough for registers, and
+        within ~1e-7 cond relative of the float64 estimate."""
+        top = Coeffs32()
+        low = Coeffs32()
+        for i in range(P):
+            for j in range(Q):
+                top[i * Q + j] = 1.5 if (i + j) % 2 == 0 else 0.5
+                low[i * Q + j] = 1.5 if (i + j) % 2 == 0 else -0.5
+        top = wp.normalize(top)
+        low = wp.normalize(low)
+        for _ in range(iterations // 2 + 1):
+            top = wp.normalize(multiply32(tri, top))
+        for _ in range(iterations):
+            low = wp.normalize(solve32(tri, inverse, low))
+        return wp.dot(top, multiply32(tri, top)) * wp.dot(low, solve32(tri, inverse, low))
 
     @wp.kernel(name="fit_patches", module=module)
     def fit_patches(
@@ -198,24 +276,18 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
             xyz = xyz * inverse[i]
             rhs[i] = xyz
             out_nets[f, k, i] = wp.vec3(float(xyz[0]), float(xyz[1]), float(xyz[2]))
-        # 2-norm condition number: power iteration on A, inverse iteration on A^-1 (slower)
-        top = Coeffs()
-        low = Coeffs()
-        for i in range(P):
-            for j in range(Q):
-                # mixed smooth and oscillating starts: no eigenvector of an empty patch's system
-                top[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(0.5)
-                low[i * Q + j] = wp.float64(1.5) if (i + j) % 2 == 0 else wp.float64(-0.5)
-        top = wp.normalize(top)
-        low = wp.normalize(low)
-        for _ in range(iterations // 2 + 1):
-            top = wp.normalize(multiply(system, top))
-        for _ in range(iterations):
-            low = wp.normalize(solve(system, inverse, low))
-        largest = wp.dot(top, multiply(system, top))
-        smallest = one / wp.dot(low, solve(system, inverse, low))
+        # 2-norm condition number, in float32 registers; in float64 where that is too coarse
+        tri = Packed32()
+        inverse32 = Coeffs32()
+        for i in range(C):
+            inverse32[i] = float(inverse[i])
+            for kk in range(i + 1):
+                tri[i * (i + 1) // 2 + kk] = float(system[i, kk])
+        cond = wp.float64(condition32(tri, inverse32, iterations))
+        if not (cond < wp.float64(wp.static(FLOAT32_CONDITION))):
+            cond = condition(system, inverse, iterations)
         out_counts[f, k] = count
-        out_cond[f, k] = float(largest / smallest)
+        out_cond[f, k] = float(cond)
 
     @wp.kernel(name="fit_shared", module=module)
     def fit_shared(
