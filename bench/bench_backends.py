@@ -259,7 +259,9 @@ def main(argv=None) -> int:
     for name, backend in backends.items():
         gpu = is_gpu(backend)
         fit_faces = args.faces or (262144 if gpu else 100)
-        eval_faces = args.faces or (4096 if gpu else (4 if name == "numpy" else 100))
+        eval_faces = args.faces or (4096 if gpu else 100)
+        if name == "numpy":  # the reference is slow and steady: a few faces give its rate
+            fit_faces, eval_faces = 100, 4
         if args.quick:
             fit_faces, eval_faces = min(fit_faces, 16384 if gpu else 100), min(eval_faces, 16)
         entry = {"name": backend.name, "copy": copy_bandwidth(backend)}
@@ -268,7 +270,7 @@ def main(argv=None) -> int:
         if not args.no_check and name != "numpy":
             entry["check"] = check(backend, real_face)
         slow = 1 if name == "numpy" else repeats  # the reference is slow and steady: time once
-        entry["fit"] = bench_fit(backend, name, fit_faces if name != "numpy" else 100, slow)
+        entry["fit"] = bench_fit(backend, name, fit_faces, slow)
         entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow)
         report["backends"][name] = entry
         print(f"done {name}", flush=True)
