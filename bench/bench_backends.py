@@ -54,13 +54,19 @@ def available_backends() -> list[str]:
 
 
 def is_gpu(backend) -> bool:
+    """A CUDA device through Warp, or an OpenCL device of GPU type."""
     device = getattr(backend, "device", None)
-    return bool(getattr(device, "is_cuda", False))
+    if getattr(device, "is_cuda", False):
+        return True
+    kind = getattr(device, "type", None)  # pyopencl device_type bit field
+    return kind is not None and bool(kind & 4)  # cl.device_type.GPU
 
 
 def sync(backend) -> None:
     if hasattr(backend, "wp"):
         backend.wp.synchronize_device(backend.device)
+    elif hasattr(backend, "queue"):
+        backend.queue.finish()
 
 
 def median_time(fn, backend, repeats: int) -> float:
@@ -186,6 +192,12 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
 
                 def run():
                     backend.evaluate_arrays(sub, config, grid, channels, outline_dev, out)  # noqa: B023
+
+                row["device_faces_per_s"] = count / median_time(run, backend, repeats)
+            elif hasattr(backend, "evaluate_device"):  # OpenCL: the maps stay on the device
+
+                def run():
+                    backend.evaluate_device(part, grid, channels)  # noqa: B023
 
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
             best = row.get("device_faces_per_s", row["host_faces_per_s"])
