@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -35,15 +36,15 @@ class FitResult:
     scale: np.ndarray
     errors: np.ndarray
 
-    @property
+    @cached_property
     def rmse(self) -> np.ndarray:
         return np.sqrt(np.mean(self.errors**2, axis=1))
 
-    @property
+    @cached_property
     def max_error(self) -> np.ndarray:
         return self.errors.max(axis=1)
 
-    @property
+    @cached_property
     def extent(self) -> np.ndarray:
         return np.ptp(self.points[..., :2], axis=1).max(axis=1)
 
