@@ -344,3 +344,35 @@ def test_agrees_with_warp_cpu(cl_backend, faces, param):
         FIT_TOL,
     )
     np.testing.assert_allclose(on_cl.rmse, on_warp.rmse, rtol=1e-3)
+
+
+def test_two_platforms_of_one_name_get_distinct_device_names():
+    """Two installed copies of one driver (two PoCL ICDs, as on the GPU host) stay apart."""
+    from types import SimpleNamespace
+
+    def platform(name, count):
+        plat = SimpleNamespace(name=name)
+        devices = [SimpleNamespace(platform=plat, type=2, name=f"d{i}") for i in range(count)]
+        plat.get_devices = lambda: devices
+        return plat
+
+    pocl_a, pocl_b = (
+        platform("Portable Computing Language", 1),
+        platform("Portable Computing Language", 2),
+    )
+    fake = SimpleNamespace(
+        get_platforms=lambda: [pocl_a, platform("NVIDIA CUDA", 1), pocl_b],
+        Error=RuntimeError,
+        device_type=SimpleNamespace(GPU=4),
+    )
+    named = [name for name, _ in ob._named(ob._devices(fake))]
+    assert named == [
+        "opencl:Portable:0",
+        "opencl:NVIDIA:0",
+        "opencl:Portable:1",
+        "opencl:Portable:2",
+    ]
+    device, name = ob.select_device(fake, "opencl:Portable:2")
+    assert name == "opencl:Portable:2" and device is pocl_b.get_devices()[1]
+    with pytest.raises(ob.BackendUnavailable, match="has 3 device"):
+        ob.select_device(fake, "Portable:3")

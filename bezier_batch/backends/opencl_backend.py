@@ -70,8 +70,23 @@ def _devices(cl) -> list[tuple[str, list]]:
 def _token(name: str, names: list[str]) -> str:
     """The platform's first word when it names no other platform, else its whole name."""
     word = name.split()[0] if name.split() else name
-    clash = [n for n in names if word.lower() in n.lower()]
+    clash = {n for n in names if word.lower() in n.lower()}
     return word if len(clash) == 1 else name
+
+
+def _named(found: list[tuple[str, list]]) -> list[tuple[str, object]]:
+    """(backend name, device) for every device. The index counts devices over all platforms of
+    one name, so two installed copies of one driver (two PoCL ICDs) give distinct names."""
+    names = [name for name, _ in found]
+    seen: dict[str, int] = {}
+    named = []
+    for name, devices in found:
+        token = _token(name, names)
+        for device in devices:
+            index = seen.get(token, 0)
+            seen[token] = index + 1
+            named.append((f"opencl:{token}:{index}", device))
+    return named
 
 
 def device_names() -> list[str]:
@@ -80,51 +95,40 @@ def device_names() -> list[str]:
         found = _devices(_pyopencl())
     except BackendUnavailable:
         return []
-    names = [name for name, _ in found]
-    return [
-        f"opencl:{_token(name, names)}:{index}"
-        for name, devices in found
-        for index in range(len(devices))
-    ]
+    return [name for name, _ in _named(found)]
 
 
 def select_device(cl, spec: str | None):
-    """(device, backend name) for ``<platform substring>[:<index>]``, else the environment's."""
-    found = _devices(cl)
-    names = [name for name, _ in found]
+    """(device, backend name) for ``<platform substring>[:<index>]``, else the environment's.
+
+    The index counts the devices of every platform whose name holds the substring (default 0);
+    without a spec: the first GPU, else the first device."""
+    named = _named(_devices(cl))
     spec = spec or os.environ.get(ENV_DEVICE, "")
     if spec.lower().startswith("opencl:"):
         spec = spec[len("opencl:") :]
-    listing = ", ".join(device_names())
+    listing = ", ".join(name for name, _ in named)
     if not spec:
-        gpus = [
-            (name, i)
-            for name, devices in found
-            for i, d in enumerate(devices)
-            if d.type & cl.device_type.GPU
-        ]
-        name, index = gpus[0] if gpus else (names[0], 0)
-    else:
-        wanted, _, index_text = spec.partition(":")
-        matches = [n for n in names if wanted.lower() in n.lower()]
-        if not matches:
-            raise BackendUnavailable(
-                f"no OpenCL platform matches {wanted!r}; devices here: {listing}"
-            )
-        name = matches[0]
-        try:
-            index = int(index_text) if index_text else 0
-        except ValueError:
-            raise BackendUnavailable(
-                f"OpenCL device index must be an integer, got {index_text!r} in {spec!r}"
-            ) from None
-    devices = dict(found)[name]
-    if not 0 <= index < len(devices):
+        gpus = [(name, d) for name, d in named if d.type & cl.device_type.GPU]
+        name, device = gpus[0] if gpus else named[0]
+        return device, name
+    wanted, _, index_text = spec.partition(":")
+    try:
+        index = int(index_text) if index_text else 0
+    except ValueError:
         raise BackendUnavailable(
-            f"OpenCL platform {name!r} has {len(devices)} device(s), no index {index}; "
+            f"OpenCL device index must be an integer, got {index_text!r} in {spec!r}"
+        ) from None
+    matches = [(name, d) for name, d in named if wanted.lower() in d.platform.name.strip().lower()]
+    if not matches:
+        raise BackendUnavailable(f"no OpenCL platform matches {wanted!r}; devices here: {listing}")
+    if not 0 <= index < len(matches):
+        raise BackendUnavailable(
+            f"OpenCL platform {wanted!r} has {len(matches)} device(s), no index {index}; "
             f"devices here: {listing}"
         )
-    return devices[index], f"opencl:{_token(name, names)}:{index}"
+    name, device = matches[index]
+    return device, name
 
 
 @dataclass
@@ -204,8 +208,9 @@ class OpenCLBackend:
     thread-safe).
     """
 
-    def __init__(self, device: str | None = None, *, fp64: bool | None = None,
-                 chunk_bytes: int = CHUNK_BYTES):
+    def __init__(
+        self, device: str | None = None, *, fp64: bool | None = None, chunk_bytes: int = CHUNK_BYTES
+    ):
         self._cl = cl = _pyopencl()
         self.device, self.name = select_device(cl, device)
         has_fp64 = "cl_khr_fp64" in self.device.extensions.split()
@@ -398,14 +403,35 @@ class OpenCLBackend:
                 net = self._upload("nets32", nets.nets[lo : lo + n], np.float32)
                 row = self._buffer("rows", n * rows_floats * 4)
                 self._launch(
-                    prog, "blend_rows", (n * height * cols,),
-                    n, height, rows, cols, vrow.shape[0], tables[2], tables[3], net, row,
+                    prog,
+                    "blend_rows",
+                    (n * height * cols,),
+                    n,
+                    height,
+                    rows,
+                    cols,
+                    vrow.shape[0],
+                    tables[2],
+                    tables[3],
+                    net,
+                    row,
                 )
             result = self._buffer("maps", n * height * width * stacked * 4)
             self._launch(
-                prog, "evaluate_grid", (stride, height, n),
-                height, width, stride, cols, tables[0], tables[1], row, crossings, vertices,
-                0 if shared_outline else 1, result,
+                prog,
+                "evaluate_grid",
+                (stride, height, n),
+                height,
+                width,
+                stride,
+                cols,
+                tables[0],
+                tables[1],
+                row,
+                crossings,
+                vertices,
+                0 if shared_outline else 1,
+                result,
             )
             if out is not None:
                 self._download(result, out[lo : lo + n])
@@ -420,8 +446,15 @@ class OpenCLBackend:
         crossings = self._buffer("crossings", count * height * vertices * size)
         counts = self._buffer("crossing_counts", count * height * 4)
         self._launch(
-            prog, "cross_outline", (count * height,),
-            count, height, vertices, poly, crossings, counts,
+            prog,
+            "cross_outline",
+            (count * height,),
+            count,
+            height,
+            vertices,
+            poly,
+            crossings,
+            counts,
         )
         most = np.empty(count * height, np.int32)
         self._download(counts, most)
@@ -447,9 +480,19 @@ class OpenCLBackend:
             net = self._upload("nets32", nets.nets[lo : lo + n], np.float32)
             result = self._buffer("points_out", n * count * 12)
             self._launch(
-                prog, "evaluate_points", (count, n),
-                n, count, 0 if shared else 1, config.layout.rows, config.layout.cols,
-                self.real(config.sigma), points, windows, net, result,
+                prog,
+                "evaluate_points",
+                (count, n),
+                n,
+                count,
+                0 if shared else 1,
+                config.layout.rows,
+                config.layout.cols,
+                self.real(config.sigma),
+                points,
+                windows,
+                net,
+                result,
             )
             self._download(result, out[lo : lo + n])
         return out
