@@ -21,8 +21,10 @@ def main() -> None:
         "default (smooth)": bb.FitConfig(),
         "paper mode": bb.FitConfig.paper(),
     }
-    print(f"{'face':10s} {'configuration':18s} {'param':9s} {'RMSE/extent':>12s} "
-          f"{'max/extent':>11s} {f'{args.folds}-fold held-out/extent':>26s}")
+    print(
+        f"{'face':10s} {'configuration':18s} {'param':9s} {'RMSE/extent':>12s} "
+        f"{'max/extent':>11s} {f'{args.folds}-fold held-out/extent':>26s}"
+    )
     for face_id, face in bb.sample_faces().items():
         for label, base in configs.items():
             for param in ("bbox", "canonical"):
@@ -30,8 +32,10 @@ def main() -> None:
                 result = bb.fit(face, config)
                 held = bb.holdout_rmse(face, config, folds=args.folds)
                 extent = result.extent[0]
-                print(f"{face_id:10s} {label:18s} {param:9s} {result.rmse[0] / extent:12.4%} "
-                      f"{result.max_error[0] / extent:11.4%} {held[0] / extent:26.4%}")
+                print(
+                    f"{face_id:10s} {label:18s} {param:9s} {result.rmse[0] / extent:12.4%} "
+                    f"{result.max_error[0] / extent:11.4%} {held[0] / extent:26.4%}"
+                )
 
 
 if __name__ == "__main__":

@@ -249,8 +249,10 @@ def test_duplicate_ids_are_recorded_not_merged(tmp_path, real_face):
     np.save(tmp_path / "a.npy", real_face)
     write(tmp_path / "a.csv", real_face[None] * 1.1, ids=["a"])
     summary = dispatch.run(
-        dispatch.faces_from_files([tmp_path / "a.npy", tmp_path / "a.csv"]), tmp_path / "out",
-        options=OutputOptions(outputs=()), progress=False,
+        dispatch.faces_from_files([tmp_path / "a.npy", tmp_path / "a.csv"]),
+        tmp_path / "out",
+        options=OutputOptions(outputs=()),
+        progress=False,
     )
     rows = manifest.latest(tmp_path / "out")
     assert rows["a"]["status"] == "ok" and summary.failed == 1
