@@ -12,7 +12,10 @@ files and channels (depth + mask, texture layout):
   manifest.
 
 ``--kernel-only`` adds the pipeline without files (fit + evaluate + queues; the writer drops the
-maps), the figure to compare across device counts. Prints a table; writes JSON with ``--json``.
+maps), the figure to compare across device counts, twice when the backend has
+``evaluate_async``: as the dispatcher runs it (chunk i's copy to the host overlaps chunk i + 1's
+compute) and with synchronous copies (``SyncCopies``, the path of backends without it). Prints
+a table; writes JSON with ``--json``.
 """
 
 from __future__ import annotations
@@ -32,6 +35,23 @@ from bezier_batch import dispatch
 from bezier_batch.io import exr
 from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.synth import synthetic_faces
+
+
+class SyncCopies:
+    """A backend with the Protocol's methods only: the dispatcher then evaluates each chunk
+    synchronously into a fresh host array, without overlap."""
+
+    def __init__(self, engine):
+        self.engine, self.name = engine, engine.name
+
+    def fit(self, *args):
+        return self.engine.fit(*args)
+
+    def evaluate(self, *args):
+        return self.engine.evaluate(*args)
+
+    def evaluate_points(self, *args):
+        return self.engine.evaluate_points(*args)
 
 
 def encode_ceiling(maps: dict, count: int, options: OutputOptions, writers: int, directory: Path):
@@ -55,14 +75,14 @@ def encode_ceiling(maps: dict, count: int, options: OutputOptions, writers: int,
     return count / (time.perf_counter() - started)
 
 
-def end_to_end(faces, options, args, directory: Path, writer=None) -> float:
+def end_to_end(faces, options, args, directory: Path, writer=None, backend=None) -> float:
     kwargs = {"writer": writer} if writer is not None else {}
     summary = dispatch.run(
         dispatch.faces_from_array(faces),
         directory,
         options=options,
-        backend=args.backend,
-        devices=args.devices,
+        backend=backend or args.backend,
+        devices=None if backend else args.devices,
         writers=args.writers,
         progress=False,
         overwrite=True,
@@ -98,8 +118,15 @@ def main() -> None:
             maps = {name: values[0] for name, values in sample.items()}
             if args.kernel_only:
                 options = OutputOptions(outputs=("exr",), grid=grid)
-                rate = end_to_end(faces, options, args, root / "k", writer=lambda *a: [])
+                drop = lambda *a: []  # noqa: E731
+                rate = end_to_end(faces, options, args, root / "k", writer=drop)
                 results.append({"grid": size, "mode": "kernel-only", "faces_per_s": rate})
+                print(f"{size:5d}² kernel-only {rate:9.1f} faces/s", flush=True)
+                if hasattr(engine, "evaluate_async") and not args.devices:
+                    sync = SyncCopies(engine)
+                    rate = end_to_end(faces, options, args, root / "s", writer=drop, backend=sync)
+                    results.append({"grid": size, "mode": "kernel-sync", "faces_per_s": rate})
+                    print(f"{size:5d}² kernel-sync {rate:9.1f} faces/s", flush=True)
             for codec in args.codecs.split(","):
                 for dtype in args.dtypes.split(","):
                     options = OutputOptions(

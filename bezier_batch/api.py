@@ -69,16 +69,23 @@ class FitResult:
 
     def metrics(self, face: int) -> dict:
         """JSON-ready metrics of one face, with the normalisation that its units follow."""
-        return {
-            "rmse": float(self.rmse[face]),
-            "max_error": float(self.max_error[face]),
-            "rmse_rel": float(self.rmse[face] / self.extent[face]),
-            "extent": float(self.extent[face]),
-            "scale": float(self.scale[face]),
-            "normalise": self.config.normalise,
-            "min_patch_landmarks": int(self.nets.counts[face].min()),
-            "max_patch_cond": float(self.nets.cond[face].max()),
+        return {**self._metric_columns[face], "normalise": self.config.normalise}
+
+    @cached_property
+    def _metric_columns(self) -> list[dict]:
+        """Per face, the numeric metrics (computed for all faces at once)."""
+        columns = {
+            "rmse": self.rmse,
+            "max_error": self.max_error,
+            "rmse_rel": self.rmse / self.extent,
+            "extent": self.extent,
+            "scale": self.scale,
+            "min_patch_landmarks": self.nets.counts.min(axis=1),
+            "max_patch_cond": self.nets.cond.max(axis=1),
         }
+        names = list(columns)
+        rows = zip(*(np.asarray(c).tolist() for c in columns.values()), strict=True)
+        return [dict(zip(names, row, strict=True)) for row in rows]
 
 
 def split_channels(stacked: np.ndarray, channels: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -130,7 +137,19 @@ def fit(
         raise ValueError(f"{len(ids)} ids for {len(faces)} faces")
     for face_id, face in zip(ids, faces, strict=True):
         params.check_face(face, face_id, config.param)
-    engine = get_backend(backend)
+    return fit_checked(faces, ids, config, get_backend(backend), uv, weights)
+
+
+def fit_checked(
+    faces: np.ndarray,
+    ids: list[str],
+    config: FitConfig,
+    engine: Backend,
+    uv: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+) -> FitResult:
+    """``fit`` of (F, L, 3) float64 faces that have passed ``params.check_face`` (the
+    dispatcher checks each face as it reads it)."""
     points, centroid, scale = params.prepare(faces, config.normalise)
     uv = params.parameterise(points, config, uv)
     if weights is not None:

@@ -3,9 +3,14 @@
 Data flows one way, through bounded queues so memory stays flat however many faces come::
 
     reader thread          faces -> skip done -> validate -> chunks   (failed rows go straight on)
-    one worker per device  chunk -> backend.fit -> backend.evaluate -> per-face jobs
+    one worker per device  chunk -> backend.fit -> evaluate into a host buffer -> per-face jobs
     writer threads         job -> io.outputs.write_face (atomic files, retried) -> row
     calling thread         row -> manifest.jsonl (appended, flushed) -> progress
+
+Each worker keeps one chunk in flight: it launches chunk i + 1 before it hands chunk i to the
+writers, so on a GPU (``evaluate_async``) chunk i's maps copy to the host while chunk i + 1
+computes. Maps arrive in a few host buffers per worker, page-locked on GPUs and recycled when
+the writers are done with a chunk.
 
 Failures are isolated per face (a ``failed`` row with the reason). A re-run of the same command
 resumes: faces whose row is ``ok`` and whose files exist are skipped, and the manifest is
@@ -15,6 +20,7 @@ compacted so that every face ends with exactly one row.
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import os
 import queue
@@ -29,17 +35,19 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .api import fit
+from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend
-from .config import CHANNELS, ConfigError, FitConfig
+from .config import CHANNELS, ConfigError, FitConfig, GridSpec
 from .io import atomic, manifest
 from .io.landmarks import LandmarkFileError, expand, image_paths, read
 from .io.outputs import FaceOutput, OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
 from .params import FaceError, check_face
+from .reference import channel_width
 
 WRITE_ATTEMPTS = 3
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes of evaluated maps in flight
+BUFFERS_PER_WORKER = 3  # chunks of maps per worker: arriving, being written, spare
 
 
 class DiskFullError(OSError):
@@ -153,15 +161,16 @@ def worker_backends(backend: str, devices: str | Sequence[str] | None) -> list[s
 
 
 def faces_per_chunk(options: OutputOptions, chunk: int, memory_budget: int, workers: int) -> int:
-    """Faces per chunk so that the maps in flight (each worker's chunk, one being written, one
-    queued) stay within ``memory_budget`` bytes, at most ``chunk``."""
+    """Faces per chunk so that the maps in flight (``BUFFERS_PER_WORKER`` chunks a worker)
+    stay within ``memory_budget`` bytes, at most ``chunk``."""
     per_face = sum(
         grid.height * grid.width * sum(CHANNELS[c] for c in channels) * 8
         for grid, channels in options.requests().values()
     )
     if per_face == 0:
         return chunk
-    return int(max(1, min(chunk, memory_budget // (per_face * (workers + 2)))))
+    in_flight = per_face * BUFFERS_PER_WORKER * workers
+    return int(max(1, min(chunk, memory_budget // in_flight)))
 
 
 def run(
@@ -313,41 +322,76 @@ class _Pipeline:
                 self.chunks.put(None)
 
     def _compute(self, engine: Backend) -> None:
-        while (batch := self.chunks.get()) is not None:
-            if not self.stop.is_set():
-                self._fit_and_evaluate(engine, batch)
-
-    def _fit_and_evaluate(self, engine: Backend, batch: list[Face]) -> None:
-        """Queue each face's write job; a chunk that fails is retried face by face, so only the
-        faces that fail alone get a ``failed`` row."""
+        """Fit and evaluate chunks; chunk i goes to the writers once chunk i + 1 is launched."""
+        staging = _Staging(engine, self.per_chunk, self.stop)
+        arriving = None
         try:
-            result = fit(
+            while (batch := self.chunks.get()) is not None:
+                if self.stop.is_set():
+                    continue
+                launched = self._launch(engine, staging, batch)
+                if arriving is not None:
+                    self._hand_off(engine, staging, arriving)
+                arriving = launched
+            if arriving is not None and not self.stop.is_set():
+                self._hand_off(engine, staging, arriving)
+        except _Stopped:
+            while self.chunks.get() is not None:
+                pass
+
+    def _launch(self, engine: Backend, staging: _Staging, batch: list[Face]) -> _Chunk | None:
+        """Fit a chunk and start evaluating its maps; None when it failed (then each face has
+        been redone alone, so only the faces that fail alone get a ``failed`` row)."""
+        chunk = _Chunk(batch)
+        try:
+            chunk.result = fit_checked(
                 np.stack([f.landmarks for f in batch]),
+                [f.id for f in batch],
                 self.config,
-                backend=engine,
-                ids=[f.id for f in batch],
+                engine,
             )
-            evaluated = {
-                kind: result.evaluate(grid, channels)
-                for kind, (grid, channels) in self.options.requests().items()
-            }
-        except (ValueError, ArithmeticError, RuntimeError) as exc:
-            if len(batch) > 1:
-                for face in batch:
-                    self._fit_and_evaluate(engine, [face])
-                return
+            for kind, (grid, channels) in self.options.requests().items():
+                chunk.maps[kind] = staging.evaluate(chunk, grid, channels)
+        except BACKEND_ERRORS as exc:
+            chunk.release()
+            self._redo_alone(engine, staging, batch, exc)
+            return None
+        return chunk
+
+    def _hand_off(self, engine: Backend, staging: _Staging, chunk: _Chunk) -> None:
+        """Wait for a chunk's maps and queue one write job per face."""
+        try:
+            maps = {kind: arrived() for kind, arrived in chunk.maps.items()}
+        except BACKEND_ERRORS as exc:
+            chunk.release()
+            self._redo_alone(engine, staging, chunk.faces, exc)
+            return
+        result = chunk.result
+        attributes = _attributes(result)
+        lease = _Lease(len(chunk.faces), chunk.release)
+        for index, face in enumerate(chunk.faces):
+            metrics = result.metrics(index)
+            face_maps = {k: {c: m[index] for c, m in ms.items()} for k, ms in maps.items()}
+            output = _face_output(result, index, face, metrics, face_maps, attributes)
+            self.jobs.put((output, metrics, lease))
+
+    def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
+        if len(batch) == 1:
             reason = f"backend {engine.name} failed: {exc}"
             self.out.put({"id": batch[0].id, "status": "failed", "reason": reason})
             return
-        for index, face in enumerate(batch):
-            metrics = result.metrics(index)
-            maps = {k: {c: m[index] for c, m in ms.items()} for k, ms in evaluated.items()}
-            self.jobs.put((_face_output(result, index, face, metrics, maps), metrics))
+        for face in batch:
+            if (chunk := self._launch(engine, staging, [face])) is not None:
+                self._hand_off(engine, staging, chunk)
 
     def _write(self) -> None:
         while (job := self.jobs.get()) is not None:
-            if not self.stop.is_set() and (row := self._write_with_retries(*job)) is not None:
-                self.out.put(row)
+            face, metrics, lease = job
+            try:
+                if not self.stop.is_set() and (row := self._write_with_retries(face, metrics)):
+                    self.out.put(row)
+            finally:
+                lease.done()
 
     def _write_with_retries(self, face: FaceOutput, metrics: dict) -> dict | None:
         """Write one face; its row, or None when the disk is full (the run stops; the face has
@@ -373,7 +417,105 @@ class _Pipeline:
         return None
 
 
-def _face_output(result, index: int, face: Face, metrics: dict, maps: dict) -> FaceOutput:
+BACKEND_ERRORS = (ValueError, ArithmeticError, RuntimeError)  # a chunk that raises is redone
+
+
+class _Stopped(Exception):
+    """The run is stopping while a worker waits for a host buffer."""
+
+
+@dataclass
+class _Chunk:
+    """A chunk on its way: its faces, their fit, and per output kind a callable that waits
+    for its maps and returns them (channel -> (F, H, W[, 3]))."""
+
+    faces: list[Face]
+    result: FitResult | None = None
+    maps: dict[str, Callable[[], dict]] = field(default_factory=dict)
+    releases: list[Callable[[], None]] = field(default_factory=list)
+
+    def release(self) -> None:
+        """Give the chunk's host buffers back (its faces are written, or it failed)."""
+        for give_back in self.releases:
+            give_back()
+        self.releases.clear()
+
+
+class _Lease:
+    """Calls ``release`` once ``count`` write jobs are done."""
+
+    def __init__(self, count: int, release: Callable[[], None]):
+        self.count, self.release, self.lock = count, release, threading.Lock()
+
+    def done(self) -> None:
+        with self.lock:
+            self.count -= 1
+            last = self.count == 0
+        if last:
+            self.release()
+
+
+class _Staging:
+    """One worker's host buffers for evaluated maps.
+
+    With a backend that has ``evaluate_async`` the maps of a chunk arrive in one of
+    ``BUFFERS_PER_WORKER`` buffers per (grid, channel count), each for a whole chunk and
+    allocated once by ``backend.host_array`` (page-locked on GPUs); a buffer is reused once the
+    writers are done with its chunk, and a worker waits while all are in use. Other backends
+    evaluate synchronously into fresh arrays.
+    """
+
+    def __init__(self, engine: Backend, per_chunk: int, stop: threading.Event):
+        self.engine, self.per_chunk, self.stop = engine, per_chunk, stop
+        self.asynchronous = hasattr(engine, "evaluate_async") and hasattr(engine, "host_array")
+        self.free: dict[tuple[int, int, int], queue.Queue] = {}
+
+    def evaluate(self, chunk: _Chunk, grid: GridSpec, channels: tuple[str, ...]):
+        """Start evaluating ``chunk``'s maps; returns the callable that waits for them."""
+        result = chunk.result
+        if not self.asynchronous:
+            maps = result.evaluate(grid, channels)
+            return lambda: maps
+        buffer, give_back = self._take((grid.height, grid.width, channel_width(channels)))
+        chunk.releases.append(give_back)
+        out = buffer[: len(result)]
+        wait = self.engine.evaluate_async(result.nets, grid, channels, out)
+
+        def arrived() -> dict:
+            wait()
+            return split_channels(out, channels)
+
+        return arrived
+
+    def _take(self, shape: tuple[int, int, int]):
+        if shape not in self.free:
+            self.free[shape] = queue.Queue()
+            for _ in range(BUFFERS_PER_WORKER):
+                self.free[shape].put(self.engine.host_array((self.per_chunk, *shape)))
+        free = self.free[shape]
+        while True:
+            try:
+                buffer = free.get(timeout=0.1)
+            except queue.Empty:
+                if self.stop.is_set():
+                    raise _Stopped from None
+                continue
+            return buffer, functools.partial(free.put, buffer)
+
+
+def _attributes(result: FitResult) -> dict:
+    """The EXR header attributes that every face of a chunk shares."""
+    return {
+        "config": result.config.to_dict(),
+        "software": f"bezier-batch {__version__}",
+        "map": "depth" if result.config.param == "bbox" else "uv displacement",
+        "units": "prepared landmark units (normalised image units / scale)",
+    }
+
+
+def _face_output(
+    result: FitResult, index: int, face: Face, metrics: dict, maps: dict, attributes: dict
+) -> FaceOutput:
     return FaceOutput(
         id=face.id,
         stem=safe_name(face.id),
@@ -381,14 +523,7 @@ def _face_output(result, index: int, face: Face, metrics: dict, maps: dict) -> F
         nets=result.nets.nets[index],
         landmarks=result.points[index],
         photo=Photo(face.photo, face.landmarks) if face.photo is not None else None,
-        attributes={
-            "face_id": face.id,
-            "config": result.config.to_dict(),
-            "metrics": metrics,
-            "software": f"bezier-batch {__version__}",
-            "map": "depth" if result.config.param == "bbox" else "uv displacement",
-            "units": "prepared landmark units (normalised image units / scale)",
-        },
+        attributes={"face_id": face.id, "metrics": metrics, **attributes},
     )
 
 

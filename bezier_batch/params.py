@@ -117,21 +117,19 @@ def check_face(landmarks: np.ndarray, face: str, param: str) -> None:
             f"expected {MESH_LANDMARKS} (or {IRIS_LANDMARKS}) MediaPipe Face Mesh landmarks, got "
             f"{count}; pass your own (u, v) with param='given' for other landmark sets",
         )
-    bad = ~np.isfinite(landmarks).all(axis=1)
-    if bad.any():
-        rows = np.flatnonzero(bad)
+    if not np.isfinite(landmarks).all():
+        rows = np.flatnonzero(~np.isfinite(landmarks).all(axis=1))
         raise FaceError(
             face,
             f"{rows.size} landmark(s) are NaN or inf (first: index {rows[0]}, "
             f"value {landmarks[rows[0]].tolist()})",
         )
-    extent = np.ptp(landmarks[:, :2], axis=0)
     scale = max(float(np.abs(landmarks).max()), 1e-12)
     for axis, name in enumerate("xy"):
-        if extent[axis] <= 1e-9 * scale:
-            raise FaceError(
-                face, f"degenerate face: all {name} are equal (extent {extent[axis]:g})"
-            )
+        column = landmarks[:, axis]  # one column at a time: axis-0 reductions are slow here
+        extent = float(column.max() - column.min())
+        if extent <= 1e-9 * scale:
+            raise FaceError(face, f"degenerate face: all {name} are equal (extent {extent:g})")
 
 
 def prepare(landmarks: np.ndarray, normalise: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -137,8 +138,84 @@ def test_chunks_follow_the_memory_budget():
     options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(512), channels="all")
     per_face = 512 * 512 * 8 * 8
     assert dispatch.faces_per_chunk(options, 256, 10 * per_face * 3, workers=1) == 10
+    assert dispatch.faces_per_chunk(options, 256, 10 * per_face * 3, workers=2) == 5
     assert dispatch.faces_per_chunk(options, 4, 1 << 40, workers=1) == 4
     assert dispatch.faces_per_chunk(OutputOptions(outputs=()), 64, 1, workers=1) == 64
+
+
+class SlowCopies:
+    """The NumPy backend with an ``evaluate_async`` whose copies land late, on another thread:
+    it logs when each chunk is launched and waited for, and counts its host buffers."""
+
+    name = "slow-copies"
+
+    def __init__(self):
+        self.inner = bb.get_backend("numpy")
+        self.log: list[tuple[str, int]] = []
+        self.buffers = 0
+        self.pool = ThreadPoolExecutor(2)
+
+    def fit(self, *args):
+        return self.inner.fit(*args)
+
+    def evaluate(self, *args):
+        return self.inner.evaluate(*args)
+
+    def evaluate_points(self, *args):
+        return self.inner.evaluate_points(*args)
+
+    def host_array(self, shape):
+        self.buffers += 1
+        return np.full(shape, np.nan, np.float32)
+
+    def evaluate_async(self, nets, grid, channels, out):
+        chunk = sum(event == "launch" for event, _ in self.log)
+        self.log.append(("launch", chunk))
+
+        def copy():
+            time.sleep(0.01)
+            out[...] = self.inner.evaluate(nets, grid, channels)
+
+        copying = self.pool.submit(copy)
+
+        def wait():
+            self.log.append(("wait", chunk))
+            copying.result()
+
+        return wait
+
+
+def test_maps_arrive_in_recycled_buffers_while_the_next_chunk_launches(tmp_path):
+    faces = bb.synthetic_faces(90, seed=5)
+    engine, written = SlowCopies(), {}
+
+    def keep(directory, face, options):
+        # the first chunk's last face is slow to write: later chunks must not take its buffer
+        time.sleep(0.4 if face.id == "7" else 0.0)
+        written[face.id] = {name: np.array(m) for name, m in face.maps["exr"].items()}
+        return []
+
+    options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(20))
+    summary = dispatch.run(
+        dispatch.faces_from_array(faces),
+        tmp_path,
+        options=options,
+        backend=engine,
+        chunk=8,
+        writers=3,
+        progress=False,
+        writer=keep,
+    )
+    assert summary.ok == 90
+    assert engine.buffers == dispatch.BUFFERS_PER_WORKER  # 12 chunks through 3 buffers
+    launched = [n for event, n in engine.log if event == "launch"]
+    assert launched == list(range(12))
+    for n in range(11):  # chunk n + 1 was launched before chunk n was waited for
+        assert engine.log.index(("launch", n + 1)) < engine.log.index(("wait", n))
+    want = bb.fit(faces).evaluate(20, ("depth", "mask"))
+    for i in range(90):
+        for name in ("depth", "mask"):
+            np.testing.assert_allclose(written[str(i)][name], want[name][i], atol=1e-6)
 
 
 def test_write_errors_are_retried_then_recorded(tmp_path):

@@ -11,6 +11,14 @@ against the reference (``bezier_batch.reference``)::
 
 Shapes: uv (F, L, 2) per face or (L, 2) shared; points (F, L, 3) prepared landmarks; weights
 (F, L) or (L,). ``nets.outline`` is attached by the caller before ``evaluate`` needs a mask.
+
+A backend that can overlap its device-to-host copies with further work (Warp) also has::
+
+        def host_array(self, shape) -> np.ndarray: ...          # float32, page-locked on GPUs
+        def evaluate_async(self, nets, grid, channels, out) -> Callable[[], None]: ...
+
+``evaluate_async`` starts filling ``out`` (F, H, W, C) and returns ``wait()``, which blocks until
+``out`` holds the maps; the dispatcher uses the pair when a backend has it.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ import hashlib
 import math
 import os
 import weakref
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cache
@@ -115,6 +116,22 @@ class SharedOperator:
     cond: np.ndarray
 
 
+def _ready() -> None:
+    """``evaluate_async``'s wait when the maps are already in place."""
+
+
+class _Copy:
+    """``evaluate_async``'s wait on a GPU: blocks until the copy has ended, and keeps the
+    copy's device source alive until then."""
+
+    def __init__(self, wp, event, source):
+        self.wp, self.event, self.source = wp, event, source
+
+    def __call__(self) -> None:
+        self.wp.synchronize_event(self.event)
+        self.source = None
+
+
 def _digest(*arrays: np.ndarray) -> str:
     h = hashlib.sha1()
     for a in arrays:
@@ -172,6 +189,7 @@ class WarpBackend:
         self._tables: dict[tuple, GridTables] = {}
         self._operators: dict[tuple, SharedOperator] = {}
         self._constants: dict[tuple, tuple] = {}
+        self._copies = None  # the copy stream of evaluate_async, on GPUs
 
     # -- host interface (the Protocol) ------------------------------------------------------
 
@@ -197,18 +215,49 @@ class WarpBackend:
             uv_dev = self.to_device(np.broadcast_to(uv, (faces, count, 2)), self.wp.vec2)
             weights_dev = self.to_device(np.broadcast_to(weights, (faces, count)), float)
             fitted = self.fit_arrays(uv_dev, points_dev, config, weights_dev)
-            counts = fitted.counts.numpy().astype(np.int64)
-            cond = fitted.cond.numpy().astype(np.float64)
-        nets = fitted.nets.numpy().reshape(faces, k, p + 1, q + 1, 3)
+            counts = self.to_host(fitted.counts).astype(np.int64)
+            cond = self.to_host(fitted.cond).astype(np.float64)
+        nets = self.to_host(fitted.nets).reshape(faces, k, p + 1, q + 1, 3)
         for array in (nets, counts, cond):
             array.flags.writeable = False
         self._remember(nets, fitted)
         return ControlNets(config, nets, np.ascontiguousarray(counts), np.ascontiguousarray(cond))
 
     def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
-        outline = None if nets.outline is None else self.to_device(nets.outline, self.wp.vec2)
-        maps = self.evaluate_arrays(self.device_nets(nets), nets.config, grid, channels, outline)
-        return maps.numpy()
+        return self.to_host(self._evaluate_nets(nets, grid, channels))
+
+    def host_array(self, shape: tuple[int, ...]) -> np.ndarray:
+        """An empty float32 host array for ``evaluate_async``; page-locked when the device is a
+        GPU, so that copies into it run at the link's full speed and asynchronously."""
+        pinned = self.device.is_cuda
+        return self.wp.empty(shape, dtype=float, device="cpu", pinned=pinned).numpy()
+
+    def evaluate_async(
+        self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...], out: np.ndarray
+    ) -> Callable[[], None]:
+        """Start evaluating maps into host ``out`` (F, H, W, C) float32, C-contiguous (best
+        from ``host_array``); returns ``wait()``, which blocks until ``out`` holds them.
+
+        On a GPU the device-to-host copy runs on a stream of its own, after the evaluation:
+        whatever is launched next (the next chunk's fit and evaluation) computes while it
+        copies. On the CPU the kernels write into ``out`` directly and ``wait`` has nothing to
+        wait for.
+        """
+        shape = (nets.faces, grid.height, grid.width, reference.channel_width(channels))
+        if out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(
+                f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} "
+                f"{out.shape}"
+            )
+        host = self.wp.array(out, dtype=float, device="cpu", copy=False)
+        if self.device.is_cpu:
+            self._evaluate_nets(nets, grid, channels, host)
+            return _ready
+        maps = self._evaluate_nets(nets, grid, channels)
+        stream = self._copy_stream()
+        stream.wait_stream(self.device.stream)
+        self.wp.copy(host, maps, stream=stream)
+        return _Copy(self.wp, stream.record_event(), maps)
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         """Surface points (F, N, 3) float32 at uv (N, 2) or (F, N, 2)."""
@@ -224,7 +273,7 @@ class WarpBackend:
             outputs=[out],
             device=self.device,
         )
-        return out.numpy()
+        return self.to_host(out)
 
     def measure(self, nets: ControlNets, uv: np.ndarray, points: np.ndarray):
         """Errors |S(uv) - X| (F, L), RMSE (F,) and maximum error (F,), float32, in one kernel."""
@@ -233,9 +282,22 @@ class WarpBackend:
         out = self.measure_arrays(
             self.device_nets(nets).nets, nets.config, uv_dev, self.to_device(points, wp.vec3)
         )
-        return tuple(a.numpy() for a in out)
+        return tuple(self.to_host(a) for a in out)
 
     # -- device interface ------------------------------------------------------------------
+
+    def to_host(self, array) -> np.ndarray:
+        """A host NumPy copy of a device array (a view on the CPU device).
+
+        Copies on the device's stream and waits for that stream only: Warp's ``array.numpy()``
+        copies on the CUDA null stream, which would also wait for ``evaluate_async``'s copies.
+        """
+        if self.device.is_cpu:
+            return array.numpy()
+        host = self.wp.empty(array.shape, dtype=array.dtype, device="cpu")
+        self.wp.copy(host, array, stream=self.device.stream)
+        self.wp.synchronize_stream(self.device.stream)
+        return host.numpy()
 
     def to_device(self, array: np.ndarray, dtype):
         """A float32 device copy of a host array; vector dtypes take the last axis."""
@@ -489,6 +551,18 @@ class WarpBackend:
         return self._tables[key]
 
     # -- helpers ---------------------------------------------------------------------------
+
+    def _evaluate_nets(self, nets: ControlNets, grid: GridSpec, channels, out=None):
+        outline = None if nets.outline is None else self.to_device(nets.outline, self.wp.vec2)
+        return self.evaluate_arrays(
+            self.device_nets(nets), nets.config, grid, channels, outline, out
+        )
+
+    def _copy_stream(self):
+        """The GPU stream that copies maps to the host (one per backend, made on first use)."""
+        if self._copies is None:
+            self._copies = self.wp.Stream(self.device)
+        return self._copies
 
     def _split(self, kernel, faces: int, run) -> None:
         """run(lo, hi) over faces [0, faces): at once on a GPU; on the CPU, whose Warp launches
