@@ -46,7 +46,8 @@ class FitResult:
 
     @cached_property
     def extent(self) -> np.ndarray:
-        return np.ptp(self.points[..., :2], axis=1).max(axis=1)
+        lo, hi = params.bounds(self.points)
+        return (hi - lo).max(axis=1)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -155,7 +156,8 @@ def fit_checked(
     if weights is not None:
         weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
     nets = replace(engine.fit(uv, points, config, weights), outline=params.outline(uv))
-    errors = np.linalg.norm(engine.evaluate_points(nets, uv) - points, axis=-1)
+    offsets = engine.evaluate_points(nets, uv) - points
+    errors = np.sqrt(np.einsum("fld,fld->fl", offsets, offsets))
     return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors)
 
 

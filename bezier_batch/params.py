@@ -132,6 +132,14 @@ def check_face(landmarks: np.ndarray, face: str, param: str) -> None:
             raise FaceError(face, f"degenerate face: all {name} are equal (extent {extent:g})")
 
 
+def bounds(points: np.ndarray, axes: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Per face, the least and the greatest of the first ``axes`` coordinates of (F, L, D)
+    points: (lo, hi), each (F, axes). (Reduces a transposed copy: NumPy reduces a short last
+    axis of (F, L, D) along L about ten times slower.)"""
+    columns = np.ascontiguousarray(np.moveaxis(points[..., :axes], -1, 1))  # (F, axes, L)
+    return columns.min(axis=2), columns.max(axis=2)
+
+
 def prepare(landmarks: np.ndarray, normalise: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flip, centre and normalise (F, L, 3) landmarks (L <= 468 kept from iris input).
 
@@ -142,10 +150,11 @@ def prepare(landmarks: np.ndarray, normalise: str) -> tuple[np.ndarray, np.ndarr
     if points.shape[1] == IRIS_LANDMARKS:
         points = points[:, :MESH_LANDMARKS]
     points = points * np.array([1.0, -1.0, -1.0])
-    centroid = points.mean(axis=1)
+    centroid = np.ascontiguousarray(np.moveaxis(points, -1, 1)).mean(axis=2)
     points = points - centroid[:, None, :]
     if normalise == "bbox":
-        scale = np.ptp(points[..., :2], axis=1).max(axis=1)
+        lo, hi = bounds(points)
+        scale = (hi - lo).max(axis=1)
     elif normalise == "interocular":
         a, b = EYE_CORNERS
         scale = np.linalg.norm(points[:, a] - points[:, b], axis=-1)
@@ -162,9 +171,8 @@ def parameterise(points: np.ndarray, config: FitConfig, uv: np.ndarray | None = 
     (F, L, 2) in [0, 1].
     """
     if config.param == "bbox":
-        lo = points[..., :2].min(axis=1, keepdims=True)
-        hi = points[..., :2].max(axis=1, keepdims=True)
-        return (points[..., :2] - lo) / (hi - lo)
+        lo, hi = bounds(points)
+        return (points[..., :2] - lo[:, None]) / (hi - lo)[:, None]
     if config.param == "canonical":
         return canonical_face().uv[: points.shape[1]].copy()
     if uv is None:

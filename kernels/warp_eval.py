@@ -5,12 +5,13 @@ e: a_c(u) b_i^p(s) / A(u) and its u-derivative, A = sum_c a_c) and row tables (t
 ``blend_rows*`` folds each face's nets into per-row coefficients (F, H, cols, p + 1) once, and
 ``evaluate_grid_*`` forms each pixel as a short dot product of its column's table with its
 row's coefficients: S = sum U V, S_u = sum U' V - S A'/A, S_v = sum U V' - S B'/B. Every output
-element is written once, by one thread, in float32. Kernels specialised per degree (p, q) live
+element is written once, by one thread, in float32; on the CPU, depth and mask maps come from
+``evaluate_rows_cpu`` instead (a thread per row; contiguous column runs, no per-pixel patch
+lookups). Kernels specialised per degree (p, q) live
 in one module per degree; F faces, K patches, E covering patches per column or row.
 """
 
 import functools
-import math
 from types import SimpleNamespace
 
 import warp as wp
@@ -30,8 +31,9 @@ def cross_outline(
     out_crossings: wp.array3d(dtype=float),
     out_count: wp.array2d(dtype=wp.int32),
 ):
-    """u of each crossing of outline (O, B) with row line v = v_axis[i] (H,): (O, H, B), count
-    (O, H); an edge crosses where exactly one end lies above v (reference's even-odd test)."""
+    """u of each crossing of outline (O, B) with row line v = v_axis[i] (H,), ascending:
+    (O, H, B), count (O, H); an edge crosses where exactly one end lies above v (reference's
+    even-odd test)."""
     o, i = wp.tid()
     v = v_axis[i]
     size = outline.shape[1]
@@ -40,7 +42,14 @@ def cross_outline(
         a = outline[o, b]
         c = outline[o, (b + 1) % size]
         if (a[1] > v) != (c[1] > v):
-            out_crossings[o, i, n] = a[0] + (v - a[1]) * (c[0] - a[0]) / (c[1] - a[1])
+            x = a[0] + (v - a[1]) * (c[0] - a[0]) / (c[1] - a[1])
+            m = n  # insertion: shift larger crossings up by one
+            for _ in range(n):
+                if m > 0:
+                    if out_crossings[o, i, m - 1] > x:
+                        out_crossings[o, i, m] = out_crossings[o, i, m - 1]
+                        m -= 1
+            out_crossings[o, i, m] = x
             n += 1
     out_count[o, i] = n
 
@@ -139,6 +148,68 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
                 out_drows[tid] = dacc
 
         return blend_rows
+
+    @wp.kernel(name="evaluate_rows_cpu", module=module)
+    def evaluate_rows_cpu(
+        rows_depth: wp.array(dtype=Coeffs),
+        col_range: wp.array(dtype=wp.vec2i),
+        col_table: wp.array(dtype=Coeffs),
+        u_axis: wp.array(dtype=float),
+        crossings: wp.array(dtype=float),
+        crossing_count: wp.array(dtype=wp.int32),
+        outlines: int,
+        face0: int,
+        height: int,
+        channels: int,
+        at_depth: int,
+        at_mask: int,
+        out_maps: wp.array(dtype=float),
+    ):
+        """Depth and mask maps (F, H, W, channels), flat, on the CPU: a thread per (f, i) row.
+
+        Patch column c covers columns col_range[c] = [j0, j1) with col_table (cols, W) of
+        Coeffs, so the depth sums run over contiguous columns without per-pixel patch lookups;
+        the mask fills the runs between the row's ascending crossings (O, H, B): a pixel is
+        inside when an odd number of crossings lie right of it. The runs' ends are guessed from
+        the grid's uniform columns, then settled by comparing with u_axis.
+        """
+        fi = wp.tid()
+        f = fi // height
+        i = fi - f * height
+        width = u_axis.shape[0]
+        cols = col_range.shape[0]
+        base = fi * width * channels
+        if at_depth >= 0:
+            for j in range(width):
+                out_maps[base + j * channels + at_depth] = 0.0
+            for c in range(cols):
+                span = col_range[c]
+                row = rows_depth[fi * cols + c]
+                for j in range(span[0], span[1]):
+                    at = base + j * channels + at_depth
+                    out_maps[at] = out_maps[at] + wp.dot(col_table[c * width + j], row)
+        if at_mask >= 0:
+            outline = int(0)  # noqa: UP018 (a dynamic variable)
+            if outlines > 1:
+                outline = face0 + f
+            line = outline * height + i
+            first = line * (crossings.shape[0] // (outlines * height))
+            count = crossing_count[line]
+            j = int(0)  # noqa: UP018 (a dynamic variable)
+            for n in range(count + 1):
+                # columns left of crossing n have n crossings left of them
+                end = int(width)
+                if n < count:
+                    x = crossings[first + n]
+                    end = wp.clamp(int(wp.ceil(x * float(width) - 0.5)), j, width)
+                    while end > j and u_axis[end - 1] >= x:  # exact: u < x, as the reference
+                        end -= 1
+                    while end < width and u_axis[end] < x:
+                        end += 1
+                value = float((count - n) % 2)
+                for jj in range(j, end):
+                    out_maps[base + jj * channels + at_mask] = value
+                j = end
 
     def grid_kernel(mode: int):
         @wp.kernel(name=f"evaluate_grid_{mode}", module=module)
@@ -251,7 +322,42 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
 
         return evaluate_grid
 
-    @wp.func
+    BasisU = wp.types.vector(length=P, dtype=float)
+    BasisV = wp.types.vector(length=Q, dtype=float)
+
+    @wp.func(module=module)
+    def basis_u(s: float) -> BasisU:
+        """Bernstein basis of degree p at s: C(p, i) s^i (1 - s)^(p - i), by running products."""
+        out = BasisU()
+        power = float(1.0)  # noqa: UP018 (a dynamic variable)
+        binomial = float(1.0)  # noqa: UP018 (a dynamic variable)
+        for i in range(P):
+            out[i] = binomial * power
+            power = power * s
+            binomial = binomial * float(p - i) / float(i + 1)
+        power = float(1.0)  # noqa: UP018 (a dynamic variable)
+        for i in range(P):
+            out[p - i] = out[p - i] * power
+            power = power * (1.0 - s)
+        return out
+
+    @wp.func(module=module)
+    def basis_v(t: float) -> BasisV:
+        """``basis_u`` of degree q."""
+        out = BasisV()
+        power = float(1.0)  # noqa: UP018 (a dynamic variable)
+        binomial = float(1.0)  # noqa: UP018 (a dynamic variable)
+        for j in range(Q):
+            out[j] = binomial * power
+            power = power * t
+            binomial = binomial * float(q - j) / float(j + 1)
+        power = float(1.0)  # noqa: UP018 (a dynamic variable)
+        for j in range(Q):
+            out[q - j] = out[q - j] * power
+            power = power * (1.0 - t)
+        return out
+
+    @wp.func(module=module)
     def blend_point(
         nets: wp.array3d(dtype=wp.vec3),
         f: int,
@@ -269,20 +375,14 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
             t = (x[1] - win[2]) / (win[3] - win[2])
             w = blend_weight(s, blend, sigma) * blend_weight(t, blend, sigma)
             if w > 0.0:
+                bs = basis_u(s)
+                bt = basis_v(t)
                 value = wp.vec3()
-                for j in range(Q):
-                    bj = (
-                        float(wp.static(math.comb(q, j)))
-                        * wp.pow(t, float(j))
-                        * wp.pow(1.0 - t, float(q - j))
-                    )
-                    for ii in range(P):
-                        bi = (
-                            float(wp.static(math.comb(p, ii)))
-                            * wp.pow(s, float(ii))
-                            * wp.pow(1.0 - s, float(p - ii))
-                        )
-                        value += (bi * bj) * nets[f, k, ii * Q + j]
+                for ii in range(P):
+                    row = wp.vec3()
+                    for j in range(Q):
+                        row += bt[j] * nets[f, k, ii * Q + j]
+                    value += bs[ii] * row
                 total += w * value
                 weight += w
         return total / weight
@@ -330,6 +430,7 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
         out_max[f] = largest
 
     kernels = {"blend_rows_depth": blend_rows_depth, "blend_rows": rows_kernel(False)}
+    kernels["evaluate_rows_cpu"] = evaluate_rows_cpu
     kernels["blend_rows_derivative"] = rows_kernel(True)
     kernels.update({f"evaluate_grid_{mode}": grid_kernel(mode) for mode in MODES.values()})
     kernels.update(evaluate_points=evaluate_points, measure_landmarks=measure_landmarks)

@@ -102,6 +102,8 @@ class GridTables:
     row_beta: object  # (H,)
     u_axis: object  # (W,)
     v_axis: object  # (H,)
+    col_range: object  # (cols,) vec2i: the columns [j0, j1) that each patch column covers
+    col_table: object  # (cols, W) of Coeffs, flat: col_u by patch column (CPU rows kernel)
 
 
 @dataclass(frozen=True)
@@ -169,6 +171,21 @@ def axis_table(x: np.ndarray, windows: np.ndarray, degree: int, config: FitConfi
             da[c, xs, None] * basis[c, xs] + a[c, xs, None] * dbasis[c, xs]
         ) / total[xs, None]
     return patch, table, dtable, da.sum(axis=0) / total
+
+
+def by_patch_column(patch: np.ndarray, table: np.ndarray, cols: int):
+    """Column tables regrouped by patch column: (ranges (cols, 2) int32, the contiguous
+    columns [j0, j1) each covers; tables (cols, d+1, X), zero outside) from ``axis_table``'s
+    patch (E, X) and table (E, d+1, X)."""
+    ranges = np.zeros((cols, 2), np.int32)
+    tables = np.zeros((cols, table.shape[1], patch.shape[1]))
+    for c in range(cols):
+        slot, column = np.nonzero(patch == c)
+        tables[c][:, column] = table[slot, :, column].T
+        if column.size:
+            ranges[c] = column.min(), column.max() + 1
+            assert column.size == ranges[c, 1] - ranges[c, 0], "a window is an interval"
+    return ranges, tables
 
 
 class WarpBackend:
@@ -265,14 +282,20 @@ class WarpBackend:
         nets_dev = self.device_nets(nets).nets
         uv_dev = self.to_device(uv.reshape((-1,) + uv.shape[-2:]), wp.vec2)
         out = wp.empty((nets.faces, uv.shape[-2]), dtype=wp.vec3, device=self.device)
-        kernels = self.kernels_eval.eval_kernels(*nets.config.degree)
-        wp.launch(
-            kernels.evaluate_points,
-            dim=out.shape,
-            inputs=[nets_dev, uv_dev, *self._blend_inputs(nets.config)],
-            outputs=[out],
-            device=self.device,
-        )
+        kernel = self.kernels_eval.eval_kernels(*nets.config.degree).evaluate_points
+        blend = self._blend_inputs(nets.config)
+
+        def run(lo: int, hi: int) -> None:
+            rows = uv_dev[lo:hi] if uv_dev.shape[0] > 1 else uv_dev
+            wp.launch(
+                kernel,
+                dim=(hi - lo, uv.shape[-2]),
+                inputs=[nets_dev[lo:hi], rows, *blend],
+                outputs=[out[lo:hi]],
+                device=self.device,
+            )
+
+        self._split(kernel, nets.faces, run)
         return self.to_host(out)
 
     def measure(self, nets: ControlNets, uv: np.ndarray, points: np.ndarray):
@@ -464,6 +487,26 @@ class WarpBackend:
                         outputs=[rows, drows],
                         device=self.device,
                     )
+                if self.device.is_cpu and mode <= 1:
+                    wp.launch(
+                        kernels.evaluate_rows_cpu,
+                        dim=n * height,
+                        inputs=[
+                            rows_depth,
+                            tables.col_range,
+                            tables.col_table,
+                            tables.u_axis,
+                            *shared_inputs[-3:],
+                            f0,
+                            height,
+                            depth,
+                            at["depth"],
+                            at["mask"],
+                        ],
+                        outputs=[out[f0 : f0 + n].flatten()],
+                        device=self.device,
+                    )
+                    continue
                 wp.launch(
                     grid_kernel,
                     dim=n * threads,
@@ -536,6 +579,7 @@ class WarpBackend:
                 return put(np.swapaxes(table, 1, 2).astype(np.float32), kernels.Coeffs).flatten()
 
             kernels = self.kernels_eval.eval_kernels(p, q)
+            col_range, col_table = by_patch_column(col_patch, col_u, cols)
             self._tables[key] = GridTables(
                 put(col_patch.ravel(), wp.int32),
                 coeffs(col_u),
@@ -547,6 +591,8 @@ class WarpBackend:
                 put(beta.astype(np.float32)),
                 put(u.astype(np.float32)),
                 put(v.astype(np.float32)),
+                put(col_range, wp.vec2i),
+                coeffs(col_table),
             )
         return self._tables[key]
 
@@ -628,11 +674,16 @@ class WarpBackend:
         count, size = outline.shape
         crossings = wp.empty((count, height, size), dtype=float, device=self.device)
         crossing_count = wp.empty((count, height), dtype=wp.int32, device=self.device)
-        wp.launch(
-            self.kernels_eval.cross_outline,
-            dim=(count, height),
-            inputs=[outline, tables.v_axis],
-            outputs=[crossings, crossing_count],
-            device=self.device,
-        )
+        kernel = self.kernels_eval.cross_outline
+
+        def run(lo: int, hi: int) -> None:
+            wp.launch(
+                kernel,
+                dim=(hi - lo, height),
+                inputs=[outline[lo:hi], tables.v_axis],
+                outputs=[crossings[lo:hi], crossing_count[lo:hi]],
+                device=self.device,
+            )
+
+        self._split(kernel, count, run)
         return crossings, crossing_count
