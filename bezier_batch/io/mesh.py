@@ -10,12 +10,16 @@ x right, y up, z toward the camera, centred on the landmarks' centroid.
 
 from __future__ import annotations
 
+from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from .atomic import write_bytes
+
+if TYPE_CHECKING:
+    import trimesh
 
 FORMATS = ("glb", "ply", "obj")
 #: RGBA colours of the scene's line and point geometry.
@@ -24,6 +28,15 @@ COLOURS = {
     "net_lines": (31, 119, 180, 255),
     "landmarks": (214, 39, 40, 255),
 }
+
+
+@cache
+def _trimesh():
+    """trimesh, imported on first use: it takes most of a second (scipy), which a run that
+    writes no mesh should not wait for."""
+    import trimesh
+
+    return trimesh
 
 
 def surface_mesh(position: np.ndarray, normal: np.ndarray, mask: np.ndarray) -> trimesh.Trimesh:
@@ -45,13 +58,13 @@ def surface_mesh(position: np.ndarray, normal: np.ndarray, mask: np.ndarray) -> 
     u = (np.arange(width) + 0.5) / width
     v = 1.0 - (np.arange(height) + 0.5) / height
     uv = np.stack(np.meshgrid(u, v), -1).reshape(-1, 2)[used]
-    mesh = trimesh.Trimesh(
+    mesh = _trimesh().Trimesh(
         vertices=position.reshape(-1, 3)[used],
         faces=remap[faces],
         vertex_normals=normal.reshape(-1, 3)[used],
         process=False,
     )
-    mesh.visual = trimesh.visual.TextureVisuals(uv=uv)
+    mesh.visual = _trimesh().visual.TextureVisuals(uv=uv)
     return mesh
 
 
@@ -59,7 +72,7 @@ def control_net_lines(nets: np.ndarray) -> trimesh.path.Path3D:
     """Line segments of (K, p+1, q+1, 3) control nets along both index directions."""
     along_u = np.stack([nets[:, :-1, :, :], nets[:, 1:, :, :]], axis=-2).reshape(-1, 2, 3)
     along_v = np.stack([nets[:, :, :-1, :], nets[:, :, 1:, :]], axis=-2).reshape(-1, 2, 3)
-    return _coloured(trimesh.load_path(np.concatenate([along_u, along_v])), "control_net")
+    return _coloured(_trimesh().load_path(np.concatenate([along_u, along_v])), "control_net")
 
 
 def net_lines(position: np.ndarray, mask: np.ndarray, every: int) -> trimesh.path.Path3D | None:
@@ -71,7 +84,7 @@ def net_lines(position: np.ndarray, mask: np.ndarray, every: int) -> trimesh.pat
         both = valid[:, :-1] & valid[:, 1:]
         segments.append(np.stack([lines[:, :-1], lines[:, 1:]], axis=-2)[both])
     segments = np.concatenate(segments)
-    return _coloured(trimesh.load_path(segments), "net_lines") if len(segments) else None
+    return _coloured(_trimesh().load_path(segments), "net_lines") if len(segments) else None
 
 
 def _coloured(path: trimesh.path.Path3D, name: str) -> trimesh.path.Path3D:
@@ -83,7 +96,7 @@ def scene(
     maps: dict[str, np.ndarray], nets: np.ndarray, landmarks: np.ndarray, net_every: int = 8
 ) -> trimesh.Scene:
     """One face's scene: surface, control_net, net_lines (when any) and landmarks (L, 3)."""
-    out = trimesh.Scene()
+    out = _trimesh().Scene()
     out.add_geometry(
         surface_mesh(maps["position"], maps["normal"], maps["mask"]), geom_name="surface"
     )
@@ -91,7 +104,7 @@ def scene(
     lines = net_lines(maps["position"], maps["mask"], net_every)
     if lines is not None:
         out.add_geometry(lines, geom_name="net_lines")
-    points = trimesh.PointCloud(
+    points = _trimesh().PointCloud(
         landmarks, colors=np.tile(COLOURS["landmarks"], (len(landmarks), 1))
     )
     out.add_geometry(points, geom_name="landmarks")
