@@ -19,8 +19,10 @@ compacted so that every face ends with exactly one row.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import functools
+import hashlib
 import json
 import os
 import queue
@@ -39,6 +41,7 @@ from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec
 from .io import atomic, manifest
+from .io.exr import VECTORS
 from .io.landmarks import LandmarkFileError, expand, image_paths, read
 from .io.outputs import FaceOutput, OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
@@ -63,6 +66,7 @@ class Face:
     landmarks: np.ndarray | None = None
     problem: str | None = None
     photo: Path | None = None
+    stem: str = ""  # its outputs' file-name stem, given by the pipeline's reader
 
 
 @dataclass
@@ -129,6 +133,34 @@ def count_faces(inputs: Iterable[str | Path]) -> int | None:
 def safe_name(face_id: str) -> str:
     """A file-name stem for a face id: characters other than letters, digits, . _ - become _."""
     return re.sub(r"[^A-Za-z0-9._-]", "_", face_id) or "_"
+
+
+class FileStems:
+    """Gives each face a file-name stem that no other face of the directory uses.
+
+    The stem is ``safe_name(id)``, unless that, or one of the texture layout's extra names
+    (``<stem>_normal``, ``<stem>_position``: face "a" writes a_normal.exr), is taken by another
+    face: then 8 hex digits of the id's SHA-1 are appended (so "a b" and "a_b" do not share
+    files). Faces are named in input order, after the finished faces' files.
+    """
+
+    def __init__(self, options: OutputOptions, finished: dict[str, dict]):
+        vectors = (
+            [c for c in options.channels if c in VECTORS] if options.layout == "texture" else []
+        )
+        self.suffixes = ["", *(f"_{name}" for name in vectors)]
+        self.owner: dict[str, str] = {}
+        for face_id, row in finished.items():
+            for name in row.get("files", []):
+                self.owner[name.rsplit(".", 1)[0]] = face_id
+
+    def __call__(self, face_id: str) -> str:
+        stem = safe_name(face_id)
+        if any(self.owner.get(stem + s, face_id) != face_id for s in self.suffixes):
+            stem = f"{stem}-{hashlib.sha1(face_id.encode()).hexdigest()[:8]}"
+        for suffix in self.suffixes:
+            self.owner[stem + suffix] = face_id
+        return stem
 
 
 def worker_backends(backend: str, devices: str | Sequence[str] | None) -> list[str]:
@@ -208,9 +240,9 @@ def run(
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     atomic.remove_partials(directory)
-    done = _prepare_directory(directory, config, options, engines, overwrite)
+    finished = _prepare_directory(directory, config, options, engines, overwrite)
     per_chunk = faces_per_chunk(options, chunk, memory_budget, len(engines))
-    pipeline = _Pipeline(directory, config, options, engines, per_chunk, writer, done)
+    pipeline = _Pipeline(directory, config, options, engines, per_chunk, writer, finished)
     summary = Summary(directory, backends=[e.name for e in engines])
     bar = Progress(progress, total)
     with manifest.Manifest(directory) as rows:
@@ -237,9 +269,11 @@ def run(
 class _Pipeline:
     """The threads of one run and the bounded queues between them."""
 
-    def __init__(self, directory, config, options, engines, per_chunk, writer, done):
+    def __init__(self, directory, config, options, engines, per_chunk, writer, finished):
         self.directory, self.config, self.options = directory, config, options
-        self.engines, self.per_chunk, self.writer, self.done = engines, per_chunk, writer, done
+        self.engines, self.per_chunk, self.writer = engines, per_chunk, writer
+        self.done = set(finished)
+        self.stems = FileStems(options, finished)
         self.stop = threading.Event()
         self.disk_full: DiskFullError | None = None
         self.failure: BaseException | None = None
@@ -304,6 +338,7 @@ class _Pipeline:
                     )
                     continue
                 seen.add(face.id)
+                face = dataclasses.replace(face, stem=self.stems(face.id))
                 if face.id in self.done:
                     self.out.put({"id": face.id, "status": "skipped"})
                     continue
@@ -518,7 +553,7 @@ def _face_output(
 ) -> FaceOutput:
     return FaceOutput(
         id=face.id,
-        stem=safe_name(face.id),
+        stem=face.stem,
         maps=maps,
         nets=result.nets.nets[index],
         landmarks=result.points[index],
@@ -538,7 +573,7 @@ def _problem(face: Face, config: FitConfig) -> str | None:
 def _prepare_directory(
     directory: Path, config: FitConfig, options: OutputOptions, engines: list, overwrite: bool
 ) -> set[str]:
-    """Write config.json and compact the manifest; returns the ids already done.
+    """Write config.json and compact the manifest; returns the finished rows (id -> row).
 
     Keeps one row per finished face (``ok`` with its files present) and drops every other row:
     those faces are redone. With ``overwrite`` the manifest starts empty.
@@ -564,7 +599,7 @@ def _prepare_directory(
     atomic.write_bytes(previous, json.dumps(effective, indent=2).encode())
     lines = "".join(json.dumps(row) + "\n" for row in finished.values())
     atomic.write_bytes(directory / manifest.NAME, lines.encode())
-    return set(finished)
+    return finished
 
 
 def _finished_rows(directory: Path) -> dict[str, dict]:

@@ -271,3 +271,35 @@ def test_iris_landmarks_are_ignored(backend, real_face):
     np.testing.assert_array_equal(
         bb.fit(iris, backend=backend).nets.nets, bb.fit(real_face, backend=backend).nets.nets
     )
+
+
+def asynchronous(backend):
+    if not hasattr(backend, "evaluate_async"):
+        pytest.skip(f"{backend.name} evaluates synchronously only (no evaluate_async)")
+    return backend
+
+
+def test_evaluate_async_fills_host_buffers_like_evaluate(backend, real_face):
+    engine = asynchronous(backend)
+    faces = np.concatenate([real_face[None], bb.synthetic_faces(5, seed=4)])
+    grid, channels = bb.GridSpec(40, 56), ("depth", "normal", "mask")
+    chunks = [bb.fit(faces[:4], backend=engine), bb.fit(faces[2:], backend=engine)]
+    out = [engine.host_array((len(r), 40, 56, 5)) for r in chunks]
+    waits = [
+        engine.evaluate_async(r.nets, grid, channels, o) for r, o in zip(chunks, out, strict=True)
+    ]
+    waits[0]()  # the first chunk's maps, while the second one's may still be on the way
+    later = bb.fit(faces[1:3], backend=engine)  # device work queued behind the copies
+    waits[1]()
+    for result, maps in zip(chunks, out, strict=True):
+        np.testing.assert_array_equal(maps, engine.evaluate(result.nets, grid, channels))
+    np.testing.assert_array_equal(later.rmse, chunks[0].rmse[1:3])
+
+
+def test_evaluate_async_refuses_an_unfit_buffer(backend, real_face):
+    engine = asynchronous(backend)
+    result = bb.fit(real_face, backend=engine)
+    grid = bb.GridSpec(16)
+    for bad in (np.zeros((1, 16, 16, 1), np.float32), np.zeros((1, 16, 16, 2), np.float64)):
+        with pytest.raises(ValueError, match="C-contiguous float32 array of shape"):
+            engine.evaluate_async(result.nets, grid, ("depth", "mask"), bad)

@@ -17,7 +17,7 @@ import pytest
 
 import bezier_batch as bb
 from bezier_batch import dispatch
-from bezier_batch.io import manifest
+from bezier_batch.io import exr, manifest
 from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.synth import write_synthetic
 
@@ -334,3 +334,26 @@ def test_duplicate_ids_are_recorded_not_merged(tmp_path, real_face):
     rows = manifest.latest(tmp_path / "out")
     assert rows["a"]["status"] == "ok" and summary.failed == 1
     assert "duplicate face id 'a'" in rows["a (duplicate)"]["reason"]
+
+
+def test_faces_whose_names_would_clash_get_files_of_their_own(tmp_path):
+    ids = ["a", "a_normal", "a b", "a_b", "x/y", "x_y"]
+    faces = bb.synthetic_faces(len(ids), seed=6)
+    options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(16), channels="depth,normal,mask")
+    summary = dispatch.run(
+        dispatch.faces_from_array(faces, ids), tmp_path, options=options, progress=False
+    )
+    assert summary.ok == len(ids)
+    files = [name for row in summary.rows for name in row["files"]]
+    assert len(files) == len(set(files)) == 2 * len(ids)  # depth + mask, and the normal map
+    for row in summary.rows:
+        for name in row["files"]:
+            _, meta = exr.read(tmp_path / name)
+            assert meta["face_id"] == row["id"], (name, row["id"])
+    stems = {row["id"]: row["files"][0].removesuffix(".exr") for row in summary.rows}
+    assert stems["a"] == "a" and stems["a b"] == "a_b" and stems["x/y"] == "x_y"
+    assert stems["a_normal"].startswith("a_normal-") and stems["a_b"].startswith("a_b-")
+    again = dispatch.run(
+        dispatch.faces_from_array(faces[::-1], ids[::-1]), tmp_path, options=options, progress=False
+    )  # resumed in another order
+    assert again.skipped == len(ids)

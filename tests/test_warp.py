@@ -106,37 +106,3 @@ def test_device_interface_matches_host_interface(cpu, real_face):
     maps = cpu.evaluate_arrays(fitted, config, bb.GridSpec(32), ("depth",)).numpy()
     want = ref.evaluate(result.nets, bb.GridSpec(32), ("depth",))
     assert np.abs(maps - want).max() <= 1e-4 * np.ptp(want)
-
-
-@pytest.fixture(params=["warp-cpu", "warp-cuda"])
-def warp_device(request):
-    """Each Warp device that runs here: the CPU always, a GPU where there is one."""
-    if request.param == "warp-cuda" and not cuda_available():
-        pytest.skip("no CUDA GPU here")
-    return bb.get_backend(request.param)
-
-
-def test_evaluate_async_fills_host_buffers_like_evaluate(warp_device, real_face):
-    faces = np.concatenate([real_face[None], bb.synthetic_faces(5, seed=4)])
-    grid, channels = bb.GridSpec(40, 56), ("depth", "normal", "mask")
-    first = bb.fit(faces[:4], backend=warp_device)
-    second = bb.fit(faces[2:], backend=warp_device)
-    out = [warp_device.host_array((len(r), 40, 56, 5)) for r in (first, second)]
-    waits = [
-        warp_device.evaluate_async(r.nets, grid, channels, o)
-        for r, o in zip((first, second), out, strict=True)
-    ]
-    waits.pop(0)()  # the first chunk's maps, while the second one's may still be on the way
-    third = bb.fit(faces[1:3], backend=warp_device)  # device work queued behind the copies
-    waits.pop(0)()
-    for result, maps in zip((first, second), out, strict=True):
-        np.testing.assert_array_equal(maps, warp_device.evaluate(result.nets, grid, channels))
-    np.testing.assert_array_equal(third.rmse, first.rmse[1:3])
-
-
-def test_evaluate_async_refuses_an_unfit_buffer(warp_device, real_face):
-    result = bb.fit(real_face, backend=warp_device)
-    grid = bb.GridSpec(16)
-    for bad in (np.zeros((1, 16, 16, 1), np.float32), np.zeros((1, 16, 16, 2), np.float64)):
-        with pytest.raises(ValueError, match="C-contiguous float32 array of shape"):
-            warp_device.evaluate_async(result.nets, grid, ("depth", "mask"), bad)

@@ -18,7 +18,8 @@ A backend that can overlap its device-to-host copies with further work (Warp) al
         def evaluate_async(self, nets, grid, channels, out) -> Callable[[], None]: ...
 
 ``evaluate_async`` starts filling ``out`` (F, H, W, C) and returns ``wait()``, which blocks until
-``out`` holds the maps; the dispatcher uses the pair when a backend has it.
+``out`` holds the maps; the dispatcher uses the pair when a backend has it, and recycles the
+buffers. (OpenCL has the pair too, synchronous: its maps land in recycled buffers.)
 """
 
 from __future__ import annotations
@@ -28,8 +29,23 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..config import FitConfig, GridSpec
+from ..config import CHANNELS, FitConfig, GridSpec
 from ..reference import ControlNets
+
+
+def no_wait() -> None:
+    """The wait that a synchronous ``evaluate_async`` returns: its maps are in place."""
+
+
+def check_maps_buffer(out: np.ndarray, nets: ControlNets, grid: GridSpec, channels) -> None:
+    """Raise ValueError unless ``out`` can take ``evaluate_async``'s maps: C-contiguous
+    float32 of shape (F, H, W, C)."""
+    shape = (nets.faces, grid.height, grid.width, sum(CHANNELS[c] for c in channels))
+    if out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(
+            f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} "
+            f"{out.shape}"
+        )
 
 
 class BackendUnavailable(RuntimeError):

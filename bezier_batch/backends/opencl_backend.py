@@ -27,7 +27,7 @@ from .. import reference
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import kernel_dir
 from ..reference import ControlNets
-from . import BackendUnavailable
+from . import BackendUnavailable, check_maps_buffer, no_wait
 
 ENV_DEVICE = "BEZIER_BATCH_OPENCL_DEVICE"
 INSTALL_HINT = (
@@ -347,6 +347,19 @@ class OpenCLBackend:
         out = np.empty((nets.faces, *grid.shape, reference.channel_width(channels)), np.float32)
         self._evaluate(nets, grid, channels, out)
         return out
+
+    def host_array(self, shape: tuple[int, ...]) -> np.ndarray:
+        """An empty float32 host array for ``evaluate_async``."""
+        return np.empty(shape, np.float32)
+
+    def evaluate_async(
+        self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...], out: np.ndarray
+    ):
+        """``evaluate`` into host ``out`` (F, H, W, C) float32 (the dispatcher recycles such
+        buffers); synchronous, so the returned wait has nothing to wait for."""
+        check_maps_buffer(out, nets, grid, channels)
+        self._evaluate(nets, grid, channels, out)
+        return no_wait
 
     def evaluate_device(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]):
         """The maps of ``evaluate`` left on the device: a buffer of (F, H, W, C) float32, all

@@ -28,7 +28,7 @@ from .. import reference
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..reference import ControlNets
-from . import BackendUnavailable
+from . import BackendUnavailable, check_maps_buffer, no_wait
 
 COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
 ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
@@ -116,10 +116,6 @@ class SharedOperator:
     member_count: object
     counts: np.ndarray
     cond: np.ndarray
-
-
-def _ready() -> None:
-    """``evaluate_async``'s wait when the maps are already in place."""
 
 
 class _Copy:
@@ -260,16 +256,11 @@ class WarpBackend:
         copies. On the CPU the kernels write into ``out`` directly and ``wait`` has nothing to
         wait for.
         """
-        shape = (nets.faces, grid.height, grid.width, reference.channel_width(channels))
-        if out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise ValueError(
-                f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} "
-                f"{out.shape}"
-            )
+        check_maps_buffer(out, nets, grid, channels)
         host = self.wp.array(out, dtype=float, device="cpu", copy=False)
         if self.device.is_cpu:
             self._evaluate_nets(nets, grid, channels, host)
-            return _ready
+            return no_wait
         maps = self._evaluate_nets(nets, grid, channels)
         stream = self._copy_stream()
         stream.wait_stream(self.device.stream)
