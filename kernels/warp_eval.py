@@ -325,37 +325,28 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
     BasisU = wp.types.vector(length=P, dtype=float)
     BasisV = wp.types.vector(length=Q, dtype=float)
 
-    @wp.func(module=module)
-    def basis_u(s: float) -> BasisU:
-        """Bernstein basis of degree p at s: C(p, i) s^i (1 - s)^(p - i), by running products."""
-        out = BasisU()
-        power = float(1.0)  # noqa: UP018 (a dynamic variable)
-        binomial = float(1.0)  # noqa: UP018 (a dynamic variable)
-        for i in range(P):
-            out[i] = binomial * power
-            power = power * s
-            binomial = binomial * float(p - i) / float(i + 1)
-        power = float(1.0)  # noqa: UP018 (a dynamic variable)
-        for i in range(P):
-            out[p - i] = out[p - i] * power
-            power = power * (1.0 - s)
-        return out
+    def bernstein(n: int, Basis, name: str):
+        """The Warp function ``name``(s) -> Basis: the Bernstein basis of degree n at s,
+        C(n, i) s^i (1 - s)^(n - i), by running products."""
 
-    @wp.func(module=module)
-    def basis_v(t: float) -> BasisV:
-        """``basis_u`` of degree q."""
-        out = BasisV()
-        power = float(1.0)  # noqa: UP018 (a dynamic variable)
-        binomial = float(1.0)  # noqa: UP018 (a dynamic variable)
-        for j in range(Q):
-            out[j] = binomial * power
-            power = power * t
-            binomial = binomial * float(q - j) / float(j + 1)
-        power = float(1.0)  # noqa: UP018 (a dynamic variable)
-        for j in range(Q):
-            out[q - j] = out[q - j] * power
-            power = power * (1.0 - t)
-        return out
+        def basis(s: float) -> Basis:
+            out = Basis()
+            power = float(1.0)  # noqa: UP018 (a dynamic variable)
+            binomial = float(1.0)  # noqa: UP018 (a dynamic variable)
+            for i in range(n + 1):
+                out[i] = binomial * power
+                power = power * s
+                binomial = binomial * float(n - i) / float(i + 1)
+            power = float(1.0)  # noqa: UP018 (a dynamic variable)
+            for i in range(n + 1):
+                out[n - i] = out[n - i] * power
+                power = power * (1.0 - s)
+            return out
+
+        return wp.func(basis, name=name, module=module)
+
+    basis_u = bernstein(p, BasisU, "basis_u")
+    basis_v = bernstein(q, BasisV, "basis_v")
 
     @wp.func(module=module)
     def blend_point(
