@@ -29,8 +29,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..config import CHANNELS, FitConfig, GridSpec
-from ..reference import ControlNets
+from ..config import FitConfig, GridSpec
+from ..reference import ControlNets, channel_width
 
 
 def no_wait() -> None:
@@ -40,7 +40,7 @@ def no_wait() -> None:
 def check_maps_buffer(out: np.ndarray, nets: ControlNets, grid: GridSpec, channels) -> None:
     """Raise ValueError unless ``out`` can take ``evaluate_async``'s maps: C-contiguous
     float32 of shape (F, H, W, C)."""
-    shape = (nets.faces, grid.height, grid.width, sum(CHANNELS[c] for c in channels))
+    shape = (nets.faces, grid.height, grid.width, channel_width(channels))
     if out.shape != shape or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError(
             f"out must be a C-contiguous float32 array of shape {shape}, got {out.dtype} "

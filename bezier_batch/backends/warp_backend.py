@@ -417,6 +417,7 @@ class WarpBackend:
         if out is None:
             out = wp.empty((faces, height, width, depth), dtype=float, device=self.device)
         crossings, crossing_count = self._crossings(outline, tables, height)
+        outlines = [crossings.flatten(), crossing_count.flatten(), crossings.shape[0]]
         # rows: value (and v-derivative) coefficients per (face, row, patch column, i)
         row_bytes = height * cols * pp * (4 if mode == 1 else 24 if mode == 3 else 12)
         chunk = min(
@@ -436,9 +437,7 @@ class WarpBackend:
             tables.col_alpha,
             tables.row_beta,
             tables.u_axis,
-            crossings.flatten(),
-            crossing_count.flatten(),
-            crossings.shape[0],
+            *outlines,
         ]
 
         def run(lo: int, hi: int) -> None:
@@ -487,7 +486,7 @@ class WarpBackend:
                             tables.col_range,
                             tables.col_table,
                             tables.u_axis,
-                            *shared_inputs[-3:],
+                            *outlines,
                             f0,
                             height,
                             depth,
