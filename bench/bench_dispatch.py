@@ -1,16 +1,25 @@
 """End-to-end dispatcher throughput to EXR on disk, beside the encode-only ceiling.
 
-    python bench/bench_dispatch.py [--faces 2000] [--backend auto] [--devices LIST]
+    python bench/bench_dispatch.py [--faces 4000] [--backend auto] [--devices LIST]
         [--codecs zip,none,htj2k] [--dtypes half,float] [--grids 256,512] [--writers N]
-        [--pools process,thread] [--kernel-only] [--json bench/results/NAME.json]
+        [--pools process,thread] [--repeats 1] [--kernel-only] [--json bench/results/NAME.json]
 
 For each pool x codec x dtype x grid it measures, in the same run and with the same writer
 pool (processes or threads, as many), files and channels (depth + mask, texture layout):
 
 - ceiling: the writer pool encoding N EXR files of maps already in memory (no fitting): the
-  dispatcher's write jobs of one sample map, the pool's start included;
+  dispatcher's write jobs of one sample map;
 - end to end: ``bezier_batch.dispatch.run`` on N synthetic faces: read, fit, evaluate, encode,
-  manifest (the pool's start included).
+  manifest.
+
+Each is timed two ways. **steady**: faces finished per second between the moments 10% and 90%
+of the N faces were finished (what a dataset of millions of faces sees: no start-up, no
+draining); **total**: N over the whole call, the pool's start (and for end to end the
+backend's, the buffers' and the first chunk's latency) included, which a short run inflates.
+The ratio (the target: end to end >= 80% of the ceiling) compares the steady rates; the total
+rates are printed beside them. Each measurement starts on a settled disk (the previous one's
+files deleted, ``os.sync``). ``--repeats R`` runs ceiling and end to end R times, in alternating
+order, and keeps the median of each (machines are shared and noisy).
 
 ``--kernel-only`` adds the pipeline without files (fit + evaluate + queues; the writer drops the
 maps), the figure to compare across device counts, twice when the backend has
@@ -26,6 +35,7 @@ import json
 import os
 import platform
 import shutil
+import statistics
 import tempfile
 import threading
 import time
@@ -61,9 +71,32 @@ def drop(directory, face, options) -> list[str]:
     return []
 
 
+class Marks:
+    """When faces finished: ``add(done)`` records the count of faces finished so far."""
+
+    def __init__(self, faces: int):
+        self.faces, self.started = faces, time.perf_counter()
+        self.times: list[float] = []
+        self.done: list[int] = []
+
+    def add(self, done: int) -> None:
+        self.times.append(time.perf_counter())
+        self.done.append(done)
+
+    def rates(self) -> dict:
+        """{"total": faces/s over the whole run, "steady": faces/s between 10% and 90% done}."""
+        assert self.done and self.done[-1] == self.faces, (self.done[-1:], self.faces)
+        times, done = np.array(self.times), np.array(self.done)
+        a = int(np.searchsorted(done, 0.1 * self.faces))
+        b = int(np.searchsorted(done, 0.9 * self.faces))
+        steady = (done[b] - done[a]) / (times[b] - times[a]) if times[b] > times[a] else np.nan
+        return {"total": self.faces / (times[-1] - self.started), "steady": float(steady)}
+
+
 def encode_ceiling(result, stacked, count: int, options, args, pool: str, directory: Path):
-    """Faces/s of the writer pool writing ``count`` EXR files of one face's maps (1, H, W, C)
-    ``stacked`` in jobs like the dispatcher's (same size, nets, landmarks and attributes)."""
+    """Rates (``Marks.rates``) of the writer pool writing ``count`` EXR files of one face's maps
+    (1, H, W, C) ``stacked`` in jobs like the dispatcher's (same size, nets, landmarks and
+    attributes)."""
     channels = options.requests()["exr"][1]
     per_chunk = dispatch.faces_per_chunk(options, 256, dispatch.DEFAULT_MEMORY_BUDGET, 1)
     per_job = dispatch.faces_per_job(per_chunk, args.writers)
@@ -72,16 +105,18 @@ def encode_ceiling(result, stacked, count: int, options, args, pool: str, direct
     metrics, attributes = result.metrics(0), dispatch.exr_attributes(result)
     nets = np.repeat(result.nets.nets[:1], per_job, axis=0) if options.needs_nets else None
     points = np.repeat(result.points[:1], per_job, axis=0) if options.needs_nets else None
-    left, lock, finished = [0], threading.Lock(), threading.Event()
+    left, done, lock, finished = [0], [0], threading.Lock(), threading.Event()
+    directory.mkdir(parents=True, exist_ok=True)
+    marks = Marks(count)
 
     def on_done(written) -> None:
         with lock:
+            done[0] += len(written.lines)
+            marks.add(done[0])
             left[0] -= 1
             if left[0] == 0:
                 finished.set()
 
-    directory.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
     pool_ = writers.make_writers(pool, args.writers, directory, options, write_face)
     starts = range(0, count, per_job)
     left[0] = len(starts)
@@ -101,13 +136,14 @@ def encode_ceiling(result, stacked, count: int, options, args, pool: str, direct
         pool_.submit(job, on_done)
     finished.wait()
     pool_.close()
-    elapsed = time.perf_counter() - started
     buffer.close()
-    return count / elapsed
+    return marks.rates()
 
 
-def end_to_end(faces, options, args, pool, directory: Path, writer=None, backend=None) -> float:
+def end_to_end(faces, options, args, pool, directory: Path, writer=None, backend=None) -> dict:
+    """Rates (``Marks.rates``) of ``dispatch.run`` on ``faces``."""
     kwargs = {"writer": writer} if writer is not None else {}
+    marks = Marks(len(faces))
     summary = dispatch.run(
         dispatch.faces_from_array(faces),
         directory,
@@ -116,17 +152,46 @@ def end_to_end(faces, options, args, pool, directory: Path, writer=None, backend
         devices=None if backend else args.devices,
         writers=args.writers,
         pool=pool,
-        progress=False,
+        progress=lambda summary: marks.add(summary.ok),
         overwrite=True,
         **kwargs,
     )
     assert summary.ok == len(faces), (summary.ok, summary.failed)
-    return len(faces) / summary.seconds
+    return marks.rates()
+
+
+def end_to_end_beside_ceiling(sample, stacked, faces, options, args, pool, root: Path):
+    """(ceiling, end to end) median rates of ``args.repeats`` runs of each, in alternating
+    order (odd repeats run end to end first)."""
+    ceilings, rates = [], []
+    for repeat in range(args.repeats):
+        order = ("ceiling", "end to end") if repeat % 2 == 0 else ("end to end", "ceiling")
+        for measure in order:
+            if measure == "ceiling":
+                ceilings.append(
+                    encode_ceiling(sample, stacked, len(faces), options, args, pool, root / "c")
+                )
+                settle(root / "c")
+            else:
+                rates.append(end_to_end(faces, options, args, pool, root / "e"))
+                settle(root / "e")
+    return median_rates(ceilings), median_rates(rates)
+
+
+def settle(directory: Path) -> None:
+    """Delete a measurement's files and wait until the disk has written back what is left, so
+    that the next measurement does not pay for this one's dirty pages."""
+    shutil.rmtree(directory, ignore_errors=True)
+    os.sync()
+
+
+def median_rates(runs: list[dict]) -> dict:
+    return {key: statistics.median(run[key] for run in runs) for key in runs[0]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--faces", type=int, default=2000)
+    parser.add_argument("--faces", type=int, default=4000)
     parser.add_argument("--backend", default="auto")
     parser.add_argument("--devices")
     parser.add_argument("--codecs", default="zip,none,htj2k")
@@ -134,6 +199,7 @@ def main() -> None:
     parser.add_argument("--grids", default="256,512")
     parser.add_argument("--writers", type=int, default=os.cpu_count())
     parser.add_argument("--pools", default="process")
+    parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--kernel-only", action="store_true")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
@@ -153,44 +219,30 @@ def main() -> None:
                 common = {"grid": size, "pool": pool}
                 if args.kernel_only:
                     options = OutputOptions(outputs=("exr",), grid=grid)
-                    rate = end_to_end(faces, options, args, pool, root / "k", writer=drop)
-                    results.append({**common, "mode": "kernel-only", "faces_per_s": rate})
-                    print(f"{size:5d}² {pool:7s} kernel-only {rate:9.1f} faces/s", flush=True)
+                    modes = [("kernel-only", None)]
                     if hasattr(engine, "evaluate_async") and not args.devices:
-                        sync = SyncCopies(engine)
-                        rate = end_to_end(
-                            faces, options, args, pool, root / "s", writer=drop, backend=sync
+                        modes.append(("kernel-sync", SyncCopies(engine)))
+                    for mode, backend in modes:
+                        rates = median_rates(
+                            [
+                                end_to_end(faces, options, args, pool, root / "k", drop, backend)
+                                for _ in range(args.repeats)
+                            ]
                         )
-                        results.append({**common, "mode": "kernel-sync", "faces_per_s": rate})
-                        print(f"{size:5d}² {pool:7s} kernel-sync {rate:9.1f} faces/s", flush=True)
+                        results.append({**common, "mode": mode, **row_rates(rates)})
+                        print(format_row(results[-1]), flush=True)
                 for codec in args.codecs.split(","):
                     for dtype in args.dtypes.split(","):
                         options = OutputOptions(
                             outputs=("exr",), grid=grid, dtype=dtype, compression=codec
                         )
-                        ceiling = encode_ceiling(
-                            sample, stacked, args.faces, options, args, pool, root / "c"
+                        ceiling, rates = end_to_end_beside_ceiling(
+                            sample, stacked, faces, options, args, pool, root
                         )
-                        shutil.rmtree(root / "c", ignore_errors=True)
-                        rate = end_to_end(faces, options, args, pool, root / "e")
-                        shutil.rmtree(root / "e", ignore_errors=True)
-                        results.append(
-                            {
-                                **common,
-                                "mode": "end-to-end",
-                                "codec": codec,
-                                "dtype": dtype,
-                                "faces_per_s": rate,
-                                "encode_ceiling_faces_per_s": ceiling,
-                                "fraction_of_ceiling": rate / ceiling,
-                            }
-                        )
-                        print(
-                            f"{size:5d}² {pool:7s} {codec:6s} {dtype:5s}  end to end "
-                            f"{rate:9.1f} faces/s  ceiling {ceiling:9.1f}  ratio "
-                            f"{rate / ceiling:6.1%}",
-                            flush=True,
-                        )
+                        row = {**common, "mode": "end-to-end", "codec": codec, "dtype": dtype}
+                        row.update(row_rates(rates, ceiling))
+                        results.append(row)
+                        print(format_row(row), flush=True)
     finally:
         shutil.rmtree(root, ignore_errors=True)
     report = {
@@ -199,24 +251,59 @@ def main() -> None:
         "workers": workers,
         "writers": args.writers,
         "faces": args.faces,
+        "repeats": args.repeats,
+        "rates": "faces_per_s: steady (10% to 90% of the faces finished); *_total: whole call",
         "results": results,
     }
-    print(f"\nbackend {engine.name}, workers {workers}, {args.writers} writers, {args.faces} faces")
     print(
-        f"{'grid':>6s} {'pool':7s} {'mode':12s} {'codec':6s} {'dtype':5s} {'faces/s':>10s} "
-        f"{'ceiling':>10s} {'ratio':>7s}"
+        f"\nbackend {engine.name}, workers {workers}, {args.writers} writers, {args.faces} faces, "
+        f"median of {args.repeats}; steady = faces/s from 10% to 90% done, total = whole call"
     )
+    print(HEADER)
     for row in results:
-        ceiling = row.get("encode_ceiling_faces_per_s")
-        ceiling_text = f"{ceiling:10.1f}" if ceiling else f"{'-':>10s}"
-        ratio_text = f"{row['fraction_of_ceiling']:7.1%}" if ceiling else f"{'-':>7s}"
-        print(
-            f"{row['grid']:6d} {row['pool']:7s} {row['mode']:12s} {row.get('codec', '-'):6s} "
-            f"{row.get('dtype', '-'):5s} {row['faces_per_s']:10.1f} {ceiling_text} {ratio_text}"
-        )
+        print(format_row(row))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))
+
+
+HEADER = (
+    f"{'grid':>5s} {'pool':7s} {'mode':11s} {'codec':5s} {'dtype':5s} | {'steady':>8s} "
+    f"{'ceiling':>8s} {'ratio':>6s} | {'total':>8s} {'ceiling':>8s} {'ratio':>6s}"
+)
+
+
+def row_rates(rates: dict, ceiling: dict | None = None) -> dict:
+    """A result row's rates: steady and total, with the ceiling's and the ratios when given."""
+    row = {"faces_per_s": rates["steady"], "faces_per_s_total": rates["total"]}
+    if ceiling is not None:
+        row.update(
+            encode_ceiling_faces_per_s=ceiling["steady"],
+            encode_ceiling_faces_per_s_total=ceiling["total"],
+            fraction_of_ceiling=rates["steady"] / ceiling["steady"],
+            fraction_of_ceiling_total=rates["total"] / ceiling["total"],
+        )
+    return row
+
+
+def format_row(row: dict) -> str:
+    def cells(rate: float, ceiling: float | None, ratio: float | None) -> str:
+        if ceiling is None:
+            return f"{rate:8.1f} {'-':>8s} {'-':>6s}"
+        return f"{rate:8.1f} {ceiling:8.1f} {ratio:6.1%}"
+
+    steady = cells(
+        row["faces_per_s"], row.get("encode_ceiling_faces_per_s"), row.get("fraction_of_ceiling")
+    )
+    total = cells(
+        row["faces_per_s_total"],
+        row.get("encode_ceiling_faces_per_s_total"),
+        row.get("fraction_of_ceiling_total"),
+    )
+    return (
+        f"{row['grid']:5d} {row['pool']:7s} {row['mode']:11s} {row.get('codec', '-'):5s} "
+        f"{row.get('dtype', '-'):5s} | {steady} | {total}"
+    )
 
 
 if __name__ == "__main__":

@@ -255,7 +255,7 @@ def run(
     writers: int | None = None,
     pool: str = "auto",
     overwrite: bool = False,
-    progress: bool | None = None,
+    progress: bool | Callable[[Summary], None] | None = None,
     total: int | None = None,
     writer: Writer = write_face,
 ) -> Summary:
@@ -265,7 +265,9 @@ def run(
     processes (``pool="process"``) or threads (``"thread"``) encode files (default: the CPU
     count; ``"auto"``: processes above ``writers.THREADS_UP_TO_CORES`` cores, else threads).
     ``writer`` is the per-face output function (benchmarks and tests swap it; with processes
-    it must be a module-level function). Raises ConfigError when ``directory`` holds finished
+    it must be a module-level function). ``progress``: None (a bar on a terminal, log lines
+    otherwise), False (silent), or a callable given the Summary so far whenever rows arrive, in
+    the calling thread (instead of the bar). Raises ConfigError when ``directory`` holds finished
     faces of another configuration (use ``overwrite``), DiskFullError when the disk fills (rows
     written so far stay valid and a re-run resumes).
     """
@@ -440,7 +442,7 @@ class _Pipeline:
         chunk = _Chunk(batch)
         try:
             chunk.result = fit_checked(
-                np.stack([f.landmarks for f in batch]),
+                np.array([f.landmarks for f in batch]),  # raises for mixed shapes, as np.stack
                 [f.id for f in batch],
                 self.config,
                 engine,
@@ -659,12 +661,14 @@ def _finished_rows(directory: Path) -> dict[str, dict]:
 
 class Progress:
     """A tqdm bar (faces, faces/s, ETA) on a terminal; plain log lines every few seconds
-    otherwise; nothing when ``enabled`` is False."""
+    otherwise; nothing when ``enabled`` is False; ``enabled`` called with the Summary on every
+    update when it is a callable."""
 
     LOG_EVERY = 5.0
 
-    def __init__(self, enabled: bool | None, total: int | None):
-        self.enabled = True if enabled is None else enabled
+    def __init__(self, enabled: bool | Callable[[Summary], None] | None, total: int | None):
+        self.callback = enabled if callable(enabled) else None
+        self.enabled = self.callback is None and (True if enabled is None else bool(enabled))
         self.total = total
         self.started = self.last_log = time.perf_counter()
         self.bar = None
@@ -674,7 +678,9 @@ class Progress:
             self.bar = tqdm(total=total, unit="face", desc="fitting", dynamic_ncols=True)
 
     def update(self, summary: Summary) -> None:
-        if self.bar is not None:
+        if self.callback is not None:
+            self.callback(summary)
+        elif self.bar is not None:
             self.bar.update(summary.total - self.bar.n)
         elif self.enabled and time.perf_counter() - self.last_log >= self.LOG_EVERY:
             self.last_log = time.perf_counter()

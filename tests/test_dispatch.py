@@ -332,6 +332,21 @@ def test_progress_logs_plain_lines_when_not_a_terminal(capsys, monkeypatch, tmp_
     assert summary.ok == 3 and "fitting: 3/3 faces (100.0%)" in err and "faces/s" in err
 
 
+def test_progress_callable_sees_every_face_and_prints_nothing(capsys, tmp_path):
+    faces = bb.synthetic_faces(7)
+    faces[2, 5] = np.nan
+    seen = []
+    summary = dispatch.run(
+        dispatch.faces_from_array(faces),
+        tmp_path,
+        options=OutputOptions(outputs=()),
+        chunk=3,
+        progress=lambda s: seen.append((s.ok, s.failed)),
+    )
+    assert summary.ok == 6 and capsys.readouterr().err == ""
+    assert seen == sorted(seen) and seen[-1] == (6, 1)
+
+
 def test_synth_command(tmp_path):
     from bezier_batch.cli import main
 
