@@ -3,8 +3,8 @@
 # runs 1 and 2; then `source .whl3/install.sh`). Writes logs and JSON into $OUT (default
 # ./gpu-out). Part `tests`: the card and the Warp CUDA tests (the copy overlap and the CLI's
 # dispatcher on the GPU included); part `bench`: the dispatcher with overlapped vs synchronous
-# copies, and end to end vs the encode ceiling, with writer processes (every codec and dtype)
-# and writer threads (half maps), side by side in one run. No argument: both.
+# copies, and end to end vs the encode ceiling with writer processes (every codec and dtype),
+# steady-state rates, medians of 3. No argument: both.
 set -uo pipefail
 part=${1:-all}
 out=${OUT:-gpu-out}
@@ -17,10 +17,11 @@ if [[ $part == tests || $part == all ]]; then
     tests/test_warp.py tests/test_backends.py tests/test_dispatch.py 2>&1 | tee "$out/gpu-tests.log" | tail -6
 fi
 if [[ $part == bench || $part == all ]]; then
-  timeout 240 python3 bench/bench_dispatch.py --faces 3000 --backend warp-cuda --codecs zip,none,htj2k \
-    --dtypes half,float --grids 256,512 --pools process --kernel-only \
-    --json "$out/gpu-dispatch-processes.json" 2>&1 | tee "$out/gpu-dispatch-processes.log" | tail -20
-  timeout 200 python3 bench/bench_dispatch.py --faces 3000 --backend warp-cuda --codecs zip,none,htj2k \
-    --dtypes half --grids 256,512 --pools thread --kernel-only \
-    --json "$out/gpu-dispatch-threads.json" 2>&1 | tee "$out/gpu-dispatch-threads.log" | tail -14
+  # steady-state rates, median of 3, one call per grid (each within the device's 10 minutes)
+  for grid_faces in "256 6000" "512 4000"; do
+    set -- $grid_faces
+    timeout 290 python3 bench/bench_dispatch.py --faces "$2" --backend warp-cuda --grids "$1" \
+      --pools process --repeats 3 --kernel-only --json "$out/gpu-dispatch-steady-$1.json" 2>&1 \
+      | grep -v '^Module' | tee "$out/gpu-dispatch-steady-$1.log" | tail -10
+  done
 fi
