@@ -39,15 +39,16 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .api import FitResult, fit_checked
+from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend, no_wait
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec
 from .io import atomic, manifest
 from .io.exr import VECTORS
 from .io.landmarks import LandmarkFileError, expand, image_paths, read
-from .io.outputs import OutputOptions, write_contact_sheet, write_face
+from .io.outputs import STORE, OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
-from .params import face_problems
+from .io.store import STORE_NAME, ShardSink, StoreWriter, ok_line
+from .params import face_problems, outline_indices
 from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
 
@@ -69,6 +70,7 @@ class Face:
     problem: str | None = None
     photo: Path | None = None
     stem: str = ""  # its outputs' file-name stem, given by the pipeline's reader
+    index: int = -1  # its place in the store (input order), given by the reader with a store
 
 
 @dataclass
@@ -283,10 +285,16 @@ def run(
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     atomic.remove_partials(directory)
-    finished = _prepare_directory(directory, config, options, engines, overwrite)
+    store = None
+    if STORE in options.outputs:
+        store_options = options.store_options(len(outline_indices()))
+        store = StoreWriter(directory / STORE_NAME, config, store_options, overwrite)
+    keep = store.keep if store is not None else None
+    finished = _prepare_directory(directory, config, options, engines, overwrite, keep)
     per_chunk = faces_per_chunk(options, chunk, memory_budget, len(engines))
     pipeline = _Pipeline(directory, config, options, engines, per_chunk, writer, finished)
     count = writers or os.cpu_count() or 1
+    pipeline.store = store
     summary = Summary(directory, backends=[e.name for e in engines], writers=f"{count} {pool}")
     bar = Progress(progress, total)
     with manifest.Manifest(directory) as rows:
@@ -294,6 +302,8 @@ def run(
             if isinstance(item, Written):
                 rows.add_lines(item.lines)
                 summary.add_written(item)
+                if item.commit is not None:
+                    item.commit()
             elif item["status"] == "skipped":
                 summary.skipped += 1
             else:
@@ -301,6 +311,8 @@ def run(
                 summary.add_row(item)
             bar.update(summary)
     bar.close(summary)
+    if store is not None and pipeline.read_all and pipeline.disk_full is None:
+        store.finish(pipeline.sink.total)
     if "preview" in options.outputs:
         write_contact_sheet(directory, manifest.latest(directory).values())
     summary.seconds = time.perf_counter() - started
@@ -325,12 +337,18 @@ class _Pipeline:
         self.faces_per_job = per_chunk
         self.chunks: queue.Queue = queue.Queue(maxsize=len(engines) + 1)
         self.out: queue.Queue = queue.Queue()
+        self.store: StoreWriter | None = None
+        self.sink: ShardSink | None = None
+        self.read_all = False  # the reader reached the input's end
 
     def rows(self, faces: Iterable[Face], pool: str, writers: int) -> Iterator[dict | Written]:
         """Run the pipeline with ``writers`` writers of ``pool``; yields the rows of faces that
         no writer gets (failed or skipped) and each writer job's ``Written`` as it ends."""
         self.writers = make_writers(pool, writers, self.directory, self.options, self.writer)
         self.faces_per_job = faces_per_job(self.per_chunk, writers)
+        if self.store is not None:
+            rows = not self.options.files
+            self.sink = ShardSink(self.store, writers, rows, self._shard_done, self.stop.is_set)
         stages = [threading.Thread(target=self._guard, args=(self._read, None, faces))]
         stages += [
             threading.Thread(target=self._guard, args=(self._compute, self.chunks, engine))
@@ -342,6 +360,9 @@ class _Pipeline:
                 thread.join()
             self.writers.close()
             self.failure = self.failure or self.writers.failure
+            if self.sink is not None:
+                self.sink.close()
+                self.failure = self.failure or self.sink.failure
             for staging in self.stagings:
                 staging.close()
             self.out.put(None)
@@ -389,20 +410,62 @@ class _Pipeline:
                     continue
                 seen.add(face.id)
                 face = dataclasses.replace(face, stem=self.stems(face.id))
-                if face.id in self.done:
-                    self.out.put({"id": face.id, "status": "skipped"})
-                elif face.problem:
-                    self.out.put({"id": face.id, "status": "failed", "reason": face.problem})
-                else:
-                    pending.append(face)
-                    if len(pending) == self.per_chunk:
-                        self._send(pending)
-                        pending = []
+                for admitted in [face] if self.sink is None else self._admit(face):
+                    pending = self._take(admitted, pending)
+            else:
+                self.read_all = self.sink is not None
+                for face in self._admit(None) if self.sink is not None else []:
+                    pending = self._take(face, pending)
             if pending and not self.stop.is_set():
                 self._send(pending)
         finally:
             for _ in self.engines:
                 self.chunks.put(None)
+
+    def _take(self, face: Face, pending: list[Face]) -> list[Face]:
+        """Skip a finished face, record a bad one, or add it to ``pending`` (sent when full)."""
+        if face.id in self.done:
+            self.out.put({"id": face.id, "status": "skipped"})
+        elif face.problem:
+            self._failed(face, face.problem)
+        else:
+            pending.append(face)
+            if len(pending) == self.per_chunk:
+                self._send(pending)
+                return []
+        return pending
+
+    def _admit(self, face: Face | None) -> list[Face]:
+        """The store's view of the next face (None: the input is over): faces of recorded shards
+        that match the input are held until their shard is complete, then skipped (their
+        failures recorded again), or redone for the per-face files they lack."""
+        admitted = self.sink.admit(face, face.id) if face is not None else self.sink.end()
+        faces = []
+        for seat in admitted:
+            face = dataclasses.replace(seat.item, index=seat.index)
+            if not seat.stored:
+                self.done.discard(face.id)  # its shard is written anew
+                faces.append(face)
+            elif seat.reason is not None:
+                self.out.put({"id": face.id, "status": "failed", "reason": seat.reason})
+            elif not self.options.files or face.id in self.done:
+                self.out.put({"id": face.id, "status": "skipped"})
+            else:
+                faces.append(face)
+        return faces
+
+    def _failed(self, face: Face, reason: str) -> None:
+        """A face that cannot be written: its failed row (and its place in the store)."""
+        self.out.put({"id": face.id, "status": "failed", "reason": reason})
+        if self.sink is not None and face.index >= 0:
+            self.sink.failed(face.index, reason)
+
+    def _shard_done(self, lines, shares, disk_full, commit) -> None:
+        """A store shard is written (or the disk is full): its rows, then its record."""
+        self.out.put(Written(lines, shares, disk_full=disk_full, commit=commit))
+        if disk_full is not None:
+            self.disk_full = self.disk_full or DiskFullError(errno.ENOSPC, disk_full)
+            self._halt()
 
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""
@@ -411,7 +474,7 @@ class _Pipeline:
         batch = []
         for face, problem in zip(pending, problems, strict=True):
             if problem:
-                self.out.put({"id": face.id, "status": "failed", "reason": problem})
+                self._failed(face, problem)
             else:
                 batch.append(face)
         if batch:
@@ -464,6 +527,11 @@ class _Pipeline:
             self._redo_alone(engine, staging, chunk.faces, exc)
             return
         result, faces = chunk.result, chunk.faces
+        if self.sink is not None:
+            self._store(result, faces, maps)
+            if not self.options.files:
+                chunk.release()
+                return
         attributes = exr_attributes(result)
         starts = range(0, len(faces), self.faces_per_job)
         lease = _Lease(len(starts), chunk.release)
@@ -492,10 +560,35 @@ class _Pipeline:
             )
             self.writers.submit(job, on_done)
 
+    def _store(self, result: FitResult, faces: list[Face], maps: dict) -> None:
+        """Copy a chunk's nets, metrics and maps into the store's shards."""
+        n = len(faces)
+        kind = STORE if STORE in maps else "exr"
+        buffer, channels = maps.get(kind, (None, ()))
+        views = split_channels(buffer.array[:n], channels) if buffer is not None else {}
+        values = {
+            "nets": result.nets.nets.reshape(n, result.nets.nets.shape[1], -1, 3),
+            "outline": np.broadcast_to(result.nets.outline, (n, *result.nets.outline.shape[1:])),
+            "centroid": result.centroid,
+            "scale": result.scale,
+            "rmse": result.rmse,
+            "max_error": result.max_error,
+            "rmse_rel": result.rmse / result.extent,
+            **{name: views[name] for name in self.options.channels},
+        }
+        lines = []
+        if not self.options.files:
+            columns = result.metric_columns()
+            names = list(columns)
+            lines = [
+                ok_line(face.id, dict(zip(names, row, strict=True)))
+                for face, row in zip(faces, zip(*columns.values(), strict=True), strict=True)
+            ]
+        self.sink.put(np.array([f.index for f in faces]), values, lines)
+
     def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
         if len(batch) == 1:
-            reason = f"backend {engine.name} failed: {exc}"
-            self.out.put({"id": batch[0].id, "status": "failed", "reason": reason})
+            self._failed(batch[0], f"backend {engine.name} failed: {exc}")
             return
         for face in batch:
             if (chunk := self._launch(engine, staging, [face])) is not None:
@@ -619,12 +712,18 @@ def exr_attributes(result: FitResult) -> dict:
 
 
 def _prepare_directory(
-    directory: Path, config: FitConfig, options: OutputOptions, engines: list, overwrite: bool
+    directory: Path,
+    config: FitConfig,
+    options: OutputOptions,
+    engines: list,
+    overwrite: bool,
+    keep: Callable[[dict], dict] | None = None,
 ) -> set[str]:
     """Write config.json and compact the manifest; returns the finished rows (id -> row).
 
-    Keeps one row per finished face (``ok`` with its files present) and drops every other row:
-    those faces are redone. With ``overwrite`` the manifest starts empty.
+    Keeps one row per finished face (``ok`` with its files present, and kept by ``keep``: the
+    store's recorded shards) and drops every other row: those faces are redone. With
+    ``overwrite`` the manifest starts empty.
     """
     effective = {
         "software": f"bezier-batch {__version__}",
@@ -635,6 +734,7 @@ def _prepare_directory(
         "frame": "x right, y up, z toward the camera; centred on the landmarks' centroid",
     }
     finished = {} if overwrite else _finished_rows(directory)
+    finished = keep(finished) if keep is not None else finished
     previous = directory / "config.json"
     if finished and previous.exists():
         old = json.loads(previous.read_text())

@@ -7,7 +7,7 @@ each file holds it). ``ProcessWriters`` writes them in processes: maps travel th
 memory (a job carries only the buffer's name), the rest pickled. Both call ``on_done(written)``
 in this process when a job ends, with ``Written``: the manifest lines of the faces written,
 the RMSE shares of the ok ones, the failed rows, and the message of a full disk, which stops
-the run.
+the run (the store's shards come back as ``Written`` too, with the commit that records them).
 """
 
 from __future__ import annotations
@@ -153,6 +153,7 @@ class Written:
     shares: list[float] = field(default_factory=list)
     failed: list[dict] = field(default_factory=list)
     disk_full: str | None = None
+    commit: Callable[[], None] | None = None  # run once the lines are in the manifest (store)
 
 
 def write_job(

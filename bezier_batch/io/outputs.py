@@ -17,8 +17,10 @@ import numpy as np
 
 from ..config import ConfigError, GridSpec, parse_channels
 from . import exr, mesh, preview
+from .store import DEFAULT_STORE_CODEC, STORE_CODECS, StoreOptions
 
 OUTPUTS = ("exr", "mesh", "preview")
+STORE = "zarr"  # the dataset store OUT/faces.zarr (io.store), combinable with the others
 PREVIEW_GRID = GridSpec(160)
 CONTACT_SHEET = "contact_sheet.png"
 CONTACT_SHEET_LIMIT = 100
@@ -43,14 +45,26 @@ class OutputOptions:
     data_window: str = "full"
     mesh_format: tuple[str, ...] = ("glb",)
     mesh_grid: GridSpec = field(default_factory=lambda: GridSpec(128))
+    store_codec: str = DEFAULT_STORE_CODEC
+    shard_faces: int | None = None
 
     def __post_init__(self) -> None:
-        bad = set(self.outputs) - set(OUTPUTS)
+        bad = set(self.outputs) - {*OUTPUTS, STORE}
         if bad:
             raise ConfigError(
-                f"unknown outputs {sorted(bad)}: choose from {', '.join(OUTPUTS)} or none"
+                f"unknown outputs {sorted(bad)}: choose from {', '.join(OUTPUTS)}, {STORE} or none"
             )
-        object.__setattr__(self, "channels", parse_channels(self.channels))
+        none = self.channels in ("none", (), [])
+        object.__setattr__(self, "channels", () if none else parse_channels(self.channels))
+        if none and (STORE not in self.outputs or "exr" in self.outputs):
+            raise ConfigError(
+                "--channels none writes no maps: it goes with --outputs zarr alone (nets and "
+                "metrics); choose channels for exr"
+            )
+        if self.store_codec not in STORE_CODECS:
+            raise ConfigError(
+                f"store codec must be one of {', '.join(STORE_CODECS)}, got {self.store_codec!r}"
+            )
         formats = self.mesh_format
         if isinstance(formats, str):
             formats = tuple(f.strip() for f in formats.split(",") if f.strip())
@@ -76,7 +90,20 @@ class OutputOptions:
             "mesh": (self.mesh_grid, ("position", "normal", "mask")),
             "preview": (PREVIEW_GRID, ("position", "normal", "depth", "mask")),
         }
-        return {kind: wanted[kind] for kind in self.outputs}
+        if STORE in self.outputs and self.channels and "exr" not in self.outputs:
+            wanted[STORE] = (self.grid, self.channels)  # with exr, the store takes exr's maps
+        return {kind: wanted[kind] for kind in self.outputs if kind in wanted}
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """The outputs written per face (all but the store)."""
+        return tuple(kind for kind in self.outputs if kind != STORE)
+
+    def store_options(self, outline_points: int) -> StoreOptions:
+        """The store's options (``outline_points``: vertices of the face outline polygon)."""
+        return StoreOptions(
+            self.grid, self.channels, self.dtype, self.store_codec, self.shard_faces, outline_points
+        )
 
     @property
     def needs_nets(self) -> bool:
@@ -87,6 +114,8 @@ class OutputOptions:
         values = asdict(self)
         values["grid"] = list(self.grid.shape)
         values["mesh_grid"] = list(self.mesh_grid.shape)
+        if STORE not in self.outputs:  # config.json of file runs stays as it was
+            del values["store_codec"], values["shard_faces"]
         return values
 
 

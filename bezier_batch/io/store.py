@@ -1,0 +1,822 @@
+"""One Zarr v3 dataset store of nets, metrics and maps: ``OUT/faces.zarr``.
+
+Layout (every array's first axis is the face, in input order; dimension names for xarray):
+
+- ``ids`` (F,) strings; ``status`` (F,) uint8: 0 not written, 1 ok, 2 failed;
+- ``nets`` (F, K, C, 3) float32, C = (p + 1)(q + 1), coefficient c = i (q + 1) + j;
+  ``outline`` (F, B, 2) float64, the face region's polygon in (u, v) (the mask channel);
+- ``centroid`` (F, 3), ``scale``, ``rmse``, ``max_error``, ``rmse_rel`` (F,) float64;
+- one array per map channel (``config.CHANNELS``): (F, H, W) or (F, H, W, 3) at the chosen
+  dtype, ``mask`` uint8; failed faces have NaN maps and a 0 mask.
+
+A *shard* (``shard_faces`` consecutive faces) is the unit of work: each array holds it in one
+file (the sharding codec, one inner chunk per face for maps and ``NETS_CHUNK`` faces for nets
+and outlines; one chunk for the small per-face arrays). The writer encodes those files itself,
+with numcodecs, exactly as the arrays' codec metadata says (zarr-python writes them at about
+0.6 ms per inner chunk, slower than the fit), each written to a temporary name and renamed into
+place; then the shard is recorded in ``shards.jsonl`` and the arrays grow to cover it. Arrays
+start empty and grow shard by shard, so a stream of unknown length needs no count; shards may
+finish out of order, and faces of a shard not yet written read as fill values (status 0).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import json
+import math
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .._version import __version__
+from ..config import CHANNELS, ConfigError, FitConfig, GridSpec
+from . import atomic, manifest
+
+STORE_NAME = "faces.zarr"
+RECORDS = "shards.jsonl"
+FORMAT = "bezier-batch faces store"
+FORMAT_VERSION = 1
+#: --store-codec -> (Blosc compressor name, level); both through the Zarr v3 core ``blosc``
+#: codec (byte shuffle for floats, bit shuffle for uint8), which every Zarr v3 reader has.
+STORE_CODECS = {"lz4": ("lz4", 5), "zstd": ("zstd", 1), "none": None}
+#: chosen from the measured table in docs/stores.md: 3x zstd's encode speed for 10% more bytes
+DEFAULT_STORE_CODEC = "lz4"
+STORE_DTYPES = {"half": "float16", "float": "float32"}
+STATUS = {"not written": 0, "ok": 1, "failed": 2}
+SHARD_BYTES = 128 << 20  # target uncompressed bytes of a shard (the default lands in 90-181 MB)
+MAX_SHARD_FACES = 32768  # nets only: about 100 MB of nets a shard
+NETS_CHUNK = 256  # faces per inner chunk of nets and outlines
+WRITE_ATTEMPTS = 3
+UNITS = "prepared landmark units: MediaPipe normalised image units, centred, divided by scale"
+FRAME = "x right, y up, z toward the camera; centred on the landmarks' centroid"
+PIXEL = "row i, column j: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H; row 0 is the top"
+CHANNEL_NOTES = {
+    "depth": "z of the surface (bbox: depth map; canonical: UV displacement map)",
+    "position": "x, y, z of the surface",
+    "normal": "unit normal (x, y, z) from analytic derivatives",
+    "mask": "1 inside the face outline, 0 outside and for failed faces",
+}
+
+
+class StoreError(ConfigError):
+    """A path that is not a bezier-batch store, or a store that cannot be used as asked."""
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One array of the store: per-face ``shape`` and ``dtype``, ``dims`` (face first),
+    ``inner`` faces per inner chunk of a shard (None: one plain chunk a shard), ``fill``."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+    dims: tuple[str, ...]
+    inner: int | None
+    fill: object
+    description: str
+
+    @property
+    def face_bytes(self) -> int:
+        return 16 if self.dtype == "str" else math.prod(self.shape) * np.dtype(self.dtype).itemsize
+
+
+@dataclass(frozen=True)
+class StoreOptions:
+    """What a store holds: ``grid``, ``channels`` (may be empty: nets and metrics only),
+    ``dtype`` (half or float maps), ``codec`` (of STORE_CODECS), ``shard_faces`` (None:
+    ``auto_shard_faces``) and ``outline_points`` (B, the outline polygon's vertices)."""
+
+    grid: GridSpec
+    channels: tuple[str, ...]
+    dtype: str = "half"
+    codec: str = DEFAULT_STORE_CODEC
+    shard_faces: int | None = None
+    outline_points: int = 36
+
+    def __post_init__(self) -> None:
+        if self.codec not in STORE_CODECS:
+            raise ConfigError(
+                f"store codec must be one of {', '.join(STORE_CODECS)}, got {self.codec!r}"
+            )
+        if self.dtype not in STORE_DTYPES:
+            raise ConfigError(f"dtype must be one of {', '.join(STORE_DTYPES)}, got {self.dtype!r}")
+        if self.shard_faces is not None and self.shard_faces < 1:
+            raise ConfigError(f"--shard-faces must be >= 1, got {self.shard_faces}")
+
+
+def store_arrays(config: FitConfig, options: StoreOptions, faces: int = 0) -> list[ArraySpec]:
+    """The arrays of a store; ``faces``: the shard size (sets the inner chunks of nets)."""
+    inner = math.gcd(faces, NETS_CHUNK) if faces else NETS_CHUNK
+    h, w = options.grid.shape
+    arrays = [
+        ArraySpec("ids", (), "str", ("face",), None, "", "face id"),
+        ArraySpec("status", (), "uint8", ("face",), None, 0, "0 not written, 1 ok, 2 failed"),
+        ArraySpec(
+            "nets",
+            (config.layout.count, config.coefficients, 3),
+            "float32",
+            ("face", "patch", "coefficient", "xyz"),
+            inner,
+            float("nan"),
+            "control points: patch k = r * cols + c, coefficient c = i * (q + 1) + j",
+        ),
+        ArraySpec(
+            "outline",
+            (options.outline_points, 2),
+            "float64",
+            ("face", "outline_point", "uv"),
+            inner,
+            float("nan"),
+            "the face region's polygon in (u, v), for the mask",
+        ),
+        ArraySpec("centroid", (3,), "float64", ("face", "xyz"), None, float("nan"), FRAME),
+        ArraySpec("scale", (), "float64", ("face",), None, float("nan"), "normalisation scale"),
+        ArraySpec("rmse", (), "float64", ("face",), None, float("nan"), "RMSE at the landmarks"),
+        ArraySpec("max_error", (), "float64", ("face",), None, float("nan"), "largest error"),
+        ArraySpec(
+            "rmse_rel", (), "float64", ("face",), None, float("nan"), "RMSE / the face's extent"
+        ),
+    ]
+    for name in options.channels:
+        vector = CHANNELS[name] > 1
+        arrays.append(
+            ArraySpec(
+                name,
+                (h, w, CHANNELS[name]) if vector else (h, w),
+                "uint8" if name == "mask" else STORE_DTYPES[options.dtype],
+                ("face", "y", "x", "xyz") if vector else ("face", "y", "x"),
+                1,
+                0 if name == "mask" else float("nan"),
+                CHANNEL_NOTES.get(name, name),
+            )
+        )
+    return arrays
+
+
+def auto_shard_faces(config: FitConfig, options: StoreOptions) -> int:
+    """Faces a shard: the power of two nearest SHARD_BYTES uncompressed, 1..MAX_SHARD_FACES."""
+    per_face = sum(a.face_bytes for a in store_arrays(config, options))
+    faces = 2 ** round(math.log2(max(SHARD_BYTES / per_face, 1)))
+    return int(min(max(faces, 1), MAX_SHARD_FACES))
+
+
+def store_attributes(config: FitConfig, options: StoreOptions, shard_faces: int) -> dict:
+    """The group's ``bezier_batch`` attribute: what the store holds and how to read it."""
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "software": f"bezier-batch {__version__}",
+        "config": config.to_dict(),
+        "store": {
+            "grid": list(options.grid.shape),
+            "channels": list(options.channels),
+            "dtype": options.dtype,
+            "codec": options.codec,
+            "shard_faces": shard_faces,
+        },
+        "map": "depth" if config.param == "bbox" else "uv displacement",
+        "units": UNITS,
+        "normalisation": config.normalise,
+        "frame": FRAME,
+        "pixel": PIXEL,
+        "channels": {name: CHANNEL_NOTES.get(name, name) for name in options.channels},
+        "status": STATUS,
+    }
+
+
+# -- encoding: shards exactly as the arrays' codec metadata says ---------------------------------
+
+
+def _compressor(codec: str, dtype: str):
+    """The numcodecs compressor of ``codec`` for ``dtype`` (None: no compression)."""
+    import numcodecs
+
+    if STORE_CODECS[codec] is None:
+        return None
+    cname, level = STORE_CODECS[codec]
+    if dtype == "str":
+        shuffle = numcodecs.Blosc.NOSHUFFLE
+    else:
+        shuffle = numcodecs.Blosc.BITSHUFFLE if dtype == "uint8" else numcodecs.Blosc.SHUFFLE
+    return numcodecs.Blosc(cname=cname, clevel=level, shuffle=shuffle)
+
+
+def _zarr_codecs(spec: ArraySpec, codec: str):
+    """(serializer, compressors) for zarr-python's create_array, matching ``_Encoder``."""
+    from zarr.codecs import BloscCodec, BytesCodec, VLenUTF8Codec
+
+    serializer = VLenUTF8Codec() if spec.dtype == "str" else BytesCodec(endian="little")
+    if STORE_CODECS[codec] is None:
+        return serializer, None
+    cname, level = STORE_CODECS[codec]
+    if spec.dtype == "str":
+        shuffle, typesize = "noshuffle", 1
+    else:
+        shuffle = "bitshuffle" if spec.dtype == "uint8" else "shuffle"
+        typesize = np.dtype(spec.dtype).itemsize
+    blosc = BloscCodec(cname=cname, clevel=level, shuffle=shuffle, typesize=typesize)
+    return serializer, (blosc,)
+
+
+class _Encoder:
+    """Encodes one array's shard file: inner chunks [bytes | vlen-utf8, blosc] and, for sharded
+    arrays, the index (offset, nbytes) uint64 pairs + its CRC32C at the end."""
+
+    def __init__(self, spec: ArraySpec, codec: str):
+        self.spec = spec
+        self.compress = _compressor(codec, spec.dtype)
+
+    def chunk(self, values: np.ndarray) -> bytes:
+        if self.spec.dtype == "str":
+            import numcodecs
+
+            raw = numcodecs.VLenUTF8().encode(np.asarray(values, dtype=object))
+        else:
+            raw = np.ascontiguousarray(values, dtype=np.dtype(self.spec.dtype).newbyteorder("<"))
+        return bytes(self.compress.encode(raw)) if self.compress is not None else bytes(raw.data)
+
+    def shard(self, values: np.ndarray, count: int) -> bytes:
+        """values (N, ...) of one shard, the first ``count`` of which are faces."""
+        if self.spec.inner is None:
+            return self.chunk(values)
+        import google_crc32c
+
+        inner = self.spec.inner
+        index = np.full((len(values) // inner, 2), np.iinfo(np.uint64).max, np.dtype("<u8"))
+        parts, offset = [], 0
+        for n in range(-(-count // inner)):
+            part = self.chunk(values[n * inner : (n + 1) * inner])
+            index[n] = offset, len(part)
+            parts.append(part)
+            offset += len(part)
+        table = index.tobytes()
+        parts += [table, np.uint32(google_crc32c.value(table)).astype("<u4").tobytes()]
+        return b"".join(parts)
+
+
+# -- the store on disk --------------------------------------------------------------------------
+
+
+def _atomic_store(root: Path):
+    """zarr-python's LocalStore whose writes go to a temporary file renamed into place."""
+    from zarr.storage import LocalStore
+
+    class AtomicStore(LocalStore):
+        async def set(self, key, value) -> None:
+            path = self.root / key
+            path.parent.mkdir(parents=True, exist_ok=True)
+            await asyncio.to_thread(atomic.write_bytes, path, value.to_bytes())
+
+    return AtomicStore(root)
+
+
+def _identity(attributes: dict) -> list:
+    """What must match for a run to add to a store: format, fit configuration, store layout."""
+    values = json.loads(json.dumps(attributes))
+    return [values.get("format_version"), values.get("config"), values.get("store")]
+
+
+def _check_path(path: Path) -> None:
+    if path.is_file() or (path.exists() and not path.is_dir()):
+        raise StoreError(f"{path} is a file, not a Zarr store: remove it or choose another -o")
+
+
+def read_records(path: Path) -> dict[int, dict]:
+    """shard -> its last record in ``path/shards.jsonl`` (a line cut off by a kill is skipped)."""
+    records: dict[int, dict] = {}
+    file = path / RECORDS
+    if file.exists():
+        for line in file.read_text(encoding="utf-8").splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            records[record["shard"]] = record
+    return records
+
+
+class StoreWriter:
+    """The store of a run: opens or creates ``path``, writes shards, records them.
+
+    A store of another configuration is refused (ConfigError) when it holds recorded shards,
+    unless ``overwrite`` (then it is made anew). Records whose files are missing are dropped.
+    """
+
+    def __init__(
+        self, path: Path, config: FitConfig, options: StoreOptions, overwrite: bool = False
+    ):
+        import zarr
+
+        _check_path(path)
+        self.path, self.config, self.options = path, config, options
+        self.faces = options.shard_faces or auto_shard_faces(config, options)
+        self.specs = store_arrays(config, options, self.faces)
+        self.attributes = store_attributes(config, options, self.faces)
+        records = {} if overwrite else read_records(path)
+        old = self._old_attributes()
+        if old is None and path.exists() and any(path.iterdir()) and not overwrite:
+            raise StoreError(
+                f"{path} exists and is not a bezier-batch store: remove it or choose another -o"
+            )
+        same = old is not None and _identity(old) == _identity(self.attributes)
+        same = same and all((path / spec.name / "zarr.json").exists() for spec in self.specs)
+        if records and not same and not overwrite:
+            raise ConfigError(
+                f"{path} holds {len(records)} shards made with another configuration (see its "
+                "zarr.json): pass --overwrite to redo them, or choose another -o"
+            )
+        if not same or overwrite:
+            shutil.rmtree(path, ignore_errors=True)
+            old, records = None, {}
+        self.store = _atomic_store(path)
+        if old is None:
+            group = zarr.create_group(self.store, attributes={"bezier_batch": self.attributes})
+            for spec in self.specs:
+                self._create(group, spec)
+        self.group = zarr.open_group(self.store, mode="r+")
+        self._remove_partials()
+        self.records = {s: r for s, r in records.items() if self._on_disk(s)}
+        self.length = self.group["status"].shape[0]
+        atomic.write_bytes(
+            path / RECORDS, "".join(json.dumps(r) + "\n" for r in self.records.values()).encode()
+        )
+        self.encoders = [_Encoder(spec, options.codec) for spec in self.specs]
+
+    def _old_attributes(self) -> dict | None:
+        try:
+            return json.loads((self.path / "zarr.json").read_text())["attributes"]["bezier_batch"]
+        except (OSError, KeyError, ValueError, TypeError):
+            return None
+
+    def _create(self, group, spec: ArraySpec) -> None:
+        serializer, compressors = _zarr_codecs(spec, self.options.codec)
+        shape = (self.faces, *spec.shape)
+        inner = (spec.inner, *spec.shape) if spec.inner is not None else shape
+        group.create_array(
+            spec.name,
+            shape=(0, *spec.shape),
+            dtype=str if spec.dtype == "str" else spec.dtype,
+            chunks=inner,
+            shards=shape if spec.inner is not None else None,
+            serializer=serializer,
+            compressors=compressors,
+            fill_value=spec.fill,
+            dimension_names=spec.dims,
+            attributes={"description": spec.description},
+        )
+
+    def keep(self, finished: dict[str, dict]) -> dict[str, dict]:
+        """The finished manifest rows (id -> row) whose faces are in recorded shards."""
+        stored = {i for record in self.records.values() for i in record["ids"]}
+        return {face_id: row for face_id, row in finished.items() if face_id in stored}
+
+    def shard_file(self, spec: ArraySpec, shard: int) -> Path:
+        return self.path / spec.name / "c" / str(shard) / Path(*(["0"] * len(spec.shape)))
+
+    def _on_disk(self, shard: int) -> bool:
+        return all(self.shard_file(spec, shard).exists() for spec in self.specs)
+
+    def _remove_partials(self) -> None:
+        for folder, _, files in os.walk(self.path):
+            for name in files:
+                if name.startswith(".") and name.endswith(atomic.TEMP_SUFFIX):
+                    Path(folder, name).unlink(missing_ok=True)
+
+    def buffers(self) -> dict[str, np.ndarray]:
+        """Empty shard buffers: name -> (shard_faces, ...) filled with each array's fill."""
+        return {
+            s.name: np.full(
+                (self.faces, *s.shape), s.fill, dtype=object if s.dtype == "str" else s.dtype
+            )
+            for s in self.specs
+        }
+
+    def write_shard(self, shard: int, count: int, buffers: dict[str, np.ndarray]) -> int:
+        """Write every array's file of ``shard`` (its first ``count`` faces); returns the bytes
+        written. Raises OSError (ENOSPC: the disk is full) with nothing recorded."""
+        written = 0
+        for spec, encoder in zip(self.specs, self.encoders, strict=True):
+            data = encoder.shard(buffers[spec.name], count)
+            target = self.shard_file(spec, shard)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            atomic.write_bytes(target, data)
+            written += len(data)
+        return written
+
+    def commit(self, record: dict) -> None:
+        """Record a written shard and grow the arrays to cover it (in one thread)."""
+        end = record["first"] + record["count"]
+        if end > self.length:
+            self.resize(end)
+        with open(self.path / RECORDS, "a", encoding="utf-8") as file:
+            file.write(json.dumps(record) + "\n")
+        self.records[record["shard"]] = record
+
+    def resize(self, faces: int) -> None:
+        """Set every array's face count (metadata only, written atomically)."""
+        for spec in self.specs:
+            self.group[spec.name].resize((faces, *spec.shape))
+        self.length = faces
+
+    def finish(self, total: int) -> None:
+        """The input held ``total`` faces: drop shards past it, so the store ends with them."""
+        if total >= self.length:
+            return
+        self.resize(total)
+        last = -(-total // self.faces)
+        self.records = {s: r for s, r in self.records.items() if s < last}
+        lines = "".join(json.dumps(r) + "\n" for r in self.records.values())
+        atomic.write_bytes(self.path / RECORDS, lines.encode())
+
+
+# -- the dispatcher's side: faces in input order -> shards --------------------------------------
+
+
+@dataclass
+class Admitted:
+    """A face let through by ``ShardSink.admit``: ``index`` its place in the store; ``stored``
+    its shard is recorded and matches the input (``reason``: its failure there, if any)."""
+
+    item: object
+    index: int
+    stored: bool = False
+    reason: str | None = None
+
+
+@dataclass
+class _Shard:
+    """A shard being gathered: its buffers, faces resolved so far, manifest lines (ok faces)."""
+
+    buffers: dict[str, np.ndarray]
+    resolved: int = 0
+    lines: list[str] = field(default_factory=list)
+    shares: list[float] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+
+
+#: done(lines, shares, disk_full message or None, commit or None), called in a writer thread
+Done = Callable[[list[str], list[float], str | None, Callable[[], None] | None], None]
+
+
+class ShardSink:
+    """Gathers a run's faces into shards and writes each whole on a thread pool.
+
+    The reader calls ``admit`` for every face in input order (face i goes to shard
+    i // shard_faces) and ``end`` when the input is over; workers call ``put`` with fitted
+    faces, failures come through ``failed``. A recorded shard is verified face by face against
+    the input (its faces held until it is complete): when its ids match, its faces come back
+    ``stored``; otherwise the shard is redone. ``rows``: make the manifest rows of ok faces
+    (when no other output writes them). ``done`` reports each written shard; the caller runs
+    its commit after the rows are in the manifest. At most ``threads`` + 1 shards wait.
+    """
+
+    def __init__(self, writer: StoreWriter, threads: int, rows: bool, done: Done, stopped):
+        self.writer, self.rows, self.done, self.stopped = writer, rows, done, stopped
+        self.faces = writer.faces
+        self.lock = threading.Lock()
+        self.shards: dict[int, _Shard] = {}
+        self.ids: dict[int, list[str]] = {}
+        self.total: int | None = None
+        self.count = 0
+        self.held: list[Admitted] = []
+        self.verified: set[int] = set()
+        self.invalid: set[int] = set()
+        self.pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="store")
+        self.slots = threading.Semaphore(max(1, threads) + 1)
+        self.failure: BaseException | None = None
+
+    def admit(self, item, face_id: str) -> list[Admitted]:
+        """Give the next face of the input its index; returns the faces let through now."""
+        index, self.count = self.count, self.count + 1
+        shard, slot = divmod(index, self.faces)
+        record = self.writer.records.get(shard) if shard not in self.invalid else None
+        out: list[Admitted] = []
+        if record is not None:
+            if slot < len(record["ids"]) and record["ids"][slot] == face_id:
+                self.held.append(Admitted(item, index))
+                if len(self.held) == self.faces:
+                    out += self._release(shard, stored=True)
+                return out
+            self.invalid.add(shard)
+            out += self._release(shard, stored=False)
+        self._expect(index, face_id)
+        return [*out, Admitted(item, index)]
+
+    def end(self) -> list[Admitted]:
+        """The input is over: returns the faces still held; completes the last shard."""
+        out: list[Admitted] = []
+        if self.held:
+            shard = self.held[0].index // self.faces
+            complete = len(self.held) == len(self.writer.records[shard]["ids"])
+            out = self._release(shard, stored=complete)
+        with self.lock:
+            self.total = self.count
+            for shard in list(self.shards):
+                self._maybe_write(shard)
+        return out
+
+    def _release(self, shard: int, stored: bool) -> list[Admitted]:
+        held, self.held = self.held, []
+        if stored:
+            self.verified.add(shard)
+            failed = self.writer.records[shard].get("failed", {})
+            for face in held:
+                face.stored = True
+                face.reason = failed.get(str(face.index - shard * self.faces))
+        else:
+            for face in held:
+                self._expect(face.index, self.writer.records[shard]["ids"][face.index % self.faces])
+        return held
+
+    def _expect(self, index: int, face_id: str) -> None:
+        self.ids.setdefault(index // self.faces, []).append(face_id)
+
+    def put(self, indices: np.ndarray, values: dict[str, np.ndarray], lines: list[str]) -> None:
+        """Fitted faces at store ``indices`` (n,): name -> (n, ...) values of the store's
+        arrays (maps as float; converted here), and their manifest lines (with ``rows``)."""
+        shards = indices // self.faces
+        for shard in np.unique(shards):
+            if shard in self.verified:
+                continue
+            at = np.flatnonzero(shards == shard)
+            slots = indices[at] - shard * self.faces
+            with self.lock:
+                state = self._state(int(shard))
+            for name, column in values.items():
+                state.buffers[name][slots] = column[at]
+            state.buffers["status"][slots] = STATUS["ok"]
+            with self.lock:
+                if self.rows:
+                    state.lines += [lines[i] for i in at]
+                    state.shares += values["rmse_rel"][at].tolist()
+                state.resolved += len(at)
+                self._maybe_write(int(shard))
+
+    def failed(self, index: int, reason: str) -> None:
+        """A face that failed before it was written: status failed, NaN maps."""
+        shard, slot = divmod(index, self.faces)
+        if shard in self.verified:
+            return
+        with self.lock:
+            state = self._state(shard)
+            state.buffers["status"][slot] = STATUS["failed"]
+            state.failed[str(slot)] = reason
+            state.resolved += 1
+            self._maybe_write(shard)
+
+    def _state(self, shard: int) -> _Shard:
+        if shard not in self.shards:
+            self.shards[shard] = _Shard(self.writer.buffers())
+        return self.shards[shard]
+
+    def _expected(self, shard: int) -> int:
+        """Faces of ``shard``: all but the last, known once the input is over."""
+        if self.total is None:
+            return self.faces
+        return min(self.faces, self.total - shard * self.faces)
+
+    def _maybe_write(self, shard: int) -> None:
+        """Submit ``shard`` once all its faces are resolved (called with the lock held)."""
+        state = self.shards[shard]
+        if state.resolved != self._expected(shard):
+            return
+        del self.shards[shard]
+        ids = self.ids.pop(shard)
+        state.buffers["ids"][: len(ids)] = ids
+        while not self.slots.acquire(timeout=0.1):
+            if self.stopped():
+                return
+        self.pool.submit(self._write, shard, ids, state)
+
+    def _write(self, shard: int, ids: list[str], state: _Shard) -> None:
+        try:
+            if self.stopped():
+                return
+            record = {"shard": shard, "first": shard * self.faces, "count": len(ids), "ids": ids}
+            for attempt in range(1, WRITE_ATTEMPTS + 1):
+                try:
+                    size = self.writer.write_shard(shard, len(ids), state.buffers)
+                    break
+                except OSError as exc:
+                    if exc.errno == errno.ENOSPC:
+                        message = f"disk full while writing shard {shard} into {self.writer.path}"
+                        self.done([], [], message, None)
+                        return
+                    if attempt == WRITE_ATTEMPTS:
+                        raise
+                    time.sleep(0.05 * 4**attempt)
+            record.update(bytes=size, failed=state.failed)
+            self.done(state.lines, state.shares, None, lambda: self.writer.commit(record))
+        except BaseException as exc:  # noqa: BLE001 (reported by the pipeline)
+            self.failure = self.failure or exc
+        finally:
+            self.slots.release()
+
+    def close(self) -> None:
+        """Wait for the shards being written."""
+        self.pool.shutdown(wait=True)
+
+
+def ok_line(face_id: str, metrics: dict) -> str:
+    """The manifest line of a face whose only output is the store."""
+    return manifest.line({"id": face_id, "status": "ok", "reason": None, **metrics, "files": []})
+
+
+# -- reading ------------------------------------------------------------------------------------
+
+
+Selection = int | slice | Sequence[int] | Sequence[str] | str | np.ndarray
+
+
+def open_store(path: str | Path) -> FaceStore:
+    """A lazy view of a store (``OUT/faces.zarr``, or the run's folder ``OUT``)."""
+    return FaceStore(path)
+
+
+class FaceStore:
+    """A store of faces, read lazily through zarr-python.
+
+    ``sel`` (every method): an int, a slice, a sequence of indices, a face id or a sequence
+    of ids; results always keep the face axis: (n, ...).
+    """
+
+    def __init__(self, path: str | Path):
+        import zarr
+
+        path = Path(path)
+        _check_path(path)
+        if not (path / "zarr.json").exists() and (path / STORE_NAME / "zarr.json").exists():
+            path = path / STORE_NAME
+        if not (path / "zarr.json").exists():
+            raise StoreError(f"{path} is not a Zarr store (no zarr.json): give OUT/{STORE_NAME}")
+        self.path = path
+        self.group = zarr.open_group(path, mode="r")
+        attributes = self.group.attrs.get("bezier_batch")
+        if not isinstance(attributes, dict) or attributes.get("format") != FORMAT:
+            raise StoreError(f"{path} is a Zarr store but not a bezier-batch store")
+        self.attributes = attributes
+        self.config = FitConfig.from_dict(attributes["config"])
+        stored = attributes["store"]
+        self.grid = GridSpec(*stored["grid"])
+        self.channels = tuple(stored["channels"])
+        self.dtype = stored["dtype"]
+        self._ids: list[str] | None = None
+        self._index: dict[str, int] | None = None
+
+    def __len__(self) -> int:
+        return self.group["status"].shape[0]
+
+    def __repr__(self) -> str:
+        return f"FaceStore({str(self.path)!r}: {len(self)} faces, channels {self.channels})"
+
+    @property
+    def ids(self) -> list[str]:
+        if self._ids is None:
+            self._ids = [str(i) for i in self.group["ids"][:]]
+        return self._ids
+
+    @property
+    def status(self) -> np.ndarray:
+        """(F,) uint8: 0 not written, 1 ok, 2 failed."""
+        return np.asarray(self.group["status"][:])
+
+    def index(self, face_id: str) -> int:
+        if self._index is None:
+            self._index = {face_id: n for n, face_id in enumerate(self.ids)}
+        if face_id not in self._index:
+            raise KeyError(f"no face {face_id!r} in {self.path}")
+        return self._index[face_id]
+
+    def indices(self, sel: Selection) -> np.ndarray:
+        """(n,) int64 indices of a selection."""
+        if isinstance(sel, str):
+            return np.array([self.index(sel)])
+        if isinstance(sel, slice):
+            return np.arange(len(self))[sel]
+        if isinstance(sel, (int, np.integer)):
+            index = int(sel) + (len(self) if sel < 0 else 0)
+            if not 0 <= index < len(self):
+                raise IndexError(f"face {sel} out of range for {len(self)} faces")
+            return np.array([index])
+        items = list(sel)
+        if items and all(isinstance(i, str) for i in items):
+            return np.array([self.index(i) for i in items], np.int64)
+        indices = np.asarray(items, np.int64).reshape(-1)
+        if indices.size and (indices.min() < -len(self) or indices.max() >= len(self)):
+            raise IndexError(f"face indices out of range for {len(self)} faces")
+        return indices % max(len(self), 1)
+
+    def read(self, name: str, sel: Selection) -> np.ndarray:
+        """(n, ...) values of array ``name`` for the selected faces."""
+        array = self.group[name]
+        indices = self.indices(sel)
+        if indices.size == 0:
+            return np.zeros((0, *array.shape[1:]), array.dtype)
+        lo, hi = int(indices.min()), int(indices.max()) + 1
+        if np.array_equal(indices, np.arange(lo, hi)):
+            return np.asarray(array[lo:hi])
+        order = np.unique(indices)
+        values = np.asarray(array.oindex[order])
+        return values[np.searchsorted(order, indices)]
+
+    def nets(self, sel: Selection):
+        """The selected faces' ControlNets (nets (n, K, p+1, q+1, 3) float64, their outlines;
+        ``counts`` zeros and ``cond`` ones: not stored), ready for ``backend.evaluate``."""
+        from ..reference import ControlNets
+
+        p, q = self.config.degree
+        nets = self.read("nets", sel).astype(np.float64)
+        nets = nets.reshape(len(nets), self.config.layout.count, p + 1, q + 1, 3)
+        shape = nets.shape[:2]
+        outline = self.read("outline", sel)
+        return ControlNets(self.config, nets, np.zeros(shape, np.int64), np.ones(shape), outline)
+
+    def maps(self, sel: Selection, channels: str | Sequence[str] | None = None) -> dict:
+        """Stored maps: channel -> (n, H, W) or (n, H, W, 3) at the stored dtype."""
+        wanted = self._channels(channels, self.channels)
+        missing = [c for c in wanted if c not in self.channels]
+        if missing:
+            raise StoreError(
+                f"{self.path} holds maps {list(self.channels) or 'none'}, not {missing}: "
+                "use evaluate() to make them from the nets"
+            )
+        return {name: self.read(name, sel) for name in wanted}
+
+    def metrics(self, sel: Selection) -> dict[str, np.ndarray]:
+        """status, rmse, max_error, rmse_rel, scale (n,) and centroid (n, 3)."""
+        names = ("status", "rmse", "max_error", "rmse_rel", "scale", "centroid")
+        return {name: self.read(name, sel) for name in names}
+
+    def evaluate(
+        self,
+        sel: Selection,
+        grid: GridSpec | int | None = None,
+        channels: str | Sequence[str] = ("depth", "mask"),
+        backend="numpy",
+    ) -> dict[str, np.ndarray]:
+        """Maps decoded from the stored nets on any backend at any grid (default the stored
+        one): channel -> (n, H, W) or (n, H, W, 3) float32; failed faces give NaN."""
+        from ..api import split_channels
+        from ..backends import get_backend
+
+        grid = self.grid if grid is None else grid
+        grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
+        channels = self._channels(channels, tuple(CHANNELS))
+        nets = self.nets(sel)
+        if nets.faces == 0:
+            width = {c: (CHANNELS[c],) if CHANNELS[c] > 1 else () for c in channels}
+            return {c: np.zeros((0, *grid.shape, *width[c]), np.float32) for c in channels}
+        ok = np.isfinite(nets.nets).all(axis=(1, 2, 3, 4))
+        nets = replace(
+            nets,
+            nets=np.where(ok[:, None, None, None, None], nets.nets, 0.0),
+            outline=np.where(ok[:, None, None], nets.outline, 0.0),
+        )
+        stacked = np.asarray(get_backend(backend).evaluate(nets, grid, channels), np.float32)
+        stacked[~ok] = np.nan
+        return split_channels(stacked, channels)
+
+    def failures(self) -> dict[str, str]:
+        """Face id -> reason of every failed face (from the shard records)."""
+        out = {}
+        for record in read_records(self.path).values():
+            for slot, reason in record.get("failed", {}).items():
+                out[record["ids"][int(slot)]] = reason
+        return out
+
+    def describe(self) -> list[str]:
+        """Lines for ``bezier-batch info STORE``: counts, failures, configuration."""
+        status = self.status
+        counts = {name: int((status == code).sum()) for name, code in STATUS.items()}
+        size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+        stored = self.attributes["store"]
+        lines = [
+            f"{self.path}: {len(self)} faces: {counts['ok']} ok, {counts['failed']} failed, "
+            f"{counts['not written']} not written ({size / 2**20:.1f} MiB on disk)",
+            f"  maps: {', '.join(self.channels) or 'none'} at {self.grid.height}x"
+            f"{self.grid.width} {stored['dtype']}, codec {stored['codec']}, "
+            f"{stored['shard_faces']} faces a shard, {len(read_records(self.path))} shards",
+            f"  {self.attributes['software']}, {self.attributes['map']}, "
+            f"normalise {self.attributes['normalisation']}",
+            f"  config: {json.dumps(self.attributes['config'])}",
+        ]
+        failures = self.failures()
+        for face_id, reason in list(failures.items())[:20]:
+            lines.append(f"  {face_id}: FAILED: {reason}")
+        if len(failures) > 20:
+            lines.append(f"  ... and {len(failures) - 20} more failed")
+        return lines
+
+    @staticmethod
+    def _channels(channels, default: tuple[str, ...]) -> tuple[str, ...]:
+        from ..config import parse_channels
+
+        return default if channels is None else parse_channels(channels)
