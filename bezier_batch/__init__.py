@@ -10,6 +10,7 @@ from ._version import __version__
 from .api import FitResult, fit, holdout_rmse, split_channels
 from .backends import Backend, BackendUnavailable, available, get_backend
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec, PatchLayout, parse_channels
+from .io.store import FaceStore, open_store
 from .params import FaceError, sample_faces
 from .reference import ControlNets
 from .synth import synthetic_faces
@@ -22,6 +23,7 @@ __all__ = [
     "ConfigError",
     "ControlNets",
     "FaceError",
+    "FaceStore",
     "FitConfig",
     "FitResult",
     "GridSpec",
@@ -30,6 +32,7 @@ __all__ = [
     "fit",
     "get_backend",
     "holdout_rmse",
+    "open_store",
     "parse_channels",
     "sample_faces",
     "split_channels",

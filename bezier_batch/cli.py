@@ -18,11 +18,13 @@ from .dispatch import (
     faces_from_array,
     faces_from_files,
     run,
+    safe_name,
 )
 from .extract import ExtractionUnavailable, FaceMesh, expand_images, extract
 from .io import exr, mesh
 from .io import landmarks as landmark_io
-from .io.outputs import OUTPUTS, OutputOptions
+from .io import store as store_io
+from .io.outputs import OUTPUTS, STORE, OutputOptions
 from .params import sample_faces
 from .synth import write_synthetic
 from .writers import POOLS
@@ -46,6 +48,8 @@ examples:
   bezier-batch fit faces/ -o out --param canonical       UV displacement maps (same pixel =
                                                          same facial location on every face)
   bezier-batch fit batch.npz -o out --outputs none       metrics only (manifest.jsonl)
+  bezier-batch fit faces.npy -o out --outputs zarr       one Zarr store out/faces.zarr of nets,
+                                                         metrics and maps (docs/stores.md)
   bezier-batch fit face.npy -o out --blend gaussian --smoothness 0 --ridge 1e-9
                                                          the paper's construction (has seams)
 
@@ -53,6 +57,15 @@ Each face gets one manifest row (id, status ok/failed, reason, rmse, max_error, 
 are recorded as failed and the others still finish; the exit code is 1 only with --strict or
 when every face failed. Re-running the same command skips faces already done (--overwrite redoes
 them). config.json beside the outputs records the effective configuration.
+"""
+
+EXPORT_EPILOG = """\
+examples:
+  bezier-batch export out/faces.zarr -o exr                   every ok face's stored maps as EXR
+  bezier-batch export out/faces.zarr -o big --grid 1024 --ids a b
+                                                              decoded from the nets at 1024^2
+  bezier-batch export out/faces.zarr -o png --to png          colour-mapped depth previews
+  bezier-batch export out/faces.zarr -o npz --to npz          maps, nets and metrics per face
 """
 
 LANDMARKS_DESCRIPTION = """\
@@ -151,7 +164,8 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "--outputs",
         default=",".join(OUTPUTS),
         metavar="LIST",
-        help="comma list of exr, mesh, preview, or none (default all three)",
+        help=f"comma list of exr, mesh, preview, {STORE} (one Zarr v3 store OUT/faces.zarr of "
+        "nets, metrics and maps: docs/stores.md), or none (default exr, mesh, preview)",
     )
     out.add_argument(
         "--grid",
@@ -164,7 +178,8 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "--channels",
         default="depth,mask",
         metavar="LIST",
-        help="EXR channels: depth, mask, normal, position or all (default depth,mask)",
+        help="maps: depth, mask, normal, position or all (default depth,mask); none: the "
+        "store holds nets and metrics only (--outputs zarr)",
     )
     out.add_argument(
         "--dtype",
@@ -205,6 +220,20 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         default=(128, 128),
         metavar="H[xW]",
         help="mesh resolution in samples (default 128)",
+    )
+    out.add_argument(
+        "--store-codec",
+        choices=tuple(store_io.STORE_CODECS),
+        default=store_io.DEFAULT_STORE_CODEC,
+        help=f"store compression, Blosc inside Zarr (default {store_io.DEFAULT_STORE_CODEC}: "
+        "3x faster to write than zstd for 10%% more bytes; docs/stores.md)",
+    )
+    out.add_argument(
+        "--shard-faces",
+        type=int,
+        metavar="N",
+        help="faces a store shard (the unit written, resumed and lost to a kill); default: "
+        "about 128 MB of maps a shard, 32768 faces for --channels none",
     )
     run_group = parser.add_argument_group("run")
     run_group.add_argument(
@@ -335,7 +364,43 @@ def build_parser() -> argparse.ArgumentParser:
         help="face detection threshold in (0, 1] (default 0.5)",
     )
 
-    commands.add_parser("info", help="versions, backends and devices available here")
+    info = commands.add_parser(
+        "info",
+        help="versions, backends and devices available here; or a store's contents",
+        description="Without STORE: versions, backends and devices. With STORE (OUT/faces.zarr "
+        "or OUT): its faces (ok, failed, not written), failures and configuration.",
+    )
+    info.add_argument("store", nargs="?", type=Path, metavar="STORE", help="a faces.zarr store")
+
+    export = commands.add_parser(
+        "export",
+        help="write files (EXR, PNG, NPZ) for chosen faces of a store",
+        description="Materialise files for faces of a store: its stored maps, or maps decoded "
+        "from its nets at any --grid and --channels (on --backend).",
+        epilog=EXPORT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    export.add_argument("store", type=Path, metavar="STORE", help="OUT/faces.zarr (or OUT)")
+    export.add_argument("-o", "--output", type=Path, required=True, help="output directory")
+    export.add_argument(
+        "--to", choices=store_io.EXPORTS, default="exr", help="file format (default exr)"
+    )
+    export.add_argument("--ids", nargs="+", metavar="ID", help="faces to write (default all ok)")
+    export.add_argument(
+        "--grid",
+        type=lambda t: _pair(t, "--grid"),
+        metavar="H[xW]",
+        help="decode the nets at this size (default: the stored maps, or the store's grid)",
+    )
+    export.add_argument(
+        "--channels",
+        metavar="LIST",
+        help="maps to write (default the stored ones, else depth,mask); others are decoded",
+    )
+    export.add_argument(
+        "--dtype", choices=tuple(exr.DTYPES), help="EXR pixel type (default the store's)"
+    )
+    export.add_argument("--backend", default="numpy", help="backend that decodes nets")
     return parser
 
 
@@ -350,7 +415,9 @@ def main(argv: list[str] | None = None) -> int:
             return _landmarks(args)
         if args.command == "synth":
             return _synth(args)
-        return _info()
+        if args.command == "export":
+            return _export(args)
+        return _info(args.store)
     except (ConfigError, backends.BackendUnavailable, ExtractionUnavailable) as exc:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
         return 2
@@ -390,6 +457,8 @@ def _fit(args: argparse.Namespace) -> int:
         data_window=args.data_window,
         mesh_format=args.mesh_format,
         mesh_grid=GridSpec(*args.mesh_grid),
+        store_codec=args.store_codec,
+        shard_faces=args.shard_faces,
     )
     summary = run(
         faces_from_files(args.inputs, args.images),
@@ -505,7 +574,29 @@ def _report(summary: Summary, quiet: bool) -> None:
     )
 
 
-def _info() -> int:
+def _export(args: argparse.Namespace) -> int:
+    store = store_io.open_store(args.store)
+    written, skipped = store_io.export(
+        store,
+        args.output,
+        args.to,
+        ids=args.ids,
+        grid=GridSpec(*args.grid) if args.grid else None,
+        channels=args.channels,
+        dtype=args.dtype,
+        backend=args.backend,
+        stem=safe_name,
+    )
+    for face_id, why in list(skipped.items())[:LIST_FACES_UP_TO]:
+        print(f"  {face_id}: skipped: {why}", file=sys.stderr)
+    print(f"wrote {len(written)} file(s) to {args.output}/ ({len(skipped)} face(s) skipped)")
+    return 0 if written or not skipped else 1
+
+
+def _info(store: Path | None = None) -> int:
+    if store is not None:
+        print("\n".join(store_io.open_store(store).describe()))
+        return 0
     print(
         f"bezier-batch {__version__} on Python {platform.python_version()} ({platform.machine()})"
     )

@@ -51,6 +51,8 @@ STORE_CODECS = {"lz4": ("lz4", 5), "zstd": ("zstd", 1), "none": None}
 DEFAULT_STORE_CODEC = "lz4"
 STORE_DTYPES = {"half": "float16", "float": "float32"}
 STATUS = {"not written": 0, "ok": 1, "failed": 2}
+EXPORTS = ("exr", "png", "npz")
+EXPORT_BATCH = 32  # faces decoded or read at a time by ``export``
 SHARD_BYTES = 128 << 20  # target uncompressed bytes of a shard (the default lands in 90-181 MB)
 MAX_SHARD_FACES = 32768  # nets only: about 100 MB of nets a shard
 NETS_CHUNK = 256  # faces per inner chunk of nets and outlines
@@ -820,3 +822,92 @@ class FaceStore:
         from ..config import parse_channels
 
         return default if channels is None else parse_channels(channels)
+
+
+def export(
+    store: FaceStore,
+    directory: str | Path,
+    to: str = "exr",
+    ids: Sequence[str] | None = None,
+    grid: GridSpec | None = None,
+    channels: str | Sequence[str] | None = None,
+    dtype: str | None = None,
+    backend="numpy",
+    stem: Callable[[str], str] = str,
+) -> tuple[list[str], dict[str, str]]:
+    """Write files for faces of ``store`` (``ids``, default every ok face) into ``directory``:
+    ``exr`` (the run's EXR writer), ``png`` (colour-mapped depth) or ``npz`` (maps, nets and
+    metrics). Maps are the stored ones when they are what is asked, else decoded from the nets
+    at ``grid`` on ``backend``. Returns (file names written, id -> why a face was skipped)."""
+    from .outputs import FaceOutput, OutputOptions, write_face
+
+    if to not in EXPORTS:
+        raise ConfigError(f"--to must be one of {', '.join(EXPORTS)}, got {to!r}")
+    wanted = store._channels(channels, store.channels or ("depth", "mask"))
+    decode = (grid is not None and grid != store.grid) or not set(wanted) <= set(store.channels)
+    grid = grid or store.grid
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    status = store.status
+    chosen = store.indices(list(ids)) if ids else np.arange(len(store))
+    skipped = {store.ids[i]: "not ok in the store" for i in chosen if status[i] != STATUS["ok"]}
+    chosen = [int(i) for i in chosen if status[i] == STATUS["ok"]]
+    options = OutputOptions(
+        outputs=("exr",), grid=grid, channels=wanted, dtype=dtype or store.dtype
+    )
+    shared = {
+        "config": store.attributes["config"],
+        "software": store.attributes["software"],
+        "map": store.attributes["map"],
+        "units": store.attributes["units"],
+    }
+    written: list[str] = []
+    for start in range(0, len(chosen), EXPORT_BATCH):
+        part = chosen[start : start + EXPORT_BATCH]
+        maps = store.evaluate(part, grid, wanted, backend) if decode else store.maps(part, wanted)
+        metrics = store.metrics(part)
+        nets = store.read("nets", part) if to == "npz" else None
+        for n, index in enumerate(part):
+            face_id = store.ids[index]
+            face_maps = {c: np.asarray(m[n], np.float32) for c, m in maps.items()}
+            values = {k: v[n].tolist() for k, v in metrics.items() if k != "status"}
+            name = stem(face_id)
+            if to == "exr":
+                face = FaceOutput(
+                    face_id,
+                    name,
+                    {"exr": face_maps},
+                    None,
+                    None,
+                    {"face_id": face_id, "metrics": values, **shared},
+                )
+                written += write_face(directory, face, options)
+            elif to == "png":
+                written.append(_write_png(directory / f"{name}.png", face_maps))
+            else:
+                target = directory / f"{name}.npz"
+                with atomic.atomic_path(target) as temp, open(temp, "wb") as file:
+                    np.savez_compressed(file, id=face_id, nets=nets[n], **face_maps, **values)
+                written.append(target.name)
+    return written, skipped
+
+
+def _write_png(path: Path, maps: dict[str, np.ndarray]) -> str:
+    """A colour-mapped image of the depth map (else the first map), transparent outside the
+    mask; written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import cm
+
+    name = "depth" if "depth" in maps else next(iter(maps))
+    values = maps[name] if maps[name].ndim == 2 else np.linalg.norm(maps[name], axis=-1)
+    inside = np.isfinite(values) & (maps["mask"] > 0.5 if "mask" in maps else True)
+    lo, hi = (values[inside].min(), values[inside].max()) if inside.any() else (0.0, 1.0)
+    rgba = cm.viridis((values - lo) / max(hi - lo, 1e-12))
+    rgba[..., 3] = inside
+    import matplotlib.pyplot as plt
+
+    with atomic.atomic_path(path) as temp:
+        plt.imsave(temp, rgba, format="png")
+    return path.name
