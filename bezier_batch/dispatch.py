@@ -313,6 +313,9 @@ def run(
     bar.close(summary)
     if store is not None and pipeline.read_all and pipeline.disk_full is None:
         store.finish(pipeline.sink.total)
+        if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
+            lines = (manifest.line(row) for row in store.keep(manifest.latest(directory)).values())
+            atomic.write_bytes(directory / manifest.NAME, "".join(lines).encode())
     if "preview" in options.outputs:
         write_contact_sheet(directory, manifest.latest(directory).values())
     summary.seconds = time.perf_counter() - started
@@ -462,10 +465,22 @@ class _Pipeline:
 
     def _shard_done(self, lines, shares, disk_full, commit) -> None:
         """A store shard is written (or the disk is full): its rows, then its record."""
-        self.out.put(Written(lines, shares, disk_full=disk_full, commit=commit))
+
+        def record() -> None:
+            try:
+                commit()
+            except OSError as exc:
+                if exc.errno != errno.ENOSPC:
+                    raise
+                self._full(f"disk full while recording a shard: {exc}")
+
+        self.out.put(Written(lines, shares, commit=record if commit is not None else None))
         if disk_full is not None:
-            self.disk_full = self.disk_full or DiskFullError(errno.ENOSPC, disk_full)
-            self._halt()
+            self._full(disk_full)
+
+    def _full(self, message: str) -> None:
+        self.disk_full = self.disk_full or DiskFullError(errno.ENOSPC, message)
+        self._halt()
 
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""

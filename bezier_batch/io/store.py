@@ -41,7 +41,7 @@ from ..config import CHANNELS, ConfigError, FitConfig, GridSpec
 from . import atomic, manifest
 
 STORE_NAME = "faces.zarr"
-RECORDS = "shards.jsonl"
+RECORDS = "shards.jsonl"  # beside the store (a file inside it would trouble zarr's listing)
 FORMAT = "bezier-batch faces store"
 FORMAT_VERSION = 1
 #: --store-codec -> (Blosc compressor name, level); both through the Zarr v3 core ``blosc``
@@ -243,7 +243,9 @@ class _Encoder:
             raw = numcodecs.VLenUTF8().encode(np.asarray(values, dtype=object))
         else:
             raw = np.ascontiguousarray(values, dtype=np.dtype(self.spec.dtype).newbyteorder("<"))
-        return bytes(self.compress.encode(raw)) if self.compress is not None else bytes(raw.data)
+        if self.compress is not None:
+            return bytes(self.compress.encode(raw))
+        return raw.tobytes() if isinstance(raw, np.ndarray) else bytes(raw)
 
     def shard(self, values: np.ndarray, count: int) -> bytes:
         """values (N, ...) of one shard, the first ``count`` of which are faces."""
@@ -291,10 +293,16 @@ def _check_path(path: Path) -> None:
         raise StoreError(f"{path} is a file, not a Zarr store: remove it or choose another -o")
 
 
+def records_path(path: Path) -> Path:
+    """The shard records of the store at ``path``: ``shards.jsonl`` beside it."""
+    return Path(path).parent / RECORDS
+
+
 def read_records(path: Path) -> dict[int, dict]:
-    """shard -> its last record in ``path/shards.jsonl`` (a line cut off by a kill is skipped)."""
+    """shard -> its last record for the store at ``path`` (a line cut off by a kill is
+    skipped)."""
     records: dict[int, dict] = {}
-    file = path / RECORDS
+    file = records_path(path)
     if file.exists():
         for line in file.read_text(encoding="utf-8").splitlines():
             try:
@@ -347,9 +355,10 @@ class StoreWriter:
         self._remove_partials()
         self.records = {s: r for s, r in records.items() if self._on_disk(s)}
         self.length = self.group["status"].shape[0]
-        atomic.write_bytes(
-            path / RECORDS, "".join(json.dumps(r) + "\n" for r in self.records.values()).encode()
-        )
+        self.stale = False  # faces of earlier records left the store: manifest rows to drop
+        self.lock = threading.Lock()
+        lines = "".join(json.dumps(r) + "\n" for r in self.records.values())
+        atomic.write_bytes(records_path(path), lines.encode())
         self.encoders = [_Encoder(spec, options.codec) for spec in self.specs]
 
     def _old_attributes(self) -> dict | None:
@@ -402,8 +411,9 @@ class StoreWriter:
         }
 
     def write_shard(self, shard: int, count: int, buffers: dict[str, np.ndarray]) -> int:
-        """Write every array's file of ``shard`` (its first ``count`` faces); returns the bytes
-        written. Raises OSError (ENOSPC: the disk is full) with nothing recorded."""
+        """Write every array's file of ``shard`` (its first ``count`` faces), then grow the
+        arrays to cover it; returns the bytes written. Raises OSError (ENOSPC: the disk is
+        full) with nothing recorded."""
         written = 0
         for spec, encoder in zip(self.specs, self.encoders, strict=True):
             data = encoder.shard(buffers[spec.name], count)
@@ -411,20 +421,21 @@ class StoreWriter:
             target.parent.mkdir(parents=True, exist_ok=True)
             atomic.write_bytes(target, data)
             written += len(data)
+        with self.lock:
+            if shard * self.faces + count > self.length:
+                self.resize(shard * self.faces + count)
         return written
 
     def commit(self, record: dict) -> None:
-        """Record a written shard and grow the arrays to cover it (in one thread)."""
-        end = record["first"] + record["count"]
-        if end > self.length:
-            self.resize(end)
-        with open(self.path / RECORDS, "a", encoding="utf-8") as file:
+        """Record a written shard (after its faces' manifest rows)."""
+        with open(records_path(self.path), "a", encoding="utf-8") as file:
             file.write(json.dumps(record) + "\n")
         self.records[record["shard"]] = record
 
     def resize(self, faces: int) -> None:
-        """Set every array's face count (metadata only, written atomically)."""
-        for spec in self.specs:
+        """Set every array's face count (metadata only, each written atomically; ``status``,
+        whose length the reader takes, last)."""
+        for spec in sorted(self.specs, key=lambda s: s.name == "status"):
             self.group[spec.name].resize((faces, *spec.shape))
         self.length = faces
 
@@ -432,11 +443,12 @@ class StoreWriter:
         """The input held ``total`` faces: drop shards past it, so the store ends with them."""
         if total >= self.length:
             return
+        self.stale = True
         self.resize(total)
         last = -(-total // self.faces)
         self.records = {s: r for s, r in self.records.items() if s < last}
         lines = "".join(json.dumps(r) + "\n" for r in self.records.values())
-        atomic.write_bytes(self.path / RECORDS, lines.encode())
+        atomic.write_bytes(records_path(self.path), lines.encode())
 
 
 # -- the dispatcher's side: faces in input order -> shards --------------------------------------
@@ -508,6 +520,7 @@ class ShardSink:
                     out += self._release(shard, stored=True)
                 return out
             self.invalid.add(shard)
+            self.writer.stale = True
             out += self._release(shard, stored=False)
         self._expect(index, face_id)
         return [*out, Admitted(item, index)]

@@ -1,0 +1,324 @@
+"""The Zarr dataset store: readers without this package, values, resume, kills, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+import bezier_batch as bb
+from bezier_batch import dispatch
+from bezier_batch.io import exr, manifest
+from bezier_batch.io.outputs import OutputOptions
+from bezier_batch.io.store import RECORDS, STORE_NAME, StoreError, read_records
+from bezier_batch.synth import write_synthetic
+
+ARRAYS = ("ids", "status", "nets", "outline", "centroid", "scale", "rmse", "max_error", "rmse_rel")
+BAD = {3: np.nan, 11: np.inf}  # faces made unfittable
+
+
+def faces_with_bad(count: int, seed: int = 0) -> np.ndarray:
+    faces = bb.synthetic_faces(count, seed=seed)
+    for index, value in BAD.items():
+        faces[index, 7] = value
+    return faces
+
+
+def run_store(out: Path, faces: np.ndarray, **options) -> dispatch.Summary:
+    values = {"outputs": ("zarr",), "grid": bb.GridSpec(32), "shard_faces": 8, **options}
+    return dispatch.run(
+        dispatch.faces_from_array(faces),
+        out,
+        options=OutputOptions(**values),
+        progress=False,
+        pool="thread",
+        writers=2,
+    )
+
+
+@pytest.fixture(scope="module")
+def exr_and_store(tmp_path_factory):
+    """20 faces (2 bad) written as EXR (texture layout, all channels, half) and into the store."""
+    out = tmp_path_factory.mktemp("both")
+    run_store(out, faces_with_bad(20), outputs=("exr", "zarr"), channels="all")
+    return out
+
+
+def test_every_array_reads_with_zarr_tensorstore_and_xarray(exr_and_store):
+    import tensorstore as ts
+    import xarray as xr
+
+    path = exr_and_store / STORE_NAME
+    group = zarr.open_group(path, mode="r")
+    names = (*ARRAYS, *bb.CHANNELS)
+    assert set(group.array_keys()) == set(names)
+    for name in names:
+        values = group[name][:]
+        assert values.shape[0] == 20, name
+        if name == "ids":  # tensorstore has no Zarr v3 string type (docs/stores.md)
+            assert list(values) == [str(i) for i in range(20)]
+            continue
+        spec = {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(path / name)}}
+        read = ts.open(spec, read=True).result().read().result()
+        np.testing.assert_array_equal(read, values, err_msg=name)
+    dataset = xr.open_zarr(path, consolidated=False)
+    assert dataset["depth"].dims == ("face", "y", "x")
+    assert dataset["normal"].dims == ("face", "y", "x", "xyz")
+    assert dataset["nets"].dims == ("face", "patch", "coefficient", "xyz")
+    assert dataset.sizes["face"] == 20
+    attributes = group.attrs["bezier_batch"]
+    assert bb.FitConfig.from_dict(attributes["config"]) == bb.FitConfig()
+    assert attributes["store"]["grid"] == [32, 32] and attributes["store"]["dtype"] == "half"
+
+
+def test_stored_maps_equal_the_exr_files_of_the_same_faces(exr_and_store):
+    store = bb.open_store(exr_and_store)
+    rows = manifest.latest(exr_and_store)
+    maps = store.maps(slice(None), "all")
+    for index, face_id in enumerate(store.ids):
+        if index in BAD:
+            continue
+        assert rows[face_id]["status"] == "ok"
+        channels, _ = exr.read(exr_and_store / f"{face_id}.exr")
+        np.testing.assert_array_equal(maps["depth"][index], channels["Y"].astype(np.float16))
+        np.testing.assert_array_equal(maps["mask"][index], channels["A"])
+        for name in ("normal", "position"):
+            channels, _ = exr.read(exr_and_store / f"{face_id}_{name}.exr")
+            vector = np.stack([channels[c] for c in "RGB"], axis=-1).astype(np.float16)
+            np.testing.assert_array_equal(maps[name][index], vector)
+        assert store.metrics(face_id)["rmse"][0] == pytest.approx(rows[face_id]["rmse"], 1e-12)
+
+
+def test_failed_faces_have_nan_maps_status_failed_and_a_reason(exr_and_store):
+    store = bb.open_store(exr_and_store)
+    rows = manifest.latest(exr_and_store)
+    bad = sorted(BAD)
+    assert list(np.flatnonzero(store.status == 2)) == bad
+    assert (store.status[[i for i in range(20) if i not in BAD]] == 1).all()
+    maps = store.maps(bad, "depth,mask,normal")
+    assert np.isnan(maps["depth"]).all() and np.isnan(maps["normal"]).all()
+    assert (maps["mask"] == 0).all()
+    assert np.isnan(store.read("nets", bad)).all()
+    for index in bad:
+        row = rows[str(index)]
+        assert row["status"] == "failed" and "NaN or inf" in row["reason"]
+        assert store.failures()[str(index)] == row["reason"]
+    assert np.isnan(store.evaluate(bad, 16, "depth")["depth"]).all()
+
+
+def test_nets_decode_at_a_new_grid_as_a_direct_fit(exr_and_store, backend):
+    store = bb.open_store(exr_and_store)
+    good = [0, 1, 2, 5, 19]
+    direct = bb.fit(faces_with_bad(20)[good]).evaluate(64, "all")
+    decoded = store.evaluate(good, 64, "all", backend=backend)
+    for name in ("depth", "position", "normal"):
+        scale = np.ptp(direct[name])
+        np.testing.assert_allclose(decoded[name], direct[name], rtol=0, atol=1e-6 * scale)
+    np.testing.assert_array_equal(decoded["mask"], direct["mask"])
+
+
+def test_selections_by_index_slice_list_and_id_agree(exr_and_store):
+    store = bb.open_store(exr_and_store)
+    assert len(store) == 20 and store.index("7") == 7
+    every = store.read("nets", slice(None))
+    np.testing.assert_array_equal(store.read("nets", 7), every[7:8])
+    np.testing.assert_array_equal(store.read("nets", "7"), every[7:8])
+    np.testing.assert_array_equal(store.read("nets", [9, 2, 9]), every[[9, 2, 9]])
+    np.testing.assert_array_equal(store.read("nets", ["9", "2"]), every[[9, 2]])
+    np.testing.assert_array_equal(store.read("nets", slice(4, 12, 3)), every[4:12:3])
+    nets = store.nets(["0", "1"])
+    assert nets.nets.shape == (2, 16, 4, 4, 3) and nets.outline.shape == (2, 36, 2)
+    with pytest.raises(KeyError, match="no face 'nope'"):
+        store.index("nope")
+    with pytest.raises(IndexError):
+        store.read("nets", 20)
+
+
+def test_nets_only_store_and_a_rerun_that_skips_every_shard(tmp_path):
+    faces = faces_with_bad(20)
+    summary = run_store(tmp_path, faces, channels="none")
+    assert (summary.ok, summary.failed) == (18, 2)
+    store = bb.open_store(tmp_path / STORE_NAME)
+    assert store.channels == () and len(read_records(store.path)) == 3
+    with pytest.raises(StoreError, match="evaluate"):
+        store.maps(0, "depth")
+    assert store.evaluate(0, 16, "depth,mask")["depth"].shape == (1, 16, 16)
+    again = run_store(tmp_path, faces, channels="none")
+    assert (again.ok, again.skipped, again.failed) == (0, 18, 2)  # failures re-reported
+    rows = manifest.read(tmp_path)
+    assert sorted(r["id"] for r in rows) == sorted(str(i) for i in range(20))
+
+
+def test_a_shard_whose_faces_changed_is_written_anew(tmp_path):
+    faces = bb.synthetic_faces(20)
+    run_store(tmp_path, faces, channels="depth")
+    before = bb.open_store(tmp_path).read("depth", slice(None))
+    ids = [str(i) for i in range(20)]
+    ids[9] = "renamed"  # shard 1 (faces 8..15) no longer matches its record
+    summary = dispatch.run(
+        dispatch.faces_from_array(faces[:18], ids[:18]),
+        tmp_path,
+        options=OutputOptions(
+            outputs=("zarr",), grid=bb.GridSpec(32), channels="depth", shard_faces=8
+        ),
+        progress=False,
+        pool="thread",
+    )
+    assert (summary.ok, summary.skipped) == (10, 8)  # shards 1 and 2 (now 2 faces) redone
+    store = bb.open_store(tmp_path)
+    assert store.ids == ids[:18] and len(store) == 18 and (store.status == 1).all()
+    np.testing.assert_array_equal(store.read("depth", slice(None)), before[:18])
+    assert sorted(r["id"] for r in manifest.read(tmp_path)) == sorted(ids[:18])
+
+
+def test_sigkill_mid_run_then_rerun_gives_every_face_once(tmp_path):
+    source = tmp_path / "faces.npy"
+    write_synthetic(source, 400, seed=5)
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "bezier_batch.cli", "fit", str(source), "-o", str(out)]
+    command += ["--outputs", "zarr", "--grid", "32", "--shard-faces", "16", "--chunk", "16", "-q"]
+    child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    records = out / RECORDS
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and child.poll() is None:
+        if records.exists() and records.read_text().count("\n") >= 3:
+            break
+        time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    recorded = read_records(out / STORE_NAME)
+    assert 3 <= len(recorded) < 25, "the kill came too late to test a resume"
+    check_consistent(out)  # what a kill leaves: only recorded shards count, all readable
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert f"{len(recorded) * 16} already done" in done.stdout
+    check_consistent(out)
+    store = bb.open_store(out)
+    assert len(store) == 400 and (store.status == 1).all()
+    rows = manifest.read(out)
+    assert sorted(r["id"] for r in rows) == sorted(f"faces#{i}" for i in range(400))
+    assert store.ids == [f"faces#{i}" for i in range(400)]
+
+
+def check_consistent(out: Path) -> None:
+    """Every recorded shard is whole on disk and its faces have manifest rows; no partials."""
+    path = out / STORE_NAME
+    group = zarr.open_group(path, mode="r")
+    rows = manifest.latest(out)
+    for shard, record in read_records(path).items():
+        first, count = record["first"], record["count"]
+        assert record["ids"] == list(group["ids"][first : first + count])
+        assert (group["status"][first : first + count] == 1).all()
+        assert np.isfinite(group["depth"][first : first + count]).all()
+        assert all(rows[i]["status"] == "ok" for i in record["ids"]), shard
+    stored = {i for r in read_records(path).values() for i in r["ids"]}
+    assert set(rows) == stored  # no row without its shard recorded
+    assert not [p for p in path.rglob(".*partial")]
+
+
+def test_a_store_of_another_configuration_is_refused(tmp_path):
+    faces = bb.synthetic_faces(10)
+    run_store(tmp_path, faces, channels="depth")
+    with pytest.raises(bb.ConfigError, match="another configuration"):
+        run_store(tmp_path, faces, channels="depth", grid=bb.GridSpec(16))
+    with pytest.raises(bb.ConfigError, match="another configuration"):
+        run_store(tmp_path, faces, channels="depth", store_codec="zstd")
+    assert bb.open_store(tmp_path).grid == bb.GridSpec(32)  # untouched
+    summary = dispatch.run(
+        dispatch.faces_from_array(faces),
+        tmp_path,
+        options=OutputOptions(outputs=("zarr",), grid=bb.GridSpec(16), channels="depth"),
+        progress=False,
+        pool="thread",
+        overwrite=True,
+    )
+    assert summary.ok == 10 and bb.open_store(tmp_path).grid == bb.GridSpec(16)
+
+
+def test_a_store_path_that_is_a_file_or_not_a_store_is_refused(tmp_path):
+    (tmp_path / STORE_NAME).write_text("not a store")
+    with pytest.raises(bb.ConfigError, match="is a file"):
+        run_store(tmp_path, bb.synthetic_faces(4))
+    with pytest.raises(StoreError, match="is a file"):
+        bb.open_store(tmp_path / STORE_NAME)
+    with pytest.raises(StoreError, match="not a Zarr store"):
+        bb.open_store(tmp_path / "missing.zarr")
+    other = tmp_path / "other"
+    (other / STORE_NAME).mkdir(parents=True)
+    (other / STORE_NAME / "data.bin").write_bytes(b"x")
+    with pytest.raises(StoreError, match="not a bezier-batch store"):
+        run_store(other, bb.synthetic_faces(4))
+    assert (other / STORE_NAME / "data.bin").exists()  # someone else's files are left alone
+
+
+def test_channels_none_needs_the_store_alone():
+    with pytest.raises(bb.ConfigError, match="--channels none"):
+        OutputOptions(outputs=("exr", "zarr"), channels="none")
+    with pytest.raises(bb.ConfigError, match="store codec"):
+        OutputOptions(outputs=("zarr",), store_codec="gzip")
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs (root only), unmounted after the test."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {done.stderr.decode().strip()}")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_stops_the_run_with_only_whole_shards_recorded(small_disk):
+    faces = bb.synthetic_faces(40)
+    options = {"channels": "all", "dtype": "float", "store_codec": "none", "grid": bb.GridSpec(48)}
+    with pytest.raises(dispatch.DiskFullError, match="disk full"):
+        run_store(small_disk, faces, shard_faces=4, **options)
+    recorded = read_records(small_disk / STORE_NAME)
+    assert 0 < len(recorded) < 10
+    check_consistent(small_disk)
+    done = subprocess.run(
+        [sys.executable, "-m", "bezier_batch.cli", "info", str(small_disk)],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0 and f"{4 * len(recorded)} ok" in done.stdout, done.stderr
+
+
+def test_cli_export_and_info(exr_and_store, tmp_path):
+    cli = [sys.executable, "-m", "bezier_batch.cli"]
+    env = {**os.environ}
+    done = subprocess.run(
+        [*cli, "info", str(exr_and_store / STORE_NAME)], capture_output=True, text=True, env=env
+    )
+    assert done.returncode == 0, done.stderr
+    assert "20 faces: 18 ok, 2 failed, 0 not written" in done.stdout
+    assert "3: FAILED:" in done.stdout and '"patches": [4, 4]' in done.stdout
+    out = tmp_path / "exported"
+    command = [*cli, "export", str(exr_and_store), "-o", str(out / "exr"), "--ids", "0", "3"]
+    done = subprocess.run(command, capture_output=True, text=True, env=env)
+    assert done.returncode == 0 and "3: skipped: not ok" in done.stderr, done.stderr
+    channels, metadata = exr.read(out / "exr" / "0.exr")
+    assert metadata["face_id"] == "0" and channels["Y"].shape == (32, 32)
+    command = [*cli, "export", str(exr_and_store), "-o", str(out / "npz"), "--to", "npz"]
+    done = subprocess.run([*command, "--grid", "64", "--ids", "1"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    with np.load(out / "npz" / "1.npz") as npz:
+        assert npz["depth"].shape == (64, 64) and str(npz["id"]) == "1"
+        direct = bb.fit(faces_with_bad(20)[1:2]).evaluate(64, "depth")["depth"][0]
+        np.testing.assert_allclose(npz["depth"], direct, atol=1e-6 * np.ptp(direct))
+    command = [*cli, "export", str(exr_and_store), "-o", str(out / "png"), "--to", "png"]
+    done = subprocess.run([*command, "--ids", "2"], capture_output=True, text=True)
+    assert done.returncode == 0 and (out / "png" / "2.png").stat().st_size > 0, done.stderr
+    assert json.loads((exr_and_store / "config.json").read_text())["outputs"]["store_codec"]
