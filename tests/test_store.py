@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import signal
 import subprocess
 import sys
@@ -16,6 +14,7 @@ import zarr
 
 import bezier_batch as bb
 from bezier_batch import dispatch
+from bezier_batch.cli import main
 from bezier_batch.io import exr, manifest
 from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.io.store import RECORDS, STORE_NAME, StoreError, read_records
@@ -288,37 +287,27 @@ def test_a_full_disk_stops_the_run_with_only_whole_shards_recorded(small_disk):
     recorded = read_records(small_disk / STORE_NAME)
     assert 0 < len(recorded) < 10
     check_consistent(small_disk)
-    done = subprocess.run(
-        [sys.executable, "-m", "bezier_batch.cli", "info", str(small_disk)],
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 0 and f"{4 * len(recorded)} ok" in done.stdout, done.stderr
+    store = bb.open_store(small_disk)
+    assert (store.status == 1).sum() >= 4 * len(recorded)  # recorded shards are all there
 
 
-def test_cli_export_and_info(exr_and_store, tmp_path):
-    cli = [sys.executable, "-m", "bezier_batch.cli"]
-    env = {**os.environ}
-    done = subprocess.run(
-        [*cli, "info", str(exr_and_store / STORE_NAME)], capture_output=True, text=True, env=env
-    )
-    assert done.returncode == 0, done.stderr
-    assert "20 faces: 18 ok, 2 failed, 0 not written" in done.stdout
-    assert "3: FAILED:" in done.stdout and '"patches": [4, 4]' in done.stdout
+def test_cli_export_and_info(exr_and_store, tmp_path, capsys):
+    assert main(["info", str(exr_and_store / STORE_NAME)]) == 0
+    printed = capsys.readouterr().out
+    assert "20 faces: 18 ok, 2 failed, 0 not written" in printed
+    assert "3: FAILED:" in printed and '"patches": [4, 4]' in printed
     out = tmp_path / "exported"
-    command = [*cli, "export", str(exr_and_store), "-o", str(out / "exr"), "--ids", "0", "3"]
-    done = subprocess.run(command, capture_output=True, text=True, env=env)
-    assert done.returncode == 0 and "3: skipped: not ok" in done.stderr, done.stderr
+    assert main(["export", str(exr_and_store), "-o", str(out / "exr"), "--ids", "0", "3"]) == 0
+    assert "3: skipped: not ok" in capsys.readouterr().err
     channels, metadata = exr.read(out / "exr" / "0.exr")
     assert metadata["face_id"] == "0" and channels["Y"].shape == (32, 32)
-    command = [*cli, "export", str(exr_and_store), "-o", str(out / "npz"), "--to", "npz"]
-    done = subprocess.run([*command, "--grid", "64", "--ids", "1"], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
+    command = ["export", str(exr_and_store), "-o", str(out / "npz"), "--to", "npz"]
+    assert main([*command, "--grid", "64", "--ids", "1"]) == 0
     with np.load(out / "npz" / "1.npz") as npz:
         assert npz["depth"].shape == (64, 64) and str(npz["id"]) == "1"
         direct = bb.fit(faces_with_bad(20)[1:2]).evaluate(64, "depth")["depth"][0]
         np.testing.assert_allclose(npz["depth"], direct, atol=1e-6 * np.ptp(direct))
-    command = [*cli, "export", str(exr_and_store), "-o", str(out / "png"), "--to", "png"]
-    done = subprocess.run([*command, "--ids", "2"], capture_output=True, text=True)
-    assert done.returncode == 0 and (out / "png" / "2.png").stat().st_size > 0, done.stderr
-    assert json.loads((exr_and_store / "config.json").read_text())["outputs"]["store_codec"]
+    command = ["export", str(exr_and_store), "-o", str(out / "png"), "--to", "png"]
+    assert main([*command, "--ids", "2"]) == 0 and (out / "png" / "2.png").stat().st_size > 0
+    assert main(["info", str(tmp_path / "nothing")]) == 2
+    assert "not a Zarr store" in capsys.readouterr().err

@@ -1,0 +1,248 @@
+"""The dataset store against per-face EXR files, end to end from a .npy of faces, on one disk.
+
+    python bench/bench_store.py [--faces 2000] [--nets-faces 20000] [--backend auto]
+        [--grid 256] [--dtype half] [--channels depth,mask] [--codecs lz4,zstd,none]
+        [--writers N] [--pool auto] [--dir DIR] [--dd-mib 1024] [--repeats 1] [--table]
+        [--json bench/results/NAME.json]
+
+In one run, in one folder (``--dir``, default a temporary folder: give one on the disk you mean
+to measure), each measurement starting on a settled disk (the previous outputs deleted,
+``os.sync``):
+
+- **exr**: ``bezier-batch fit faces.npy --outputs exr`` (zip, the default codec): a file a face;
+- **store**: the same faces into ``OUT/faces.zarr`` (``--outputs zarr``), for each ``--codecs``;
+- **nets only**: ``--outputs zarr --channels none`` on ``--nets-faces`` faces: faces/s and the
+  bytes/s written, beside **dd**: the disk's own sequential write rate (``dd conv=fdatasync``).
+
+After a warm-up run of each case (backend start, kernel loads), rates are faces over the whole
+``dispatch.run`` call (reading the .npy, fitting, evaluating,
+encoding, writing, the manifest), and over the call plus the ``os.sync`` that puts its bytes on
+the disk. ``--repeats`` keeps the medians. ``--table`` adds bytes a face and single-core encode
+rates for codec x dtype x grid x channels (maps of real fits, no disk), docs/stores.md's table.
+Prints a table; writes JSON with ``--json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import bezier_batch as bb
+from bezier_batch import dispatch
+from bezier_batch.io import store as store_io
+from bezier_batch.io.outputs import OutputOptions
+from bezier_batch.synth import write_synthetic
+
+TABLE_GRIDS = (64, 256, 512)
+TABLE_CHANNELS = ("depth,mask", "all")
+TABLE_FACES = 16
+TABLE_REPEATS = 3  # the fastest of three encodes: the machine may be shared
+
+
+def folder_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def settle(directory: Path) -> None:
+    """Delete a measurement's files and let the disk write back what is left."""
+    shutil.rmtree(directory, ignore_errors=True)
+    os.sync()
+
+
+def timed_run(source: Path, out: Path, options: OutputOptions, args) -> dict:
+    """One ``dispatch.run`` of the .npy ``source`` into ``out``: faces/s, bytes, seconds."""
+    faces = dispatch.count_faces([source])
+    started = time.perf_counter()
+    summary = dispatch.run(
+        dispatch.faces_from_files([source]),
+        out,
+        options=options,
+        backend=args.backend,
+        writers=args.writers,
+        pool=args.pool,
+        progress=False,
+        overwrite=True,
+    )
+    call = time.perf_counter() - started
+    os.sync()
+    synced = time.perf_counter() - started
+    assert summary.ok == faces, (summary.ok, summary.failed)
+    size = folder_bytes(out)
+    return {
+        "faces": faces,
+        "seconds": call,
+        "faces_per_s": faces / call,
+        "faces_per_s_synced": faces / synced,
+        "bytes": size,
+        "bytes_per_face": size / faces,
+        "bytes_per_s": size / call,
+    }
+
+
+def median(runs: list[dict]) -> dict:
+    return {key: statistics.median(run[key] for run in runs) for key in runs[0]}
+
+
+def dd_rate(directory: Path, mib: int) -> float:
+    """The disk's sequential write rate, bytes/s: dd of ``mib`` MiB with conv=fdatasync."""
+    target = directory / "dd.bin"
+    done = subprocess.run(
+        ["dd", "if=/dev/zero", f"of={target}", "bs=1M", f"count={mib}", "conv=fdatasync"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    target.unlink()
+    found = re.search(r"(\d+) bytes .* copied, ([\d.]+) s", done.stderr)
+    return int(found.group(1)) / float(found.group(2))
+
+
+def codec_table(backend: str) -> list[dict]:
+    """Bytes a face and single-core encode rate of the store's map arrays, per codec x dtype
+    x grid x channels, on the maps of TABLE_FACES fitted synthetic faces."""
+    result = bb.fit(bb.synthetic_faces(TABLE_FACES, seed=7), backend=backend)
+    rows = []
+    for grid in TABLE_GRIDS:
+        maps = result.evaluate(grid, "all")
+        for channels in TABLE_CHANNELS:
+            for dtype in store_io.STORE_DTYPES:
+                options = store_io.StoreOptions(
+                    bb.GridSpec(grid), bb.parse_channels(channels), dtype
+                )
+                for codec in store_io.STORE_CODECS:
+                    specs = store_io.store_arrays(bb.FitConfig(), options, TABLE_FACES)
+                    maps_specs = [s for s in specs if s.name in bb.CHANNELS]
+                    values = [maps[spec.name].astype(spec.dtype) for spec in maps_specs]
+                    encoders = [store_io._Encoder(spec, codec) for spec in maps_specs]
+                    seconds = []
+                    for _ in range(TABLE_REPEATS):
+                        started = time.perf_counter()
+                        size = sum(
+                            len(e.shard(v, TABLE_FACES))
+                            for e, v in zip(encoders, values, strict=True)
+                        )
+                        seconds.append(time.perf_counter() - started)
+                    raw = sum(s.face_bytes for s in maps_specs)
+                    rows.append(
+                        {
+                            "grid": grid,
+                            "channels": channels,
+                            "dtype": dtype,
+                            "codec": codec,
+                            "bytes_per_face": size / TABLE_FACES,
+                            "raw_bytes_per_face": raw,
+                            "encode_faces_per_s_per_core": TABLE_FACES / min(seconds),
+                        }
+                    )
+    return rows
+
+
+def print_table(table: list[dict]) -> None:
+    if table:
+        print("\ncodec table: bytes a face of the map arrays, single-core encode faces/s")
+    for row in table:
+        print(
+            f"  {row['grid']:4d} {row['channels']:10s} {row['dtype']:5s} {row['codec']:5s} "
+            f"{row['bytes_per_face'] / 1024:9.1f} KiB "
+            f"(raw {row['raw_bytes_per_face'] / 1024:.0f}) "
+            f"{row['encode_faces_per_s_per_core']:9.0f} faces/s"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--faces", type=int, default=2000)
+    parser.add_argument("--nets-faces", type=int, default=20000)
+    parser.add_argument("--backend", default="auto")
+    parser.add_argument("--grid", type=int, default=256)
+    parser.add_argument("--dtype", default="half")
+    parser.add_argument("--channels", default="depth,mask")
+    parser.add_argument("--codecs", default=",".join(store_io.STORE_CODECS))
+    parser.add_argument("--writers", type=int, default=os.cpu_count())
+    parser.add_argument("--pool", default="auto")
+    parser.add_argument("--dir", type=Path)
+    parser.add_argument("--dd-mib", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--table", action="store_true")
+    parser.add_argument("--table-only", action="store_true", help="the codec table alone")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    if args.table_only:
+        print_table(codec_table(args.backend))
+        return
+
+    root = Path(tempfile.mkdtemp(prefix="bench_store_", dir=args.dir))
+    try:
+        faces, nets_faces = root / "faces.npy", root / "nets.npy"
+        write_synthetic(faces, args.faces, seed=1)
+        write_synthetic(nets_faces, args.nets_faces, seed=2)
+        grid = bb.GridSpec(args.grid)
+        maps = {"grid": grid, "dtype": args.dtype, "channels": args.channels}
+        cases = {"exr zip": (faces, OutputOptions(outputs=("exr",), compression="zip", **maps))}
+        for codec in args.codecs.split(","):
+            options = OutputOptions(outputs=("zarr",), store_codec=codec, **maps)
+            cases[f"store {codec}"] = (faces, options)
+        nets = OutputOptions(outputs=("zarr",), channels="none")
+        cases["nets only (store lz4)"] = (nets_faces, nets)
+        warm = root / "warm.npy"
+        write_synthetic(warm, 32, seed=3)
+        for _, options in cases.values():  # backend start, kernel loads, imports: not measured
+            timed_run(warm, root / "out", options, args)
+        runs: dict[str, list[dict]] = {name: [] for name in cases}
+        for repeat in range(args.repeats):
+            order = list(cases) if repeat % 2 == 0 else list(reversed(cases))
+            for name in order:
+                source, options = cases[name]
+                settle(root / "out")
+                runs[name].append(timed_run(source, root / "out", options, args))
+        settle(root / "out")
+        disk = dd_rate(root, args.dd_mib)
+        results = {name: median(r) for name, r in runs.items()}
+        table = codec_table(args.backend) if args.table else []
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+    engine = bb.get_backend(args.backend).name
+    exr_rate = results["exr zip"]["faces_per_s"]
+    print(
+        f"backend {engine}, {args.writers} writers ({args.pool}), {args.faces} faces at "
+        f"{args.grid}^2 {args.dtype} {args.channels}; nets only: {args.nets_faces} faces; "
+        f"median of {args.repeats}"
+    )
+    print(f"{'':24s} {'faces/s':>10s} {'+sync':>10s} {'x exr':>6s} {'KiB/face':>9s} {'MB/s':>8s}")
+    for name, r in results.items():
+        ratio = r["faces_per_s"] / exr_rate if not name.startswith("nets") else float("nan")
+        print(
+            f"{name:24s} {r['faces_per_s']:10.1f} {r['faces_per_s_synced']:10.1f} "
+            f"{ratio:6.2f} {r['bytes_per_face'] / 1024:9.1f} {r['bytes_per_s'] / 1e6:8.1f}"
+        )
+    print(f"{'disk (dd conv=fdatasync)':24s} {'':10s} {'':10s} {'':6s} {'':9s} {disk / 1e6:8.1f}")
+    print_table(table)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(
+            json.dumps(
+                {
+                    "machine": f"{platform.node()} ({os.cpu_count()} cores, {platform.machine()})",
+                    "backend": engine,
+                    "args": {k: str(v) for k, v in vars(args).items()},
+                    "results": results,
+                    "disk_bytes_per_s": disk,
+                    "codec_table": table,
+                },
+                indent=2,
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()
