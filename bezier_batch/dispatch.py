@@ -6,6 +6,8 @@ Data flows one way, through bounded queues so memory stays flat however many fac
     one worker per device  chunk -> backend.fit -> evaluate into a host buffer -> write jobs
     writers                job (a few faces) -> io.outputs.write_face (atomic files) -> rows
     calling thread         row -> manifest.jsonl (appended, flushed per face) -> progress
+    store (--outputs zarr) chunk -> shard buffers (io.store.ShardSink) -> a shard whole on a
+                           writer thread -> its rows, then its record in shards.jsonl
 
 Each worker keeps one chunk in flight: it launches chunk i + 1 before it hands chunk i to the
 writers, so on a GPU (``evaluate_async``) chunk i's maps copy to the host while chunk i + 1
