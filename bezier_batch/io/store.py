@@ -743,12 +743,13 @@ class FaceStore:
         return values[np.searchsorted(order, indices)]
 
     def nets(self, sel: Selection):
-        """The selected faces' ControlNets (nets (n, K, p+1, q+1, 3) float64, their outlines;
-        ``counts`` zeros and ``cond`` ones: not stored), ready for ``backend.evaluate``."""
+        """The selected faces' ControlNets (nets (n, K, p+1, q+1, 3) float32 as stored, their
+        outlines; ``counts`` zeros and ``cond`` ones: not stored), ready for
+        ``backend.evaluate``."""
         from ..reference import ControlNets
 
         p, q = self.config.degree
-        nets = self.read("nets", sel).astype(np.float64)
+        nets = self.read("nets", sel)
         nets = nets.reshape(len(nets), self.config.layout.count, p + 1, q + 1, 3)
         shape = nets.shape[:2]
         outline = self.read("outline", sel)
