@@ -49,7 +49,7 @@ from .io.exr import VECTORS
 from .io.landmarks import LandmarkFileError, expand, image_paths, read
 from .io.outputs import STORE, OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
-from .io.store import STORE_NAME, ShardSink, StoreWriter, ok_line
+from .io.store import STORE_NAME, ShardSink, StoreWriter
 from .params import face_problems, outline_indices
 from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
@@ -544,14 +544,12 @@ class _Pipeline:
             self._redo_alone(engine, staging, chunk.faces, exc)
             return
         result, faces = chunk.result, chunk.faces
+        store_alone = self.sink is not None and not self.options.files
+        starts = range(0, len(faces) if not store_alone else 0, self.faces_per_job)
+        lease = _Lease(len(starts) + (self.sink is not None), chunk.release)
         if self.sink is not None:
-            self._store(result, faces, maps)
-            if not self.options.files:
-                chunk.release()
-                return
+            self._store(result, faces, maps, lease.done)
         attributes = exr_attributes(result)
-        starts = range(0, len(faces), self.faces_per_job)
-        lease = _Lease(len(starts), chunk.release)
 
         def on_done(written: Written) -> None:
             self.out.put(written)
@@ -577,8 +575,9 @@ class _Pipeline:
             )
             self.writers.submit(job, on_done)
 
-    def _store(self, result: FitResult, faces: list[Face], maps: dict) -> None:
-        """Copy a chunk's nets, metrics and maps into the store's shards."""
+    def _store(self, result: FitResult, faces: list[Face], maps: dict, release) -> None:
+        """Hand a chunk's nets, metrics and maps to the store's shards (``release`` once they
+        are copied and encoded)."""
         n = len(faces)
         kind = STORE if STORE in maps else "exr"
         buffer, channels = maps.get(kind, (None, ()))
@@ -593,15 +592,8 @@ class _Pipeline:
             "rmse_rel": result.rmse / result.extent,
             **{name: views[name] for name in self.options.channels},
         }
-        lines = []
-        if not self.options.files:
-            columns = result.metric_columns()
-            names = list(columns)
-            lines = [
-                ok_line(face.id, dict(zip(names, row, strict=True)))
-                for face, row in zip(faces, zip(*columns.values(), strict=True), strict=True)
-            ]
-        self.sink.put(np.array([f.index for f in faces]), values, lines)
+        indices, ids = np.array([f.index for f in faces]), [f.id for f in faces]
+        self.sink.put(indices, ids, values, result.metric_columns(), release)
 
     def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
         if len(batch) == 1:

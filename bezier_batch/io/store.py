@@ -57,6 +57,8 @@ SHARD_BYTES = 128 << 20  # target uncompressed bytes of a shard (the default lan
 MAX_SHARD_FACES = 32768  # nets only: about 100 MB of nets a shard
 NETS_CHUNK = 256  # faces per inner chunk of nets and outlines
 WRITE_ATTEMPTS = 3
+SHARD_WRITERS = 2  # threads writing whole shards (the encoding is done before, in parallel)
+WRITES_WAITING = 4  # shards encoded and waiting to be written, at most
 UNITS = "prepared landmark units: MediaPipe normalised image units, centred, divided by scale"
 FRAME = "x right, y up, z toward the camera; centred on the landmarks' centroid"
 PIXEL = "row i, column j: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H; row 0 is the top"
@@ -251,19 +253,25 @@ class _Encoder:
         """values (N, ...) of one shard, the first ``count`` of which are faces."""
         if self.spec.inner is None:
             return self.chunk(values)
+        inner = self.spec.inner
+        parts = [self.chunk(values[n : n + inner]) for n in range(0, count, inner)]
+        return self.assemble(parts, len(values) // inner)
+
+    @staticmethod
+    def assemble(parts: list[bytes | None], slots: int) -> bytes:
+        """A shard of ``slots`` inner chunks from the encoded ones (None: missing, read as the
+        fill value): the chunks, then the index and its CRC32C."""
         import google_crc32c
 
-        inner = self.spec.inner
-        index = np.full((len(values) // inner, 2), np.iinfo(np.uint64).max, np.dtype("<u8"))
-        parts, offset = [], 0
-        for n in range(-(-count // inner)):
-            part = self.chunk(values[n * inner : (n + 1) * inner])
-            index[n] = offset, len(part)
-            parts.append(part)
-            offset += len(part)
+        index = np.full((slots, 2), np.iinfo(np.uint64).max, np.dtype("<u8"))
+        offset = 0
+        for n, part in enumerate(parts):
+            if part is not None:
+                index[n] = offset, len(part)
+                offset += len(part)
         table = index.tobytes()
-        parts += [table, np.uint32(google_crc32c.value(table)).astype("<u4").tobytes()]
-        return b"".join(parts)
+        crc = np.uint32(google_crc32c.value(table)).astype("<u4").tobytes()
+        return b"".join([*(p for p in parts if p is not None), table, crc])
 
 
 # -- the store on disk --------------------------------------------------------------------------
@@ -402,21 +410,35 @@ class StoreWriter:
                     Path(folder, name).unlink(missing_ok=True)
 
     def buffers(self) -> dict[str, np.ndarray]:
-        """Empty shard buffers: name -> (shard_faces, ...) filled with each array's fill."""
+        """Empty shard buffers of the arrays other than maps: name -> (shard_faces, ...)
+        filled with each array's fill."""
         return {
             s.name: np.full(
                 (self.faces, *s.shape), s.fill, dtype=object if s.dtype == "str" else s.dtype
             )
             for s in self.specs
+            if s.name not in CHANNELS
         }
 
-    def write_shard(self, shard: int, count: int, buffers: dict[str, np.ndarray]) -> int:
-        """Write every array's file of ``shard`` (its first ``count`` faces), then grow the
-        arrays to cover it; returns the bytes written. Raises OSError (ENOSPC: the disk is
-        full) with nothing recorded."""
+    def encode_maps(self, values: dict[str, np.ndarray], at: np.ndarray, chunks: dict) -> None:
+        """Encode faces ``at`` of ``values`` (name -> (n, H, W[, 3]) float maps) into their
+        inner chunks: ``chunks[name][slot]`` for each (position, slot) pair of ``at``."""
+        for spec, encoder in zip(self.specs, self.encoders, strict=True):
+            if spec.name in CHANNELS:
+                for position, slot in at:
+                    chunks[spec.name][slot] = encoder.chunk(values[spec.name][position])
+
+    def write_shard(self, shard: int, count: int, buffers: dict, chunks: dict) -> int:
+        """Write every array's file of ``shard`` (its first ``count`` faces: ``buffers`` of
+        the small arrays, encoded ``chunks`` of the maps), then grow the arrays to cover it;
+        returns the bytes written. Raises OSError (ENOSPC: the disk is full) with nothing
+        recorded."""
         written = 0
         for spec, encoder in zip(self.specs, self.encoders, strict=True):
-            data = encoder.shard(buffers[spec.name], count)
+            if spec.name in CHANNELS:
+                data = encoder.assemble(chunks[spec.name], self.faces)
+            else:
+                data = encoder.shard(buffers[spec.name], count)
             target = self.shard_file(spec, shard)
             target.parent.mkdir(parents=True, exist_ok=True)
             atomic.write_bytes(target, data)
@@ -467,9 +489,12 @@ class Admitted:
 
 @dataclass
 class _Shard:
-    """A shard being gathered: its buffers, faces resolved so far, manifest lines (ok faces)."""
+    """A shard being gathered: buffers of the small arrays, the maps' encoded inner chunks
+    (name -> one per slot, None until written), faces resolved so far, manifest lines (ok
+    faces)."""
 
     buffers: dict[str, np.ndarray]
+    chunks: dict[str, list[bytes | None]]
     resolved: int = 0
     lines: list[str] = field(default_factory=list)
     shares: list[float] = field(default_factory=list)
@@ -485,11 +510,14 @@ class ShardSink:
 
     The reader calls ``admit`` for every face in input order (face i goes to shard
     i // shard_faces) and ``end`` when the input is over; workers call ``put`` with fitted
-    faces, failures come through ``failed``. A recorded shard is verified face by face against
-    the input (its faces held until it is complete): when its ids match, its faces come back
-    ``stored``; otherwise the shard is redone. ``rows``: make the manifest rows of ok faces
-    (when no other output writes them). ``done`` reports each written shard; the caller runs
-    its commit after the rows are in the manifest. At most ``threads`` + 1 shards wait.
+    faces (their maps are encoded on ``threads`` threads straight from the host buffers,
+    then ``release`` gives the buffers back), failures come through ``failed``. A recorded
+    shard is verified face by face against the input (its faces held until it is complete):
+    when its ids match, its faces come back ``stored``; otherwise the shard is redone.
+    ``rows``: make the manifest rows of ok faces (when no other output writes them). ``done``
+    reports each written shard; the caller runs its commit after the rows are in the
+    manifest. At most WRITES_WAITING shards wait to be written (then encoding waits, and so
+    do the workers).
     """
 
     def __init__(self, writer: StoreWriter, threads: int, rows: bool, done: Done, stopped):
@@ -503,8 +531,9 @@ class ShardSink:
         self.held: list[Admitted] = []
         self.verified: set[int] = set()
         self.invalid: set[int] = set()
-        self.pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="store")
-        self.slots = threading.Semaphore(max(1, threads) + 1)
+        self.pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="encode")
+        self.writes = ThreadPoolExecutor(max_workers=SHARD_WRITERS, thread_name_prefix="shard")
+        self.slots = threading.Semaphore(WRITES_WAITING)
         self.failure: BaseException | None = None
 
     def admit(self, item, face_id: str) -> list[Admitted]:
@@ -554,26 +583,57 @@ class ShardSink:
     def _expect(self, index: int, face_id: str) -> None:
         self.ids.setdefault(index // self.faces, []).append(face_id)
 
-    def put(self, indices: np.ndarray, values: dict[str, np.ndarray], lines: list[str]) -> None:
-        """Fitted faces at store ``indices`` (n,): name -> (n, ...) values of the store's
-        arrays (maps as float; converted here), and their manifest lines (with ``rows``)."""
+    def put(
+        self,
+        indices: np.ndarray,
+        ids: list[str],
+        values: dict[str, np.ndarray],
+        metrics: dict[str, list],
+        release: Callable[[], None],
+    ) -> None:
+        """Fitted faces at store ``indices`` (n,) with ``ids``: name -> (n, ...) values of the
+        store's arrays (maps as float, converted when encoded), ``metrics`` columns (their
+        manifest rows, with ``rows``); ``release`` is called once the values are no longer
+        read (at once, or after encoding on the pool)."""
         shards = indices // self.faces
-        for shard in np.unique(shards):
-            if shard in self.verified:
-                continue
+        parts = [int(s) for s in np.unique(shards) if s not in self.verified]
+        left = [len(parts)]
+        if not parts:
+            release()
+        for shard in parts:
             at = np.flatnonzero(shards == shard)
-            slots = indices[at] - shard * self.faces
             with self.lock:
-                state = self._state(int(shard))
-            for name, column in values.items():
-                state.buffers[name][slots] = column[at]
+                state = self._state(shard)
+            task = (shard, state, at, indices[at] - shard * self.faces, ids, values, metrics)
+            self.pool.submit(self._encode, *task, left, release)
+
+    def _encode(self, shard, state, at, slots, ids, values, metrics, left, release) -> None:
+        """Copy and encode faces ``at`` into ``state`` (a pool thread), then resolve them."""
+        try:
+            if self.stopped():
+                return
+            for name, buffer in state.buffers.items():
+                if name in values:
+                    buffer[slots] = values[name][at]
             state.buffers["status"][slots] = STATUS["ok"]
+            self.writer.encode_maps(values, list(zip(at, slots, strict=True)), state.chunks)
+            lines = []
+            if self.rows:
+                names = list(metrics)
+                lines = [ok_line(ids[i], {n: metrics[n][i] for n in names}) for i in at]
             with self.lock:
-                if self.rows:
-                    state.lines += [lines[i] for i in at]
-                    state.shares += values["rmse_rel"][at].tolist()
+                state.lines += lines
+                state.shares += values["rmse_rel"][at].tolist() if self.rows else []
                 state.resolved += len(at)
-                self._maybe_write(int(shard))
+                self._maybe_write(shard)
+        except BaseException as exc:  # noqa: BLE001 (reported by the pipeline)
+            self.failure = self.failure or exc
+        finally:
+            with self.lock:
+                left[0] -= 1
+                last = left[0] == 0
+            if last:
+                release()
 
     def failed(self, index: int, reason: str) -> None:
         """A face that failed before it was written: status failed, NaN maps."""
@@ -589,7 +649,9 @@ class ShardSink:
 
     def _state(self, shard: int) -> _Shard:
         if shard not in self.shards:
-            self.shards[shard] = _Shard(self.writer.buffers())
+            names = [s.name for s in self.writer.specs if s.name in CHANNELS]
+            chunks = {name: [None] * self.faces for name in names}
+            self.shards[shard] = _Shard(self.writer.buffers(), chunks)
         return self.shards[shard]
 
     def _expected(self, shard: int) -> int:
@@ -609,7 +671,7 @@ class ShardSink:
         while not self.slots.acquire(timeout=0.1):
             if self.stopped():
                 return
-        self.pool.submit(self._write, shard, ids, state)
+        self.writes.submit(self._write, shard, ids, state)
 
     def _write(self, shard: int, ids: list[str], state: _Shard) -> None:
         try:
@@ -618,7 +680,7 @@ class ShardSink:
             record = {"shard": shard, "first": shard * self.faces, "count": len(ids), "ids": ids}
             for attempt in range(1, WRITE_ATTEMPTS + 1):
                 try:
-                    size = self.writer.write_shard(shard, len(ids), state.buffers)
+                    size = self.writer.write_shard(shard, len(ids), state.buffers, state.chunks)
                     break
                 except OSError as exc:
                     if exc.errno == errno.ENOSPC:
@@ -636,8 +698,9 @@ class ShardSink:
             self.slots.release()
 
     def close(self) -> None:
-        """Wait for the shards being written."""
+        """Wait for the faces being encoded and the shards being written."""
         self.pool.shutdown(wait=True)
+        self.writes.shutdown(wait=True)
 
 
 def ok_line(face_id: str, metrics: dict) -> str:
