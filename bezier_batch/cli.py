@@ -226,7 +226,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         choices=tuple(store_io.STORE_CODECS),
         default=store_io.DEFAULT_STORE_CODEC,
         help=f"store compression, Blosc inside Zarr (default {store_io.DEFAULT_STORE_CODEC}: "
-        "2-4x faster to write than zstd for 2-12%% more bytes; docs/stores.md)",
+        "mostly 2-4x faster to write than zstd, at most 13%% more bytes; docs/stores.md)",
     )
     out.add_argument(
         "--shard-faces",

@@ -47,7 +47,8 @@ FORMAT_VERSION = 1
 #: --store-codec -> (Blosc compressor name, level); both through the Zarr v3 core ``blosc``
 #: codec (byte shuffle for floats, bit shuffle for uint8), which every Zarr v3 reader has.
 STORE_CODECS = {"lz4": ("lz4", 5), "zstd": ("zstd", 1), "none": None}
-#: chosen from the measured table in docs/stores.md: 2-4x zstd's encode speed, 2-12% more bytes
+#: chosen from the measured table in docs/stores.md: mostly 2-4x zstd's encode speed for at most
+#: 13% more bytes
 DEFAULT_STORE_CODEC = "lz4"
 STORE_DTYPES = {"half": "float16", "float": "float32"}
 STATUS = {"not written": 0, "ok": 1, "failed": 2}
