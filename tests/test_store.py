@@ -311,3 +311,25 @@ def test_cli_export_and_info(exr_and_store, tmp_path, capsys):
     assert main([*command, "--ids", "2"]) == 0 and (out / "png" / "2.png").stat().st_size > 0
     assert main(["info", str(tmp_path / "nothing")]) == 2
     assert "not a Zarr store" in capsys.readouterr().err
+
+
+def test_more_faces_redo_only_the_last_partial_shard(tmp_path):
+    faces = bb.synthetic_faces(28)
+    run_store(tmp_path, faces[:20], channels="depth")
+    summary = run_store(tmp_path, faces, channels="depth")
+    assert (summary.ok, summary.skipped) == (12, 16)  # shard 2 had 4 faces, now 8; shard 3 new
+    store = bb.open_store(tmp_path)
+    assert len(store) == 28 and (store.status == 1).all()
+    assert sorted(r["id"] for r in manifest.read(tmp_path)) == sorted(str(i) for i in range(28))
+
+
+def test_with_exr_a_missing_file_is_redone_and_the_store_kept(tmp_path):
+    faces = bb.synthetic_faces(12)
+    run_store(tmp_path, faces, outputs=("exr", "zarr"))
+    shard = tmp_path / STORE_NAME / "depth" / "c" / "0" / "0" / "0"
+    written = shard.stat().st_mtime_ns
+    (tmp_path / "5.exr").unlink()
+    summary = run_store(tmp_path, faces, outputs=("exr", "zarr"))
+    assert (summary.ok, summary.skipped) == (1, 11)
+    assert (tmp_path / "5.exr").exists() and shard.stat().st_mtime_ns == written
+    assert sorted(r["id"] for r in manifest.read(tmp_path)) == sorted(str(i) for i in range(12))
