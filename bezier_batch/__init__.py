@@ -4,6 +4,8 @@ import bezier_batch as bb
 result = bb.fit(landmarks, bb.FitConfig())          # landmarks (F, 468, 3)
 maps = result.evaluate(bb.GridSpec(512), "depth,normal,mask")
 print(result.rmse)
+for batch in bb.stream(landmarks, 256, 512, "depth", "warp-cuda"):  # maps stay on the GPU
+    depth = torch.from_dlpack(batch.maps["depth"])  # (B, 512, 512), no copy
 """
 
 from ._version import __version__
@@ -12,11 +14,13 @@ from .backends import Backend, BackendUnavailable, available, get_backend
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec, PatchLayout, parse_channels
 from .params import FaceError, sample_faces
 from .reference import ControlNets
+from .streaming import Batch, Stream, stream
 from .synth import synthetic_faces
 
 __all__ = [
     "__version__",
     "CHANNELS",
+    "Batch",
     "Backend",
     "BackendUnavailable",
     "ConfigError",
@@ -26,6 +30,7 @@ __all__ = [
     "FitResult",
     "GridSpec",
     "PatchLayout",
+    "Stream",
     "available",
     "fit",
     "get_backend",
@@ -33,5 +38,6 @@ __all__ = [
     "parse_channels",
     "sample_faces",
     "split_channels",
+    "stream",
     "synthetic_faces",
 ]

@@ -9,7 +9,7 @@ from functools import cached_property
 import numpy as np
 
 from . import params
-from .backends import Backend, get_backend
+from .backends import Backend, BackendUnavailable, get_backend
 from .config import CHANNELS, FitConfig, GridSpec, parse_channels
 from .params import FaceError
 from .reference import ControlNets
@@ -53,11 +53,23 @@ class FitResult:
         return len(self.ids)
 
     def evaluate(
-        self, grid: GridSpec | int = 256, channels: str | Sequence[str] = ("depth", "mask")
-    ) -> dict[str, np.ndarray]:
-        """Dense maps: channel -> (F, H, W) for depth and mask, (F, H, W, 3) for the others."""
+        self,
+        grid: GridSpec | int = 256,
+        channels: str | Sequence[str] = ("depth", "mask"),
+        device: bool = False,
+    ) -> dict:
+        """Dense maps: channel -> (F, H, W) for depth and mask, (F, H, W, 3) for the others.
+
+        Host NumPy views of one array; with ``device=True``, one C-contiguous array per channel
+        left where the backend computed them (Warp: ``wp.array`` on its CPU or GPU; numpy: NumPy),
+        which ``torch.from_dlpack``, ``cupy.from_dlpack``, ``jax.dlpack.from_dlpack`` and, on
+        the CPU, ``numpy.from_dlpack`` take without a copy.
+        """
         grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
         channels = parse_channels(channels)
+        if device:
+            check_device_maps(self.backend)
+            return self.backend.device_maps(self.nets, grid, channels)
         stacked = self.backend.evaluate(self.nets, grid, channels)
         return split_channels(stacked, channels)
 
@@ -100,6 +112,16 @@ def split_channels(stacked: np.ndarray, channels: tuple[str, ...]) -> dict[str, 
         maps[name] = stacked[..., at] if width == 1 else stacked[..., at : at + width]
         at += width
     return maps
+
+
+def check_device_maps(engine: Backend) -> None:
+    """Raise BackendUnavailable unless ``engine`` can leave maps on its device."""
+    if not hasattr(engine, "device_maps"):
+        raise BackendUnavailable(
+            f"backend {engine.name!r} cannot leave maps on the device (its arrays export no "
+            "DLPack); use warp-cuda, warp-cpu or numpy for device=True and bb.stream, or "
+            "evaluate() without device=True for host NumPy maps"
+        )
 
 
 def as_faces(landmarks: np.ndarray) -> np.ndarray:

@@ -22,6 +22,13 @@ A backend that can overlap its device-to-host copies with further work (Warp) al
 buffers. ``memory`` (a writable buffer: the shared memory of the writer processes) is where
 ``host_array`` builds the array, when given. (OpenCL has the pair too, synchronous: its maps
 land in recycled buffers.)
+
+A backend whose arrays export DLPack (Warp, NumPy) can leave maps on its device::
+
+        def device_maps(self, nets, grid, channels) -> dict: ...  # channel -> (F, H, W[, 3])
+
+one C-contiguous array per channel, complete when returned (``FitResult.evaluate(device=True)``
+and ``bb.stream`` use it). OpenCL has none: pyopencl arrays export no DLPack.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import reference
-from ..config import FitConfig, GridSpec
+from ..config import CHANNELS, FitConfig, GridSpec
 from ..reference import ControlNets
 from . import BackendUnavailable
 
@@ -30,6 +30,18 @@ class NumpyBackend:
 
     def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
         return reference.evaluate(nets, grid, channels)
+
+    def device_maps(
+        self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]
+    ) -> dict[str, np.ndarray]:
+        """``evaluate``'s maps as channel -> C-contiguous (F, H, W) or (F, H, W, 3) float64: the
+        host is this backend's device, and NumPy arrays export DLPack."""
+        stacked, maps, at = reference.evaluate(nets, grid, channels), {}, 0
+        for name in channels:
+            width = CHANNELS[name]
+            part = stacked[..., at] if width == 1 else stacked[..., at : at + width]
+            maps[name], at = np.ascontiguousarray(part), at + width
+        return maps
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         return reference.evaluate_points(nets, uv)

@@ -297,6 +297,23 @@ class WarpBackend:
         self.wp.copy(host, maps, stream=stream)
         return _Copy(self.wp, stream.record_event(), maps)
 
+    def device_maps(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> dict:
+        """Maps left on the device: channel -> float32 ``wp.array`` (F, H, W) for depth and mask,
+        (F, H, W, 3) for the others, each C-contiguous (compact DLPack strides, which JAX's
+        import needs), so one evaluation per channel; complete when returned (the CUDA array
+        interface carries no stream)."""
+        device_nets = self.device_nets(nets)
+        outline = None
+        if "mask" in channels and nets.outline is not None:
+            outline = self.to_device(nets.outline, self.wp.vec2)
+        maps = {}
+        for name in channels:
+            out = self.evaluate_arrays(device_nets, nets.config, grid, (name,), outline)
+            maps[name] = out.reshape(out.shape[:3]) if CHANNELS[name] == 1 else out
+        if self.device.is_cuda:
+            self.wp.synchronize_stream(self.device.stream)
+        return maps
+
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         """Surface points (F, N, 3) float32 at uv (N, 2) or (F, N, 2)."""
         wp = self.wp
