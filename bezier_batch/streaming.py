@@ -121,8 +121,8 @@ def _shut(stages: list[_Prefetch]) -> None:
 class Stream:
     """Iterator of ``Batch``es of a source's faces, in source order, each face once; see
     ``stream``. ``failed``: (id, reason) of each face skipped so far (the reader runs ahead of
-    the batches). ``close()``, leaving a ``with`` block or dropping the stream stops its
-    threads."""
+    the batches); ``config``: the FitConfig of the maps (a store's own). ``close()``, leaving a
+    ``with`` block or dropping the stream stops its threads and waits for them."""
 
     def __init__(
         self,
@@ -192,7 +192,7 @@ def stream(
 
     ``source``: landmark files or folders (a path or a list of paths: fitted with ``config``),
     an (F, L, 3) landmarks array (memory-mapped ones too; fitted with ``config``), or a store
-    (``bb.open_store``'s object or a ``.zarr`` folder: its stored nets of the faces whose
+    (``bb.open_store``'s object or a ``.zarr`` path: its stored nets of the faces whose
     status is ok are evaluated, not refitted). A batch holds up to ``batch`` faces: fewer
     where faces failed (see ``Stream.failed``), where the landmark count changes, and at the
     end. ``prefetch`` batches wait ready in each queue. The backend needs ``device_maps``
@@ -204,7 +204,7 @@ def stream(
 
 def _source_batches(source, size: int, config: FitConfig | None, failed: list):
     """(generator of ``_Work``, the FitConfig of the maps) for a source (see ``stream``)."""
-    if isinstance(source, str | Path) and Path(source).suffix == ".zarr" and Path(source).is_dir():
+    if isinstance(source, str | Path) and Path(source).suffix == ".zarr":
         from .io.store import open_store  # the store's module, imported only where one is used
 
         source = open_store(source)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import gc
+import sys
 import threading
 import time
+import types
 from dataclasses import replace
 
 import numpy as np
@@ -142,27 +144,32 @@ def test_stream_memmap_and_files(tmp_path):
     faces = bb.synthetic_faces(7, seed=11)
     np.save(tmp_path / "all.npy", faces)
     mapped = np.load(tmp_path / "all.npy", mmap_mode="r")
-    folder = tmp_path / "files"
-    folder.mkdir()
-    np.save(folder / "a.npy", faces[:4])
-    np.save(folder / "b.npy", faces[4:])
-    (folder / "broken.npy").write_bytes(b"not an npy file")
     whole = bb.fit(faces).evaluate(GRID, "depth")["depth"]
     ids, index, maps = collect(bb.stream(mapped, 4, GRID, "depth", "numpy"))
     assert ids == [str(i) for i in range(7)] and index == list(range(7))
     np.testing.assert_allclose(maps["depth"], whole, rtol=0, atol=1e-12)
-    s = bb.stream(folder, 3, GRID, "depth", "numpy")
-    ids, index, maps = collect(s)
+    folder = tmp_path / "files"
+    folder.mkdir()
+    iris = np.concatenate([faces[4:], faces[4:, :10]], axis=1)  # 478 landmarks a face
+    np.save(folder / "a.npy", faces[:4])
+    np.save(folder / "b.npy", iris)
+    (folder / "broken.npy").write_bytes(b"not an npy file")
+    s = bb.stream([folder], 3, GRID, "depth", "numpy")
+    seen = list(s)
+    assert [len(b.ids) for b in seen] == [3, 1, 3]  # a batch ends where the landmark count does
+    ids, index, maps = collect(seen)
     expected = [f.id for f in faces_from_files([folder]) if f.problem is None]
     assert ids == expected and len(ids) == 7
     assert index == [0, 1, 2, 3, 4, 5, 6]  # broken.npy sorts last: it is face 7 of the reader
     assert [face_id for face_id, _ in s.failed] == ["broken"]
-    np.testing.assert_allclose(maps["depth"], whole, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(maps["depth"][:4], whole[:4], rtol=0, atol=1e-12)
+    iris_depth = bb.fit(iris).evaluate(GRID, "depth")["depth"]
+    np.testing.assert_allclose(maps["depth"][4:], iris_depth, rtol=0, atol=1e-12)
     with pytest.raises(FileNotFoundError, match="no such landmark file"):
         bb.stream(tmp_path / "missing", 2, GRID, "depth", "numpy")
 
 
-def test_stream_store_evaluates_stored_nets(backend):
+def test_stream_store_evaluates_stored_nets(backend, monkeypatch):
     """A store streams its ok faces' stored nets (no fitting), equal to their evaluation."""
     if not hasattr(backend, "device_maps"):
         pytest.skip(f"{backend.name} leaves no maps on the device")
@@ -178,8 +185,10 @@ def test_stream_store_evaluates_stored_nets(backend):
     host = result.evaluate(GRID, "depth,mask")
     for name in maps:
         np.testing.assert_allclose(maps[name], host[name][ok], rtol=0, atol=1e-6)
-    s = bb.stream(store, 2, GRID, "depth", backend)
-    list(s)
+    fake = types.SimpleNamespace(open_store=lambda path: store if path == "x.zarr" else None)
+    monkeypatch.setitem(sys.modules, "bezier_batch.io.store", fake)  # a .zarr path opens it
+    s = bb.stream("x.zarr", 2, GRID, "depth", backend)
+    assert [b.ids for b in s] == [["0", "1"], ["3", "4"], ["5"]]
     assert s.failed == [
         ("2", "failed in the store (status 0)"),
         ("6", "failed in the store (status 0)"),
