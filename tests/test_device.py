@@ -17,6 +17,7 @@ from bezier_batch.dispatch import faces_from_files
 
 ALL = ("depth", "position", "normal", "mask")
 GRID = bb.GridSpec(24, 20)
+KDL_CPU, KDL_CUDA = 1, 2  # DLPack device types
 
 
 def fitted(backend, count=5, seed=3):
@@ -24,7 +25,8 @@ def fitted(backend, count=5, seed=3):
 
 
 def as_host(array) -> np.ndarray:
-    return np.from_dlpack(array)
+    """numpy.from_dlpack of a CPU array; a copy of a GPU one (NumPy takes CPU DLPack only)."""
+    return np.from_dlpack(array) if array.__dlpack_device__()[0] == KDL_CPU else array.numpy()
 
 
 def test_device_maps_equal_evaluate(backend):
@@ -51,21 +53,32 @@ def test_device_maps_equal_evaluate(backend):
         np.testing.assert_allclose(got, host[name], rtol=0, atol=1e-6 * scale)
 
 
-def test_warp_cpu_maps_are_shared_not_copied():
-    """warp-cpu's device maps are Warp arrays: DLPack hands over their memory, no copy."""
-    wp = pytest.importorskip("warp")
-    try:
-        backend = bb.get_backend("warp-cpu")
-    except bb.BackendUnavailable as exc:
-        pytest.skip(str(exc))
+def test_device_maps_are_shared_not_copied(backend):
+    """DLPack imports of device maps share their memory: numpy's on the CPU, torch's on every
+    device (the GPU check of bench/bench_stream.py); Warp's maps are Warp arrays."""
+    if not hasattr(backend, "device_maps"):
+        pytest.skip(f"{backend.name} leaves no maps on the device")
     maps = fitted(backend).evaluate(GRID, "depth,normal", device=True)
-    for array in maps.values():
-        assert isinstance(array, wp.array)
-        assert array.__dlpack_device__() == (1, 0)  # kDLCPU
-        assert as_host(array).ctypes.data == array.ptr
+    on_cuda = getattr(getattr(backend, "device", None), "is_cuda", False)
+    pointers = {}
+    for name, array in maps.items():
+        if backend.name == "numpy":
+            assert isinstance(array, np.ndarray)
+            pointers[name] = array.ctypes.data
+        else:
+            assert isinstance(array, backend.wp.array)
+            pointers[name] = array.ptr
+        kind = array.__dlpack_device__()[0]
+        assert kind == (KDL_CUDA if on_cuda else KDL_CPU)
+        if kind == KDL_CPU:
+            assert np.from_dlpack(array).ctypes.data == pointers[name]
     torch = pytest.importorskip("torch")
-    for array in maps.values():
-        assert torch.from_dlpack(array).data_ptr() == array.ptr
+    if on_cuda and not torch.cuda.is_available():
+        pytest.skip("this torch has no CUDA")
+    for name, array in maps.items():
+        tensor = torch.from_dlpack(array)
+        assert tensor.data_ptr() == pointers[name] and tensor.is_cuda == on_cuda
+        assert tuple(tensor.shape) == tuple(as_host(array).shape)
 
 
 class NetStore:
