@@ -119,36 +119,15 @@ def _shut(stages: list[_Prefetch]) -> None:
 
 
 class Stream:
-    """Iterator of ``Batch``es of a source's faces, in source order, each face once; see
-    ``stream``. ``failed``: (id, reason) of each face skipped so far (the reader runs ahead of
-    the batches); ``config``: the FitConfig of the maps (a store's own). ``close()``, leaving a
-    ``with`` block or dropping the stream stops its threads and waits for them."""
+    """Iterator of ``Batch``es of a source's faces, in source order, each face once (made by
+    ``stream``). ``failed``: (id, reason) of each face skipped so far (the reader runs ahead
+    of the batches); ``config``: the FitConfig of the maps (a store's own). ``close()``,
+    leaving a ``with`` block or dropping the stream stops its threads and waits for them."""
 
-    def __init__(
-        self,
-        source,
-        batch: int = 256,
-        grid: GridSpec | int = 256,
-        channels: str | Sequence[str] = ("depth", "mask"),
-        backend: str | Backend = "auto",
-        *,
-        config: FitConfig | None = None,
-        prefetch: int = 1,
-    ):
-        if not isinstance(batch, int | np.integer) or batch < 1:
-            raise ValueError(f"batch must be a positive number of faces, got {batch!r}")
-        if not isinstance(prefetch, int | np.integer) or prefetch < 1:
-            raise ValueError(f"prefetch must be a positive number of batches, got {prefetch!r}")
-        grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
-        channels = parse_channels(channels)
-        engine = get_backend(backend)
-        check_device_maps(engine)
-        self.failed: list[tuple[str, str]] = []
-        work, config = _source_batches(source, int(batch), config, self.failed)
-        self.config = config
+    def __init__(self, work: Generator[_Work], failed: list, config: FitConfig, evaluate, prefetch):
+        self.failed, self.config = failed, config
         reader = _Prefetch(work, prefetch, "bezier-batch stream reader")
-        evaluated = _evaluated(reader, engine, config, grid, channels)
-        self._device = _Prefetch(evaluated, prefetch, "bezier-batch stream device")
+        self._device = _Prefetch(evaluate(reader), prefetch, "bezier-batch stream device")
         self._stages = [self._device, reader]
         self._shut = weakref.finalize(self, _shut, self._stages)
 
@@ -199,7 +178,21 @@ def stream(
     (warp-cuda, warp-cpu, numpy). Errors of the source or the backend are raised by the
     iteration, after the batches before them.
     """
-    return Stream(source, batch, grid, channels, backend, config=config, prefetch=prefetch)
+    if not isinstance(batch, int | np.integer) or batch < 1:
+        raise ValueError(f"batch must be a positive number of faces, got {batch!r}")
+    if not isinstance(prefetch, int | np.integer) or prefetch < 1:
+        raise ValueError(f"prefetch must be a positive number of batches, got {prefetch!r}")
+    grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
+    channels = parse_channels(channels)
+    engine = get_backend(backend)
+    check_device_maps(engine)
+    failed: list[tuple[str, str]] = []
+    work, config = _source_batches(source, int(batch), config, failed)
+
+    def evaluate(items: Iterable[_Work]) -> Generator[Batch]:
+        return _evaluated(items, engine, config, grid, channels)
+
+    return Stream(work, failed, config, evaluate, int(prefetch))
 
 
 def _source_batches(source, size: int, config: FitConfig | None, failed: list):
