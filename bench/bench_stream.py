@@ -11,8 +11,9 @@ Rates, faces/s, the same fitted faces, ``--batch`` faces a batch, medians of ``-
   batch and drops it; the issue's target is ``stream nets`` >= 0.5 x ``evaluate``;
 - ``stream fit``: ``bb.stream`` over an (F, 468, 3) landmarks array: fit + evaluate.
 
-``zero_copy``: ``torch.from_dlpack`` / ``cupy.from_dlpack`` / ``numpy.from_dlpack`` (CPU) of
-each channel's array share its data pointer (``tensor.data_ptr() == warp_array.ptr``).
+``zero_copy``: ``torch.from_dlpack``, ``jax.dlpack.from_dlpack``, ``cupy.from_dlpack`` (CUDA)
+and ``numpy.from_dlpack`` (CPU) of each channel's array share its data pointer
+(``tensor.data_ptr() == warp_array.ptr``).
 
     python3 bench/bench_stream.py --backend warp-cpu --faces 64 --batch 16   # smoke test
     python3 bench/bench_stream.py --backend warp-cuda --json bench/results/h100-stream.json
@@ -101,6 +102,17 @@ def zero_copy(backend, nets: ControlNets, grid: bb.GridSpec, channels: tuple[str
         }
     except ImportError:
         checks["torch"] = "not installed"
+    try:
+        import jax
+
+        shared = all(
+            jax.dlpack.from_dlpack(a).unsafe_buffer_pointer() == pointer[n] for n, a in maps.items()
+        )
+        checks["jax"] = {"shares_pointer": shared, "device": str(jax.devices()[0])}
+    except ImportError:
+        checks["jax"] = "not installed"
+    except Exception as exc:  # noqa: BLE001 (a JAX without this device: say so, go on)
+        checks["jax"] = f"failed: {type(exc).__name__}: {str(exc)[:120]}"
     if getattr(getattr(backend, "device", None), "is_cuda", False):
         try:
             import cupy

@@ -53,9 +53,9 @@ def test_device_maps_equal_evaluate(backend):
         np.testing.assert_allclose(got, host[name], rtol=0, atol=1e-6 * scale)
 
 
-def test_device_maps_are_shared_not_copied(backend):
-    """DLPack imports of device maps share their memory: numpy's on the CPU, torch's on every
-    device (the GPU check of bench/bench_stream.py); Warp's maps are Warp arrays."""
+def shared_maps(backend) -> tuple[dict, dict, bool]:
+    """(device maps of depth and normal, their data pointers, whether on CUDA); checks they
+    are Warp arrays (NumPy on numpy) on the backend's DLPack device."""
     if not hasattr(backend, "device_maps"):
         pytest.skip(f"{backend.name} leaves no maps on the device")
     maps = fitted(backend).evaluate(GRID, "depth,normal", device=True)
@@ -68,9 +68,16 @@ def test_device_maps_are_shared_not_copied(backend):
         else:
             assert isinstance(array, backend.wp.array)
             pointers[name] = array.ptr
-        kind = array.__dlpack_device__()[0]
-        assert kind == (KDL_CUDA if on_cuda else KDL_CPU)
-        if kind == KDL_CPU:
+        assert array.__dlpack_device__()[0] == (KDL_CUDA if on_cuda else KDL_CPU)
+    return maps, pointers, on_cuda
+
+
+def test_numpy_and_torch_share_device_maps(backend):
+    """numpy.from_dlpack (CPU) and torch.from_dlpack (where installed) of device maps share
+    their memory: tensor.data_ptr() == warp_array.ptr."""
+    maps, pointers, on_cuda = shared_maps(backend)
+    for name, array in maps.items():
+        if not on_cuda:
             assert np.from_dlpack(array).ctypes.data == pointers[name]
     torch = pytest.importorskip("torch")
     if on_cuda and not torch.cuda.is_available():
@@ -79,6 +86,19 @@ def test_device_maps_are_shared_not_copied(backend):
         tensor = torch.from_dlpack(array)
         assert tensor.data_ptr() == pointers[name] and tensor.is_cuda == on_cuda
         assert tuple(tensor.shape) == tuple(as_host(array).shape)
+
+
+def test_jax_shares_warp_maps(backend):
+    """jax.dlpack.from_dlpack takes Warp's maps without a copy (JAX refuses strided arrays:
+    hence one contiguous array per channel)."""
+    if backend.name == "numpy":
+        pytest.skip("JAX copies float64 NumPy maps to float32 unless jax_enable_x64")
+    maps, pointers, on_cuda = shared_maps(backend)
+    jax = pytest.importorskip("jax")
+    if not any(d.platform == ("gpu" if on_cuda else "cpu") for d in jax.devices()):
+        pytest.skip(f"this JAX has no {'GPU' if on_cuda else 'CPU'} device")
+    for name, array in maps.items():
+        assert jax.dlpack.from_dlpack(array).unsafe_buffer_pointer() == pointers[name]
 
 
 class NetStore:
