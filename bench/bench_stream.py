@@ -13,7 +13,8 @@ Rates, faces/s, the same fitted faces, ``--batch`` faces a batch, medians of ``-
 
 ``zero_copy``: ``torch.from_dlpack``, ``jax.dlpack.from_dlpack``, ``cupy.from_dlpack`` (CUDA)
 and ``numpy.from_dlpack`` (CPU) of each channel's array share its data pointer
-(``tensor.data_ptr() == warp_array.ptr``).
+(``tensor.data_ptr() == warp_array.ptr``); on CUDA also ``torch.as_tensor`` through the CUDA
+array interface.
 
     python3 bench/bench_stream.py --backend warp-cpu --faces 64 --batch 16   # smoke test
     python3 bench/bench_stream.py --backend warp-cuda --json bench/results/h100-stream.json
@@ -100,6 +101,10 @@ def zero_copy(backend, nets: ControlNets, grid: bb.GridSpec, channels: tuple[str
             "shares_pointer": all(t.data_ptr() == pointer[n] for n, t in tensors.items()),
             "device": str(next(iter(tensors.values())).device),
         }
+        if hasattr(next(iter(maps.values())), "__cuda_array_interface__"):  # no stream wait
+            cai = {n: torch.as_tensor(a, device=tensors[n].device) for n, a in maps.items()}
+            shared = all(t.data_ptr() == pointer[n] for n, t in cai.items())
+            checks["torch_cuda_array_interface"] = {"shares_pointer": shared}
     except ImportError:
         checks["torch"] = "not installed"
     try:
