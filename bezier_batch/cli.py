@@ -12,7 +12,10 @@ from . import backends
 from ._version import __version__
 from .config import BLENDS, NORMALISES, ConfigError, FitConfig, GridSpec
 from .dispatch import (
+    MAX_INPUT_BYTES,
     DiskFullError,
+    OutputError,
+    RunInterrupted,
     Summary,
     count_faces,
     faces_from_array,
@@ -81,6 +84,29 @@ def _pair(text: str, what: str) -> tuple[int, int]:
     if len(parts) != 2:
         raise argparse.ArgumentTypeError(f"{what} must look like N or NxM, got {text!r}")
     return parts[0], parts[1]
+
+
+def _at_least_one(text: str, whole: bool = True) -> float:
+    """An argparse type: a whole (or, ``whole=False``, a finite) number >= 1."""
+    kind = "a whole number" if whole else "a finite number"
+    try:
+        value = int(text) if whole else float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {kind} >= 1, got {text!r}") from None
+    if not 1 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be {kind} >= 1, got {text!r}")
+    return value
+
+
+def _gib(text: str) -> float:
+    """An argparse type: a finite size in GiB of at least one byte."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 2**-30 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite size in GiB > 0, got {text!r}")
+    return value
 
 
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
@@ -220,17 +246,28 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "(every CUDA GPU), cpu, or backend names; repeat an item for more workers",
     )
     run_group.add_argument(
-        "--chunk", type=int, default=256, help="most faces per batch (default 256)"
+        "--chunk", type=_at_least_one, default=256, help="most faces per batch (default 256)"
     )
     run_group.add_argument(
         "--memory-budget",
-        type=float,
+        type=_gib,
         default=1.0,
         metavar="GIB",
         help="memory for maps in flight, in GiB; sets the faces per batch (default 1)",
     )
     run_group.add_argument(
-        "--writers", type=int, help="processes (or threads) writing files (default: the CPU count)"
+        "--writers",
+        type=_at_least_one,
+        help="processes (or threads) writing files, >= 1 (default: the CPU count)",
+    )
+    run_group.add_argument(
+        "--max-input-bytes",
+        type=lambda t: int(_at_least_one(t, whole=False)),
+        default=MAX_INPUT_BYTES,
+        metavar="N",
+        help="the most one input file may take once loaded: a larger .npz or .parquet "
+        "(uncompressed) becomes that file's failed row (default 4 GiB); .csv and .json are "
+        "read up to 128 MiB (convert larger ones to .npz); .npy files stream at any size",
     )
     run_group.add_argument(
         "--pool",
@@ -361,6 +398,17 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 3
+    except OutputError as exc:
+        print(
+            f"bezier-batch: error: {exc.strerror}. Fix that and run the same command again: "
+            "finished faces are kept and skipped.",
+            file=sys.stderr,
+        )
+        return 3
+    except KeyboardInterrupt as exc:
+        message = exc if isinstance(exc, RunInterrupted) else "interrupted; rerun to resume"
+        print(f"bezier-batch: {message}", file=sys.stderr)
+        return 130
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -392,7 +440,9 @@ def _fit(args: argparse.Namespace) -> int:
         mesh_grid=GridSpec(*args.mesh_grid),
     )
     summary = run(
-        faces_from_files(args.inputs, args.images),
+        faces_from_files(
+            args.inputs, args.images, output=args.output, max_input_bytes=args.max_input_bytes
+        ),
         args.output,
         config,
         options,
@@ -404,7 +454,7 @@ def _fit(args: argparse.Namespace) -> int:
         pool=args.pool,
         overwrite=args.overwrite,
         progress=False if args.quiet else None,
-        total=count_faces(args.inputs),
+        total=count_faces(args.inputs, args.output),
     )
     _report(summary, quiet=args.quiet)
     if summary.total == 0:

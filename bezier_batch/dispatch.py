@@ -25,7 +25,9 @@ import dataclasses
 import errno
 import functools
 import hashlib
+import inspect
 import json
+import math
 import os
 import queue
 import re
@@ -42,9 +44,9 @@ from ._version import __version__
 from .api import FitResult, fit_checked
 from .backends import Backend, get_backend, no_wait
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec
-from .io import atomic, manifest
+from .io import atomic, folder, manifest
 from .io.exr import VECTORS
-from .io.landmarks import LandmarkFileError, expand, image_paths, read
+from .io.landmarks import DEFAULT_MAX_BYTES, LandmarkFileError, expand, image_paths, read
 from .io.outputs import OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
 from .params import face_problems
@@ -52,11 +54,36 @@ from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
 
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes of evaluated maps in flight
+MAX_INPUT_BYTES = DEFAULT_MAX_BYTES  # the most one input file may take once loaded
 BUFFERS_PER_WORKER = 3  # chunks of maps per worker: arriving, being written, spare
 
 
-class DiskFullError(OSError):
+class OutputError(OSError):
+    """Writing the run's own files (manifest, config.json) failed: the run stops; the manifest
+    keeps whole rows only and a re-run resumes."""
+
+
+class DiskFullError(OutputError):
     """The output disk is full: the run stops; the manifest stays consistent."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """The run stopped at Ctrl-C once the faces in progress were written; ``summary`` says
+    what it did, and a re-run of the same command resumes."""
+
+    def __init__(self, summary: Summary):
+        done = summary.ok + summary.failed
+        super().__init__(f"interrupted: {done} done; rerun the same command to resume")
+        self.summary = summary
+
+
+FINGERPRINT = "landmarks_blake2b"  # manifest field: the face's landmarks, to redo changed faces
+
+
+def fingerprint(landmarks: np.ndarray) -> str:
+    """32 hex digits of BLAKE2b over the landmarks as float64 (L, 3) in C order."""
+    data = np.ascontiguousarray(landmarks, np.float64).tobytes()
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -69,6 +96,8 @@ class Face:
     problem: str | None = None
     photo: Path | None = None
     stem: str = ""  # its outputs' file-name stem, given by the pipeline's reader
+    source: str = ""  # where it was read: "file" or "file, face k" (for messages)
+    fingerprint: str | None = None  # of its landmarks (``fingerprint``), given by the reader
 
 
 @dataclass
@@ -119,23 +148,47 @@ class Summary:
 
 
 def faces_from_files(
-    inputs: Iterable[str | Path], images: str | Path | None = None
+    inputs: Iterable[str | Path],
+    images: str | Path | None = None,
+    *,
+    output: str | Path | None = None,
+    max_input_bytes: int = MAX_INPUT_BYTES,
 ) -> Iterator[Face]:
     """Faces of landmark files and directories, one file at a time (``.npy`` memory-mapped).
-    An unreadable file yields one failed Face named after it; so does each image in which the
-    landmark extraction found no face. Photographs (for the preview's Fig. 1) come from the
-    ``images`` folder, else from the paths kept in the landmark files."""
-    for path in expand(list(inputs)):
+    An unreadable file (any error while reading it, a file over ``max_input_bytes`` once
+    loaded included) yields one failed Face named after it; so does each image in which the
+    landmark extraction found no face. The run's own files in the ``output`` folder are never
+    read. Photographs (for the preview's Fig. 1) come from the ``images`` folder, else from the
+    paths kept in the landmark files."""
+    for path in input_files(inputs, output):
         try:
-            batch = read(path)
+            batch = read(path, max_bytes=max_input_bytes)
         except LandmarkFileError as exc:
-            yield Face(Path(path).stem, problem=str(exc))
+            yield Face(Path(path).stem, problem=str(exc), source=str(path))
             continue
         for face_id, reason in batch.skipped.items():
-            yield Face(face_id, problem=reason)
+            yield Face(face_id, problem=reason, source=str(path))
         photos = image_paths(batch, images)
-        for face_id, landmarks, photo in zip(batch.ids, batch.landmarks, photos, strict=True):
-            yield Face(face_id, np.asarray(landmarks, np.float64), photo=photo)
+        several = len(batch.ids) > 1
+        for k, (face_id, landmarks, photo) in enumerate(
+            zip(batch.ids, batch.landmarks, photos, strict=True)
+        ):
+            source = f"{path}, face {k}" if several else str(path)
+            try:
+                points = np.asarray(landmarks, np.float64)
+            except (OSError, ValueError) as exc:  # a memory-mapped file that changed under us
+                yield Face(face_id, problem=f"{path}: cannot read face {k} ({exc})", source=source)
+                continue
+            yield Face(face_id, points, photo=photo, source=source)
+
+
+def input_files(inputs: Iterable[str | Path], output: str | Path | None = None) -> list[Path]:
+    """``expand(inputs)`` without the run's own files (config.json, manifest.jsonl, ...) in the
+    ``output`` folder, which may be an input folder too."""
+    paths = expand(list(inputs))
+    if output is None:
+        return paths
+    return [p for p in paths if not folder.is_run_file(p, Path(output))]
 
 
 def faces_from_array(
@@ -147,16 +200,16 @@ def faces_from_array(
         yield Face(str(face_id), np.asarray(face, np.float64))
 
 
-def count_faces(inputs: Iterable[str | Path]) -> int | None:
+def count_faces(inputs: Iterable[str | Path], output: str | Path | None = None) -> int | None:
     """Faces in the inputs when cheap to know (every file an .npy: its header), else None."""
     total = 0
-    for path in expand(list(inputs)):
+    for path in input_files(inputs, output):
         if path.suffix != ".npy":
             return None
         try:
             shape = np.load(path, mmap_mode="r").shape
-        except (OSError, ValueError, EOFError):
-            total += 1  # an unreadable file becomes one failed row
+        except Exception:  # noqa: BLE001 (an unreadable file becomes one failed row)
+            total += 1
             continue
         total += shape[0] if len(shape) == 3 else 1
     return total
@@ -167,14 +220,28 @@ def safe_name(face_id: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", face_id) or "_"
 
 
+WINDOWS_RESERVED = frozenset(
+    ["CON", "PRN", "AUX", "NUL", *(f"{port}{k}" for port in ("COM", "LPT") for k in range(1, 10))]
+)
+MAX_STEM = 255 - len("_position.exr")  # a face's longest file name stays within 255 bytes
+
+
 class FileStems:
     """Gives each face a file-name stem that no other face of the directory uses.
 
     The stem is ``safe_name(id)``, unless that, or one of the texture layout's extra names
     (``<stem>_normal``, ``<stem>_position``: face "a" writes a_normal.exr), is taken by another
-    face: then 8 hex digits of the id's SHA-1 are appended (so "a b" and "a_b" do not share
-    files). Faces are named in input order, after the finished faces' files.
+    face when compared case-insensitively ("Case" and "case" share files on macOS and Windows),
+    is a name Windows reserves (CON, NUL, COM1, ... with any extension), is one of the run's own
+    names (``folder.RUN_FILES`` and their stems: manifest, config, contact_sheet, report, ...),
+    or is longer than MAX_STEM: then it is cut to fit and 8 hex digits of the id's SHA-1 are
+    appended (so "a b" and "a_b" do not share files). Faces are named in input order, after the
+    finished faces' files.
     """
+
+    RESERVED = frozenset(
+        name.lower() for file in folder.RUN_FILES for name in (file, Path(file).stem)
+    )
 
     def __init__(self, options: OutputOptions, finished: dict[str, dict]):
         vectors = (
@@ -184,15 +251,27 @@ class FileStems:
         self.owner: dict[str, str] = {}
         for face_id, row in finished.items():
             for name in row.get("files", []):
-                self.owner[name.rsplit(".", 1)[0]] = face_id
+                self.owner[name.rsplit(".", 1)[0].lower()] = face_id
 
     def __call__(self, face_id: str) -> str:
         stem = safe_name(face_id)
-        if any(self.owner.get(stem + s, face_id) != face_id for s in self.suffixes):
-            stem = f"{stem}-{hashlib.sha1(face_id.encode()).hexdigest()[:8]}"
+        digest = hashlib.sha1(face_id.encode()).hexdigest()
+        for length in (0, 8, 40):
+            if length:
+                stem = f"{safe_name(face_id)[: MAX_STEM - length - 1]}-{digest[:length]}"
+            if self._free(stem, face_id):
+                break
         for suffix in self.suffixes:
-            self.owner[stem + suffix] = face_id
+            self.owner[(stem + suffix).lower()] = face_id
         return stem
+
+    def _free(self, stem: str, face_id: str) -> bool:
+        return (
+            len(stem) <= MAX_STEM
+            and stem.split(".")[0].upper() not in WINDOWS_RESERVED
+            and stem.lower() not in self.RESERVED
+            and all(self.owner.get((stem + s).lower(), face_id) == face_id for s in self.suffixes)
+        )
 
 
 def worker_backends(backend: str, devices: str | Sequence[str] | None) -> list[str]:
@@ -242,6 +321,40 @@ def faces_per_job(per_chunk: int, writers: int) -> int:
     return max(1, -(-per_chunk // (2 * writers)))
 
 
+def check_run_numbers(chunk: int, memory_budget: float, writers: int | None) -> None:
+    """ConfigError unless ``chunk`` and ``writers`` (None: the CPU count) are whole numbers >= 1
+    and ``memory_budget`` (bytes) a finite number >= 1."""
+    for name, value, whole in (
+        ("chunk", chunk, True),
+        ("memory budget", memory_budget, False),
+        ("writers", 1 if writers is None else writers, True),
+    ):
+        number = isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+            value, bool
+        )
+        if not number or (whole and value != int(value)) or not (1 <= value < math.inf):
+            kind = "a whole number" if whole else "a finite number"
+            raise ConfigError(f"{name} must be {kind} >= 1, got {value!r}")
+
+
+def _locked(run_function):
+    """``run`` with its numbers checked, then its output folder locked (``folder.FolderLock``)
+    for the whole run: a second run into the folder is refused at once."""
+    signature = inspect.signature(run_function)
+
+    @functools.wraps(run_function)
+    def locked(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        given = bound.arguments
+        check_run_numbers(given["chunk"], given["memory_budget"], given["writers"])
+        with folder.FolderLock(given["directory"]):
+            return run_function(*args, **kwargs)
+
+    return locked
+
+
+@_locked
 def run(
     faces: Iterable[Face],
     directory: str | Path,
@@ -267,8 +380,11 @@ def run(
     ``writer`` is the per-face output function (benchmarks and tests swap it; with processes
     it must be a module-level function). ``progress``: None (a bar on a terminal, log lines
     otherwise), False (silent), or a callable given the Summary so far whenever rows arrive, in
-    the calling thread (instead of the bar). Raises ConfigError when ``directory`` holds finished
-    faces of another configuration (use ``overwrite``), DiskFullError when the disk fills (rows
+    the calling thread (instead of the bar). Raises ConfigError when a number is not >= 1, when
+    ``directory`` holds finished faces of another configuration or another tool's config.json or
+    manifest.jsonl (use ``overwrite``); folder.FolderError when another run writes into it or it
+    cannot be a writable folder; DiskFullError when the disk fills and OutputError when writing
+    the manifest or config.json fails otherwise, RunInterrupted at Ctrl-C (in each case rows
     written so far stay valid and a re-run resumes).
     """
     pool = pool_kind(pool)
@@ -281,7 +397,6 @@ def run(
         else [get_backend(name) for name in worker_backends(backend, devices)]
     )
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     atomic.remove_partials(directory)
     finished = _prepare_directory(directory, config, options, engines, overwrite)
     per_chunk = faces_per_chunk(options, chunk, memory_budget, len(engines))
@@ -291,22 +406,31 @@ def run(
     bar = Progress(progress, total)
     with manifest.Manifest(directory) as rows:
         for item in pipeline.rows(faces, pool, count):
-            if isinstance(item, Written):
-                rows.add_lines(item.lines)
-                summary.add_written(item)
-            elif item["status"] == "skipped":
-                summary.skipped += 1
-            else:
-                rows.add(item)
-                summary.add_row(item)
+            try:
+                pipeline.record(item, rows, summary)
+            except KeyboardInterrupt:
+                pipeline.interrupt()
             bar.update(summary)
     bar.close(summary)
-    if "preview" in options.outputs:
-        write_contact_sheet(directory, manifest.latest(directory).values())
+    if "preview" in options.outputs and pipeline.output_error is None:
+        try:
+            write_contact_sheet(directory, manifest.latest(directory).values())
+        except OSError as exc:
+            pipeline.output_error = output_error(exc, directory / "contact_sheet.png")
     summary.seconds = time.perf_counter() - started
-    if pipeline.disk_full is not None:
-        raise pipeline.disk_full
+    if pipeline.output_error is not None:
+        raise pipeline.output_error
+    if pipeline.interrupted:
+        raise RunInterrupted(summary)
     return summary
+
+
+def output_error(exc: OSError, path: Path) -> OutputError:
+    """The run's error for an OSError while writing ``path``: DiskFullError when the disk is
+    full, else OutputError."""
+    if exc.errno == errno.ENOSPC:
+        return DiskFullError(errno.ENOSPC, f"disk full while writing {path}")
+    return OutputError(exc.errno, f"could not write {path}: {exc.strerror or exc}")
 
 
 class _Pipeline:
@@ -315,10 +439,11 @@ class _Pipeline:
     def __init__(self, directory, config, options, engines, per_chunk, writer, finished):
         self.directory, self.config, self.options = directory, config, options
         self.engines, self.per_chunk, self.writer = engines, per_chunk, writer
-        self.done = set(finished)
+        self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
         self.stems = FileStems(options, finished)
         self.stop = threading.Event()
-        self.disk_full: DiskFullError | None = None
+        self.output_error: OutputError | None = None
+        self.interrupted = False
         self.failure: BaseException | None = None
         self.writers = None
         self.stagings: list[_Staging] = []
@@ -349,10 +474,42 @@ class _Pipeline:
         for thread in [*stages, threading.Thread(target=close)]:
             thread.daemon = True
             thread.start()
-        while (row := self.out.get()) is not None:
+        while True:
+            try:
+                row = self.out.get()
+            except KeyboardInterrupt:
+                self.interrupt()
+                continue
+            if row is None:
+                break
             yield row
         if self.failure is not None:
             raise self.failure
+
+    def record(self, item: dict | Written, rows: manifest.Manifest, summary: Summary) -> None:
+        """Write a row (or a job's rows) to the manifest and count it. When the manifest cannot
+        be written, the run stops; the rows not written are not counted (a re-run redoes their
+        faces)."""
+        try:
+            if isinstance(item, Written):
+                rows.add_lines(item.lines)
+            elif item["status"] != "skipped":
+                rows.add(item)
+        except OSError as exc:
+            self.output_error = self.output_error or output_error(exc, rows.path)
+            self._halt()
+            return
+        if isinstance(item, Written):
+            summary.add_written(item)
+        elif item["status"] == "skipped":
+            summary.skipped += 1
+        else:
+            summary.add_row(item)
+
+    def interrupt(self) -> None:
+        """Ctrl-C: stop once the faces being written are written."""
+        self.interrupted = True
+        self._halt()
 
     def _halt(self) -> None:
         """Stop the run: no further chunk is computed, no further face written."""
@@ -373,23 +530,25 @@ class _Pipeline:
 
     def _read(self, faces: Iterable[Face]) -> None:
         pending: list[Face] = []
-        seen: set[str] = set()
+        seen: dict[str, str] = {}  # id -> where it was read
         try:
             for face in faces:
                 if self.stop.is_set():
                     break
                 if face.id in seen:
+                    first, later = seen[face.id] or "an earlier input", face.source or "a later one"
                     reason = (
-                        f"duplicate face id {face.id!r}: an earlier input has it too; rename "
-                        "one file or give distinct ids"
+                        f"duplicate face id {face.id!r}: {first} and {later} both have it (the "
+                        "first is fitted): rename one file or give distinct ids"
                     )
                     self.out.put(
                         {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
                     )
                     continue
-                seen.add(face.id)
-                face = dataclasses.replace(face, stem=self.stems(face.id))
-                if face.id in self.done:
+                seen[face.id] = face.source
+                sums = fingerprint(face.landmarks) if face.landmarks is not None else None
+                face = dataclasses.replace(face, stem=self.stems(face.id), fingerprint=sums)
+                if face.id in self.done and self.done[face.id] in (None, sums):
                     self.out.put({"id": face.id, "status": "skipped"})
                 elif face.problem:
                     self.out.put({"id": face.id, "status": "failed", "reason": face.problem})
@@ -471,7 +630,8 @@ class _Pipeline:
         def on_done(written: Written) -> None:
             self.out.put(written)
             if written.disk_full is not None:
-                self.disk_full = self.disk_full or DiskFullError(errno.ENOSPC, written.disk_full)
+                full = DiskFullError(errno.ENOSPC, written.disk_full)
+                self.output_error = self.output_error or full
                 self._halt()
             lease.done()
 
@@ -483,7 +643,10 @@ class _Pipeline:
                 first=start,
                 ids=[face.id for face in part],
                 stems=[face.stem for face in part],
-                metrics=result.metric_columns(start, end),
+                metrics={
+                    **result.metric_columns(start, end),
+                    FINGERPRINT: [face.fingerprint for face in part],
+                },
                 maps=maps,
                 nets=result.nets.nets[start:end] if self.options.needs_nets else None,
                 points=result.points[start:end] if self.options.needs_nets else None,
@@ -624,9 +787,17 @@ def _prepare_directory(
     """Write config.json and compact the manifest; returns the finished rows (id -> row).
 
     Keeps one row per finished face (``ok`` with its files present) and drops every other row:
-    those faces are redone. With ``overwrite`` the manifest starts empty.
+    those faces are redone. With ``overwrite`` the manifest starts empty; without, another
+    tool's config.json or manifest.jsonl is refused (folder.FolderError).
     """
+    foreign = [] if overwrite else folder.foreign_files(directory)
+    if foreign:
+        raise folder.FolderError(
+            f"-o {directory} holds {' and '.join(foreign)} that bezier-batch did not write: "
+            "choose another -o, or pass --overwrite to replace them"
+        )
     effective = {
+        "format": folder.CONFIG_FORMAT,
         "software": f"bezier-batch {__version__}",
         "backends": [e.name for e in engines],
         "fit": config.to_dict(),
@@ -644,9 +815,15 @@ def _prepare_directory(
                 f"{directory} holds {len(finished)} faces made with another configuration "
                 "(see its config.json): pass --overwrite to redo them, or choose another -o"
             )
-    atomic.write_bytes(previous, json.dumps(effective, indent=2).encode())
     lines = "".join(json.dumps(row) + "\n" for row in finished.values())
-    atomic.write_bytes(directory / manifest.NAME, lines.encode())
+    for path, data in (  # the manifest first: its rows never outlive their config.json
+        (directory / manifest.NAME, lines.encode()),
+        (previous, json.dumps(effective, indent=2).encode()),
+    ):
+        try:
+            atomic.write_bytes(path, data)
+        except OSError as exc:
+            raise output_error(exc, path) from None
     return finished
 
 

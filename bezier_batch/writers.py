@@ -33,7 +33,7 @@ import numpy as np
 from .api import split_channels
 from .config import ConfigError
 from .io import manifest
-from .io.outputs import FaceOutput, OutputOptions
+from .io.outputs import FaceOutput, OutputOptions, face_problem
 from .io.preview import Photo
 
 WRITE_ATTEMPTS = 3
@@ -182,6 +182,8 @@ def write_job(
 def _write_face(directory, face: FaceOutput, options, writer) -> dict | None:
     """One face's row after up to WRITE_ATTEMPTS tries; None when the disk is full."""
     metrics = face.attributes["metrics"]
+    if (problem := face_problem(face, options)) is not None:
+        return {"id": face.id, "status": "failed", "reason": problem, **metrics}
     for attempt in range(1, WRITE_ATTEMPTS + 1):
         try:
             files = writer(directory, face, options)

@@ -18,8 +18,14 @@ suffix   layout (coordinates as written: MediaPipe's normalised image coordinate
 ======== ==================================================================================
 
 Face ids: the file's stem for one face, ``stem#k`` for face k of a batch, unless the file holds
-ids. Every reader validates once and raises LandmarkFileError naming the file and the line (CSV,
-JSON) or row (Parquet, counted from 0) of the problem.
+ids; an empty id (in any format) takes that default too. Every reader validates once and raises
+LandmarkFileError naming the file and the line (CSV, JSON) or row (Parquet, counted from 0) of
+the problem, and ``read`` turns any other error of a reader into one.
+
+Memory: ``read(path, max_bytes)`` refuses, before loading, an .npz or .parquet whose
+uncompressed arrays exceed ``max_bytes`` (from the zip directory, the Parquet footer), and a
+.csv or .json larger than ``min(max_bytes, TEXT_MAX_BYTES)``: text is parsed whole into Python
+objects, about 7x its size in memory. An .npy is memory-mapped, so any size streams.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import io
 import json
 import json.decoder
 import json.scanner
+import math
 import re
 import zipfile
 from collections.abc import Callable, Sequence
@@ -41,6 +48,8 @@ import numpy as np
 from .atomic import write_bytes
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+DEFAULT_MAX_BYTES = 4 << 30  # the most one input file may take once loaded
+TEXT_MAX_BYTES = 128 << 20  # the largest .csv / .json read (parsing takes ~7x the file)
 PYARROW_HINT = 'pip install pyarrow (or pip install "bezier-batch[test]")'
 
 
@@ -71,8 +80,9 @@ class LandmarkFile:
     skipped: dict[str, str] = field(default_factory=dict)
 
 
-def read(path: str | Path) -> LandmarkFile:
-    """Read one landmark file of any format in READERS; raises LandmarkFileError."""
+def read(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> LandmarkFile:
+    """Read one landmark file of any format in READERS; raises LandmarkFileError, for any
+    problem of the file (``max_bytes``: see the module's docstring)."""
     path = Path(path)
     if not path.exists():
         raise LandmarkFileError(path, "no such file")
@@ -83,16 +93,76 @@ def read(path: str | Path) -> LandmarkFile:
         )
     if path.is_dir():
         raise LandmarkFileError(path, "is a directory (pass it to expand() for its files)")
-    if path.stat().st_size == 0:
-        raise LandmarkFileError(path, "the file is empty")
     try:
+        if path.stat().st_size == 0:
+            raise LandmarkFileError(path, "the file is empty")
+        _check_size(path, max_bytes)
         return reader(path)
     except LandmarkFileError:
         raise
     except UnicodeDecodeError as exc:
         raise LandmarkFileError(path, f"not UTF-8 text (byte {exc.start})") from None
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise LandmarkFileError(path, f"not a readable {path.suffix} file ({exc})") from None
+    except RecursionError:
+        raise LandmarkFileError(path, "nested too deeply to be landmarks") from None
+    except MemoryError:
+        raise LandmarkFileError(
+            path, "out of memory while reading it: split it, or convert it to .npy"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 (any failure of a reader is this file's problem)
+        raise LandmarkFileError(
+            path, f"not a readable {path.suffix} file ({type(exc).__name__}: {exc})"
+        ) from None
+
+
+def _check_size(path: Path, max_bytes: int) -> None:
+    """Raise LandmarkFileError if ``path`` would take more than ``max_bytes`` once loaded."""
+    suffix = path.suffix.lower()
+    size = None
+    if suffix in (".csv", ".json"):
+        limit = min(max_bytes, TEXT_MAX_BYTES)
+        if path.stat().st_size > limit:
+            raise LandmarkFileError(
+                path,
+                f"{_mib(path.stat().st_size)} of {suffix} text is over the {_mib(limit)} that "
+                "text files may have (they are parsed whole, at ~7x their size in memory): "
+                "split it, or convert it to .npy, .npz or .parquet",
+            )
+        return
+    if suffix == ".npz" and zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            size = sum(_member_bytes(archive, info) for info in archive.infolist())
+    elif suffix == ".parquet":
+        try:
+            _, _, pq = _pyarrow()
+        except ImportError:
+            return  # the reader says how to install pyarrow
+        metadata = pq.ParquetFile(path).metadata
+        size = sum(metadata.row_group(k).total_byte_size for k in range(metadata.num_row_groups))
+    if size is not None and size > max_bytes:
+        raise LandmarkFileError(
+            path,
+            f"its arrays take {_mib(size)} uncompressed, over the limit of {_mib(max_bytes)} "
+            "(--max-input-bytes): split it, or raise the limit if the memory is there",
+        )
+
+
+def _member_bytes(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> int:
+    """An .npz member's size once loaded: its uncompressed size, or what its .npy header
+    claims when that is more (np.load allocates what the header says)."""
+    if not info.filename.endswith(".npy"):
+        return info.file_size
+    with archive.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        readers = {(1, 0): np.lib.format.read_array_header_1_0}
+        readers[(2, 0)] = np.lib.format.read_array_header_2_0
+        if version not in readers:
+            return info.file_size
+        shape, _, dtype = readers[version](member)
+    return max(info.file_size, math.prod(shape) * dtype.itemsize)
+
+
+def _mib(size: int) -> str:
+    return f"{size / 2**20:,.1f} MiB"
 
 
 def write(
@@ -178,6 +248,12 @@ def _default_ids(path: Path, count: int) -> list[str]:
     return [path.stem] if count == 1 else [f"{path.stem}#{k}" for k in range(count)]
 
 
+def _filled_ids(path: Path, ids: list[str]) -> list[str]:
+    """``ids`` with each empty (or blank) one replaced by its default id."""
+    defaults = _default_ids(path, len(ids))
+    return [i if i.strip() else d for i, d in zip(ids, defaults, strict=True)]
+
+
 def _validated(
     path: Path,
     array: np.ndarray,
@@ -201,8 +277,19 @@ def _validated(
     if ids is None:
         ids = _default_ids(path, count)
     ids = [str(i) for i in ids]
-    if len(ids) != count or len(set(ids)) != count:
-        raise LandmarkFileError(path, f"'ids' must hold {count} distinct ids, got {len(ids)}")
+    if len(ids) != count:
+        raise LandmarkFileError(path, f"'ids' must hold {count} ids (one per face), got {len(ids)}")
+    ids = _filled_ids(path, ids)
+    if len(set(ids)) != count:
+        first: dict[str, int] = {}
+        for k, face_id in enumerate(ids):
+            if face_id in first:
+                raise LandmarkFileError(
+                    path,
+                    f"id {face_id!r} is given to face {first[face_id]} and face {k} (counting "
+                    "from 0): give distinct ids",
+                )
+            first[face_id] = k
     if image_sizes is not None:
         image_sizes = np.asarray(image_sizes)
         if (
@@ -406,7 +493,7 @@ def _csv_layout(path: Path, first: list[str]) -> tuple[bool, str, dict[str, int]
 
 
 def _read_csv(path: Path) -> LandmarkFile:
-    with path.open(newline="", encoding="utf-8") as handle:
+    with path.open(newline="", encoding="utf-8-sig") as handle:  # -sig: a BOM is no column
         reader = csv.reader(handle)
         rows = [(reader.line_num, row) for row in reader if any(f.strip() for f in row)]
     if not rows:
@@ -437,12 +524,11 @@ def _read_csv(path: Path) -> LandmarkFile:
                 path, f"line {line}: {len(row)} fields, expected {width} ({names[0]}, ...)"
             )
         ids.append(row[columns["id"]].strip())
-        if not ids[-1]:
-            raise LandmarkFileError(path, f"line {line}: empty id")
     if layout == "long":
         index = np.array([number(line, row, "index", int) for line, row in rows])
         xyz = np.array([[number(line, row, a) for a in "xyz"] for line, row in rows])
         return _from_long(path, np.array(ids), index, xyz, lambda r: f"line {lines[r]}")
+    ids = _filled_ids(path, ids)
     seen: dict[str, int] = {}
     for face_id, line in zip(ids, lines, strict=True):
         if face_id in seen:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 NAME = "manifest.jsonl"
@@ -24,21 +25,28 @@ def line(row: dict) -> str:
 
 
 class Manifest:
-    """Appends rows to ``directory/manifest.jsonl``; rows are flushed when ``add`` (or
-    ``add_lines``) returns, so they survive the process being killed. Of several rows of one id,
-    the last one counts."""
+    """Appends rows to ``directory/manifest.jsonl``; rows are in the file (unbuffered) when
+    ``add`` (or ``add_lines``) returns, so they survive the process being killed. Of several
+    rows of one id, the last one counts."""
 
     def __init__(self, directory: str | Path):
         self.path = Path(directory) / NAME
-        self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        self._file = open(self.path, "ab", buffering=0)  # noqa: SIM115 (closed in close())
 
     def add(self, row: dict) -> None:
         self.add_lines([line(row)])
 
     def add_lines(self, lines: list[str]) -> None:
-        """Append rows already made into lines by ``line``, then flush."""
-        self._file.write("".join(lines))
-        self._file.flush()
+        """Append rows already made into lines by ``line``. A write that fails (a full disk,
+        Ctrl-C) is cut off again before the error goes on: the file holds whole rows only."""
+        data = memoryview("".join(lines).encode())
+        end = self._file.seek(0, os.SEEK_END)
+        try:
+            while data:
+                data = data[self._file.write(data) :]
+        except BaseException:
+            self._file.truncate(end)
+            raise
 
     def close(self) -> None:
         self._file.close()

@@ -9,6 +9,7 @@ the batch is done, calls ``write_contact_sheet`` with the manifest's rows.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -105,6 +106,43 @@ class FaceOutput:
     landmarks: np.ndarray | None
     attributes: dict
     photo: preview.Photo | None = None
+
+
+HALF_MAX = float(np.finfo(np.float16).max)  # 65504
+
+
+def face_problem(face: FaceOutput, options: OutputOptions) -> str | None:
+    """Why a face must be failed rather than written, or None: its RMSE is not finite, or a map
+    is not finite where it is written (an EXR's stored pixels, in half precision up to
+    HALF_MAX; a mesh's or preview's pixels inside the mask)."""
+    rmse = face.attributes["metrics"].get("rmse")
+    if rmse is None or not math.isfinite(rmse):
+        return (
+            "its RMSE is not finite: the landmarks are too large to fit (give them in "
+            "MediaPipe's normalised image coordinates, about 0..1)"
+        )
+    for kind, maps in face.maps.items():
+        if kind == "exr":
+            window = exr.mask_window(maps["mask"]) if options.data_window == "mask" else None
+            x0, y0, x1, y1 = window or (0, 0, options.grid.width - 1, options.grid.height - 1)
+            stored = {c: maps[c][y0 : y1 + 1, x0 : x1 + 1] for c in options.channels}
+        else:
+            inside = maps["mask"] > 0.5
+            stored = {c: values[inside] for c, values in maps.items()}
+        for channel, values in stored.items():
+            bad = np.count_nonzero(~np.isfinite(values))
+            if bad:
+                where = "in its EXR" if kind == "exr" else f"inside the mask of its {kind}"
+                return f"{channel} is not finite at {bad} pixel(s) {where} (the fit diverged)"
+            if kind == "exr" and options.dtype == "half" and values.size:
+                peak = float(np.abs(values).max())
+                if peak > HALF_MAX:
+                    return (
+                        f"{channel} reaches {peak:.3g}, beyond half precision's {HALF_MAX:g}: "
+                        "write it with --dtype float, or give the landmarks in MediaPipe's "
+                        "normalised image coordinates"
+                    )
+    return None
 
 
 def write_face(directory: Path, face: FaceOutput, options: OutputOptions) -> list[str]:
