@@ -235,8 +235,8 @@ class FileStems:
     is a name Windows reserves (CON, NUL, COM1, ... with any extension), is one of the run's own
     names (``folder.RUN_FILES`` and their stems: manifest, config, contact_sheet, report, ...),
     or is longer than MAX_STEM: then it is cut to fit and 8 hex digits of the id's SHA-1 are
-    appended (so "a b" and "a_b" do not share files). Faces are named in input order, after the
-    finished faces' files.
+    added before its first dot (so "a b" and "a_b" do not share files). Faces are named in
+    input order, after the finished faces' files.
     """
 
     RESERVED = frozenset(
@@ -257,8 +257,9 @@ class FileStems:
         stem = safe_name(face_id)
         digest = hashlib.sha1(face_id.encode()).hexdigest()
         for length in (0, 8, 40):
-            if length:
-                stem = f"{safe_name(face_id)[: MAX_STEM - length - 1]}-{digest[:length]}"
+            if length:  # before the first dot: "nul.txt" -> "nul-<hash>.txt"
+                head, dot, tail = safe_name(face_id)[: MAX_STEM - length - 1].partition(".")
+                stem = f"{head}-{digest[:length]}{dot}{tail}"
             if self._free(stem, face_id):
                 break
         for suffix in self.suffixes:
