@@ -12,7 +12,6 @@ from . import backends
 from ._version import __version__
 from .config import BLENDS, NORMALISES, ConfigError, FitConfig, GridSpec
 from .dispatch import (
-    MAX_INPUT_BYTES,
     DiskFullError,
     OutputError,
     RunInterrupted,
@@ -56,6 +55,11 @@ Each face gets one manifest row (id, status ok/failed, reason, rmse, max_error, 
 are recorded as failed and the others still finish; the exit code is 1 only with --strict or
 when every face failed. Re-running the same command skips faces already done (--overwrite redoes
 them). config.json beside the outputs records the effective configuration.
+
+exit codes: 0 done; 1 every face failed (or any, with --strict); 2 a bad option, or an output
+folder that is in use by another run, not writable or holds another tool's files; 3 the disk
+filled or a write failed (free space, run again: it resumes); 130 interrupted by Ctrl-C (run
+again: it resumes).
 """
 
 LANDMARKS_DESCRIPTION = """\
@@ -263,7 +267,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     run_group.add_argument(
         "--max-input-bytes",
         type=lambda t: int(_at_least_one(t, whole=False)),
-        default=MAX_INPUT_BYTES,
+        default=landmark_io.DEFAULT_MAX_BYTES,
         metavar="N",
         help="the most one input file may take once loaded: a larger .npz or .parquet "
         "(uncompressed) becomes that file's failed row (default 4 GiB); .csv and .json are "
@@ -391,16 +395,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, backends.BackendUnavailable, ExtractionUnavailable) as exc:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
         return 2
-    except DiskFullError as exc:
+    except OutputError as exc:  # DiskFullError included
+        fix = "Free space" if isinstance(exc, DiskFullError) else "Fix that"
         print(
-            f"bezier-batch: error: {exc.strerror}. Free space and run the same command again: "
-            "finished faces are kept and skipped.",
-            file=sys.stderr,
-        )
-        return 3
-    except OutputError as exc:
-        print(
-            f"bezier-batch: error: {exc.strerror}. Fix that and run the same command again: "
+            f"bezier-batch: error: {exc.strerror}. {fix} and run the same command again: "
             "finished faces are kept and skipped.",
             file=sys.stderr,
         )

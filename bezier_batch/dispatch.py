@@ -21,6 +21,7 @@ compacted so that every face ends with exactly one row.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import functools
@@ -31,6 +32,7 @@ import math
 import os
 import queue
 import re
+import signal
 import sys
 import threading
 import time
@@ -54,7 +56,6 @@ from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
 
 DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes of evaluated maps in flight
-MAX_INPUT_BYTES = DEFAULT_MAX_BYTES  # the most one input file may take once loaded
 BUFFERS_PER_WORKER = 3  # chunks of maps per worker: arriving, being written, spare
 
 
@@ -152,7 +153,7 @@ def faces_from_files(
     images: str | Path | None = None,
     *,
     output: str | Path | None = None,
-    max_input_bytes: int = MAX_INPUT_BYTES,
+    max_input_bytes: int = DEFAULT_MAX_BYTES,
 ) -> Iterator[Face]:
     """Faces of landmark files and directories, one file at a time (``.npy`` memory-mapped).
     An unreadable file (any error while reading it, a file over ``max_input_bytes`` once
@@ -174,12 +175,7 @@ def faces_from_files(
             zip(batch.ids, batch.landmarks, photos, strict=True)
         ):
             source = f"{path}, face {k}" if several else str(path)
-            try:
-                points = np.asarray(landmarks, np.float64)
-            except (OSError, ValueError) as exc:  # a memory-mapped file that changed under us
-                yield Face(face_id, problem=f"{path}: cannot read face {k} ({exc})", source=source)
-                continue
-            yield Face(face_id, points, photo=photo, source=source)
+            yield Face(face_id, np.asarray(landmarks, np.float64), photo=photo, source=source)
 
 
 def input_files(inputs: Iterable[str | Path], output: str | Path | None = None) -> list[Path]:
@@ -405,12 +401,9 @@ def run(
     count = writers or os.cpu_count() or 1
     summary = Summary(directory, backends=[e.name for e in engines], writers=f"{count} {pool}")
     bar = Progress(progress, total)
-    with manifest.Manifest(directory) as rows:
+    with manifest.Manifest(directory) as rows, _ctrl_c_stops(pipeline):
         for item in pipeline.rows(faces, pool, count):
-            try:
-                pipeline.record(item, rows, summary)
-            except KeyboardInterrupt:
-                pipeline.interrupt()
+            pipeline.record(item, rows, summary)
             bar.update(summary)
     bar.close(summary)
     if "preview" in options.outputs and pipeline.output_error is None:
@@ -424,6 +417,27 @@ def run(
     if pipeline.interrupted:
         raise RunInterrupted(summary)
     return summary
+
+
+@contextlib.contextmanager
+def _ctrl_c_stops(pipeline: _Pipeline) -> Iterator[None]:
+    """While the run lasts, Ctrl-C stops it cleanly (``pipeline.interrupt``, in a thread of its
+    own) instead of raising; a second Ctrl-C raises KeyboardInterrupt at once. Only where
+    Ctrl-C is Python's default (the main thread, no handler of the caller's)."""
+    ours = threading.current_thread() is threading.main_thread()
+    if not ours or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+
+    def stop(signum, frame) -> None:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        threading.Thread(target=pipeline.interrupt, daemon=True).start()
+
+    signal.signal(signal.SIGINT, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def output_error(exc: OSError, path: Path) -> OutputError:
@@ -475,14 +489,7 @@ class _Pipeline:
         for thread in [*stages, threading.Thread(target=close)]:
             thread.daemon = True
             thread.start()
-        while True:
-            try:
-                row = self.out.get()
-            except KeyboardInterrupt:
-                self.interrupt()
-                continue
-            if row is None:
-                break
+        while (row := self.out.get()) is not None:
             yield row
         if self.failure is not None:
             raise self.failure
@@ -510,6 +517,11 @@ class _Pipeline:
     def interrupt(self) -> None:
         """Ctrl-C: stop once the faces being written are written."""
         self.interrupted = True
+        print(
+            "stopping: finishing the faces being written (Ctrl-C again quits at once)",
+            file=sys.stderr,
+            flush=True,
+        )
         self._halt()
 
     def _halt(self) -> None:

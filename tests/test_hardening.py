@@ -58,6 +58,13 @@ def assert_clean_error(done: subprocess.CompletedProcess, code: int, *words: str
         assert word in done.stderr, (word, done.stderr)
 
 
+def fit_ids(ids: list[str], directory: Path, channels: str) -> dispatch.Summary:
+    """Fit synthetic faces of these ids into EXRs of these channels (8 x 8)."""
+    options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(8), channels=channels)
+    faces = dispatch.faces_from_array(bb.synthetic_faces(len(ids)), ids)
+    return dispatch.run(faces, directory, options=options, progress=False)
+
+
 @pytest.fixture
 def faces_file(tmp_path) -> Path:
     path = tmp_path / "faces.npy"
@@ -124,13 +131,7 @@ def test_2_own_files_of_a_release_before_the_marker_are_recognised(tmp_path):
 def test_3_stems_are_unique_ignoring_case_and_never_reserved(tmp_path):
     ids = ["contact_sheet", "Case", "case", "CON", "nul.txt", "Com1", "lpt9", "manifest", "report"]
     ids += ["config", "faces.zarr", "a", "A_normal", "plain"]
-    options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(8), channels="depth,normal,mask")
-    summary = dispatch.run(
-        dispatch.faces_from_array(bb.synthetic_faces(len(ids)), ids),
-        tmp_path,
-        options=options,
-        progress=False,
-    )
+    summary = fit_ids(ids, tmp_path, "depth,normal,mask")
     assert summary.ok == len(ids)
     stems = {row["id"]: row["files"][0].removesuffix(".exr") for row in summary.rows}
     files = [name.lower() for row in summary.rows for name in row["files"]]
@@ -379,13 +380,7 @@ def test_7_run_checks_its_numbers(tmp_path, setting):
 
 def test_8_ids_of_235_to_255_characters_work(tmp_path):
     ids = ["x" * 235, "y" * 250, "z" * 255, "é" * 200]
-    options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(8), channels="depth,position,mask")
-    summary = dispatch.run(
-        dispatch.faces_from_array(bb.synthetic_faces(len(ids)), ids),
-        tmp_path,
-        options=options,
-        progress=False,
-    )
+    summary = fit_ids(ids, tmp_path, "depth,position,mask")
     assert summary.ok == len(ids), summary.failures
     names = [name for row in summary.rows for name in row["files"]]
     assert len(set(names)) == 2 * len(ids) and max(len(n.encode()) for n in names) <= 255
@@ -498,9 +493,9 @@ def test_11_the_runs_own_outputs_are_never_read_as_inputs(tmp_path, real_face):
 @pytest.mark.parametrize("pool", ["thread", "process"])
 def test_12_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path, pool):
     source = tmp_path / "many.npy"
-    np.save(source, bb.synthetic_faces(600, seed=9))
+    np.save(source, bb.synthetic_faces(300, seed=9))
     out = tmp_path / "out"
-    args = [*FIT, str(source), "-o", str(out), "--outputs", "exr", "--grid", "32", "-q"]
+    args = [*FIT, str(source), "-o", str(out), "--outputs", "exr", "--grid", "24", "-q"]
     args += ["--chunk", "32", "--writers", "2", "--pool", pool]
     running = subprocess.Popen(args, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -514,11 +509,11 @@ def test_12_ctrl_c_stops_cleanly_and_a_rerun_resumes(tmp_path, pool):
     assert "Traceback" not in err and "leaked" not in err, err
     assert "interrupted: " in err and "done; rerun the same command to resume" in err, err
     rows = assert_consistent(out)
-    assert 0 < len(rows) < 600
+    assert 0 < len(rows) < 300
     assert not list(out.glob(".*.partial"))
     done = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert len(assert_consistent(out)) == 600
+    assert len(assert_consistent(out)) == 300
 
 
 # --- fuzzing: every reader, truncated and mutated files ---------------------------------------

@@ -5,13 +5,14 @@ Windows) from before it writes anything until it ends, so a second run into the 
 refused at once instead of rewriting the manifest under the first. The lock file stays (removing
 it would let two runs lock two different files of one name).
 
-``config.json`` carries ``"format": CONFIG_FORMAT``; a manifest is recognised by its rows (every
-complete line a JSON object with the row fields every row has). Files of one of these names that
-the tool did not write are refused unless the run overwrites.
+``config.json`` carries ``"format": CONFIG_FORMAT``; a manifest (plain JSONL, a row per face) is
+recognised by its first rows: JSON objects with the fields every row has. Files of one of these
+names that the tool did not write are refused unless the run overwrites.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 from pathlib import Path
@@ -147,15 +148,17 @@ def _is_own_config(path: Path) -> bool:
     )
 
 
-def _is_own_manifest(path: Path) -> bool:
-    """Every complete line a row (a JSON object holding ROW_FIELDS, status ok or failed); the
-    last line may be cut off (a killed run)."""
+def _is_own_manifest(path: Path, lines_checked: int = 1000) -> bool:
+    """Each of the first ``lines_checked`` lines a row (a JSON object holding ROW_FIELDS, status
+    ok or failed); the last line may be cut off (a killed run): ``{"`` and anything."""
     try:
-        lines = path.read_bytes().split(b"\n")
+        with path.open("rb") as handle:
+            lines = list(itertools.islice(handle, lines_checked))
     except OSError:
         return False
-    complete, last = lines[:-1], lines[-1]
-    for line in complete:
+    for line in lines:
+        if not line.endswith(b"\n"):
+            return line.startswith(b'{"')
         try:
             row = json.loads(line)
         except (ValueError, RecursionError):
@@ -164,7 +167,7 @@ def _is_own_manifest(path: Path) -> bool:
             isinstance(row, dict) and ROW_FIELDS <= row.keys() and row["status"] in ("ok", "failed")
         ):
             return False
-    return bool(complete) or not last.strip()
+    return True
 
 
 def is_run_file(path: Path, directory: Path) -> bool:
