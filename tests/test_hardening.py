@@ -114,14 +114,16 @@ def test_2_files_the_tool_did_not_write_are_refused_unless_overwriting(
 
 
 def test_2_own_files_of_a_release_before_the_marker_are_recognised(tmp_path):
-    dispatch.run(dispatch.faces_from_array(bb.synthetic_faces(2)), tmp_path, progress=False)
+    none = OutputOptions(outputs=())
+    faces = bb.synthetic_faces(2)
+    dispatch.run(dispatch.faces_from_array(faces), tmp_path, options=none, progress=False)
     config = json.loads((tmp_path / "config.json").read_text())
     del config["format"]
     (tmp_path / "config.json").write_text(json.dumps(config))
     with open(tmp_path / "manifest.jsonl", "a") as cut:
         cut.write('{"reason": null, "rmse"')  # a killed run's last line
     assert folder.foreign_files(tmp_path) == []
-    again = dispatch.run(dispatch.faces_from_array(bb.synthetic_faces(2)), tmp_path, progress=False)
+    again = dispatch.run(dispatch.faces_from_array(faces), tmp_path, options=none, progress=False)
     assert again.skipped == 2
 
 
@@ -184,14 +186,14 @@ def test_4_a_full_disk_while_config_json_is_written_exits_3(tmp_path, small_disk
     assert not (out / "config.json").exists() and not list(out.glob(".*.partial"))
 
 
-@pytest.mark.parametrize("outputs, count", [("none", 400), ("exr", 150)])
+@pytest.mark.parametrize("outputs, count", [("none", 250), ("exr", 150)])
 def test_4_a_full_disk_mid_run_exits_3_with_a_consistent_manifest(
     tmp_path, small_disk, outputs, count
 ):
     source = tmp_path / "many.npy"
     np.save(source, bb.synthetic_faces(count, seed=5))
     out = small_disk / "out"
-    filler = fill(small_disk, 48 << 10)  # ~100 rows, or a few dozen EXRs
+    filler = fill(small_disk, 32 << 10)  # ~70 rows, or a few EXRs
     args = [str(source), "-o", str(out), "--outputs", outputs, "--grid", "48", "-q"]
     done = fit_cli(*args, "--chunk", "16", "--pool", "thread")
     assert_clean_error(done, 3, "disk full while writing", "run the same command again")
@@ -391,7 +393,9 @@ def test_8_ids_of_235_to_255_characters_work(tmp_path):
 def test_8_duplicate_ids_name_the_id_and_both_places(tmp_path, real_face):
     np.save(tmp_path / "a.npy", real_face)
     np.savez(tmp_path / "b.npz", landmarks=np.stack([real_face * 1.1] * 2), ids=["x", "a"])
-    done = fit_cli(str(tmp_path / "a.npy"), str(tmp_path / "b.npz"), "-o", str(tmp_path / "o"))
+    done = fit_cli(
+        str(tmp_path / "a.npy"), str(tmp_path / "b.npz"), "-o", str(tmp_path / "o"), *SMALL
+    )
     rows = {row["id"]: row for row in rows_of(tmp_path / "o")}
     reason = rows["a (duplicate)"]["reason"]
     assert "duplicate face id 'a'" in reason and "a.npy and " in reason, reason
