@@ -284,7 +284,7 @@ def test_5_bad_files_become_their_failed_rows(tmp_path, real_face):
         "overflow": "OverflowError",
         "huge": "uncompressed, over the limit",
         "big_text": "of .json text is over the",
-        "big_zip": "uncompressed, over the limit of 0.0 MiB (--max-input-bytes)",
+        "big_zip": "uncompressed, over the limit of 6,000 bytes (--max-input-bytes)",
     }
     for name, problem in expected.items():
         assert rows[name]["status"] == "failed" and problem in rows[name]["reason"], rows[name]
