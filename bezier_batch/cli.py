@@ -22,27 +22,31 @@ from .dispatch import (
 from .extract import ExtractionUnavailable, FaceMesh, expand_images, extract
 from .io import exr, mesh
 from .io import landmarks as landmark_io
-from .io.outputs import OUTPUTS, OutputOptions
+from .io.outputs import CONTACT_SHEET_LIMIT, DEFAULT_OUTPUTS, OUTPUTS, OutputOptions
+from .io.report import write_report
 from .params import sample_faces
 from .synth import write_synthetic
 from .writers import POOLS
 
 DESCRIPTION = """\
 Fit piecewise Bezier surfaces to MediaPipe Face Mesh landmarks (468 per face) and write depth or
-UV displacement maps (OpenEXR), meshes with their net lines (GLB/PLY/OBJ), previews (PNG) and a
-manifest of per-face metrics (manifest.jsonl).
+UV displacement maps (OpenEXR), meshes with their net lines (GLB/PLY/OBJ), previews (PNG), a
+manifest of per-face metrics (manifest.jsonl) and a report of the batch (report.html).
 
 Start here:
   bezier-batch demo                     fit the bundled faces into ./bezier-batch-demo
   bezier-batch fit faces.npy -o out     fit your own landmarks (.npy/.npz/.csv/.json/.parquet)
   bezier-batch landmarks photos/ -o faces.npz
                                         find the landmarks in photographs (mediapipe extra)
+  bezier-batch report out               remake out/report.html from its manifest
   bezier-batch info                     versions, backends and devices on this machine
 """
 
 FIT_EPILOG = """\
 examples:
-  bezier-batch fit face.npy -o out                       depth map, mesh and preview
+  bezier-batch fit faces.npy -o out                      depth maps (EXR) and the manifest
+  bezier-batch fit face.npy -o out --outputs exr,mesh,preview
+                                                         and meshes and previews (PNG)
   bezier-batch fit faces/ -o out --param canonical       UV displacement maps (same pixel =
                                                          same facial location on every face)
   bezier-batch fit batch.npz -o out --outputs none       metrics only (manifest.jsonl)
@@ -52,7 +56,8 @@ examples:
 Each face gets one manifest row (id, status ok/failed, reason, rmse, max_error, files). Bad faces
 are recorded as failed and the others still finish; the exit code is 1 only with --strict or
 when every face failed. Re-running the same command skips faces already done (--overwrite redoes
-them). config.json beside the outputs records the effective configuration.
+them). config.json beside the outputs records the effective configuration; report.html shows
+the counts, the error distribution, the worst faces, the failures by reason and the throughput.
 """
 
 LANDMARKS_DESCRIPTION = """\
@@ -149,9 +154,10 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     out = parser.add_argument_group("outputs")
     out.add_argument(
         "--outputs",
-        default=",".join(OUTPUTS),
+        default=",".join(DEFAULT_OUTPUTS),
         metavar="LIST",
-        help="comma list of exr, mesh, preview, or none (default all three)",
+        help=f"comma list of {', '.join(OUTPUTS)}, or none (default: exr, the maps; previews "
+        f"take about 0.1 s a face, the contact sheet shows the first {CONTACT_SHEET_LIMIT})",
     )
     out.add_argument(
         "--grid",
@@ -270,9 +276,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--backend", default="numpy", help="backend to fit with (default numpy)")
 
+    report = commands.add_parser(
+        "report",
+        help="remake a folder's report.html from its manifest",
+        description="Write OUT/report.html again from OUT/manifest.jsonl and OUT/config.json "
+        "(fit writes it at the end of every run): one self-contained page with the counts (ok, "
+        "failed, skipped), the RMSE distribution, the worst faces with thumbnails, the failures "
+        "grouped by reason, the throughput over time and the configuration.",
+    )
+    report.add_argument("output", type=Path, metavar="OUT", help="a folder that fit wrote into")
+
     fit = commands.add_parser(
         "fit",
-        help="fit landmark files and write maps, meshes, previews",
+        help="fit landmark files and write maps (meshes, previews when asked)",
         description="Fit landmark files in MediaPipe's normalised image coordinates: "
         ".npy/.npz arrays of shape (L, 3) or (F, L, 3) (an .npz may hold 'ids'), CSV (a row "
         "per face: id, x0, y0, z0, x1, ...; or id, index, x, y, z), JSON (a list of faces, "
@@ -350,6 +366,9 @@ def main(argv: list[str] | None = None) -> int:
             return _landmarks(args)
         if args.command == "synth":
             return _synth(args)
+        if args.command == "report":
+            print(f"wrote {write_report(args.output)}")
+            return 0
         return _info()
     except (ConfigError, backends.BackendUnavailable, ExtractionUnavailable) as exc:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
@@ -455,7 +474,9 @@ def _landmarks(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     faces = sample_faces()
-    options = OutputOptions(channels="all", mesh_format=mesh.FORMATS)
+    options = OutputOptions(
+        outputs=("exr", "mesh", "preview"), channels="all", mesh_format=mesh.FORMATS
+    )
     summary = run(
         faces_from_array(list(faces.values()), list(faces)),
         args.output,
@@ -501,7 +522,7 @@ def _report(summary: Summary, quiet: bool) -> None:
     print(
         f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}; "
         f"{rate:.1f} faces/s on {', '.join(summary.backends)}, {summary.writers} writers); "
-        f"see {summary.directory / 'manifest.jsonl'}"
+        f"see {summary.directory / 'manifest.jsonl'} and {summary.directory / 'report.html'}"
     )
 
 

@@ -47,6 +47,7 @@ from .io.exr import VECTORS
 from .io.landmarks import LandmarkFileError, expand, image_paths, read
 from .io.outputs import OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
+from .io.report import write_report
 from .params import face_problems
 from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
@@ -261,7 +262,8 @@ def run(
 ) -> Summary:
     """Fit, evaluate and write every face into ``directory``; returns the run's Summary.
 
-    Writes ``config.json`` (the effective configuration) and ``manifest.jsonl``. ``writers``
+    Writes ``config.json`` (the effective configuration), ``manifest.jsonl`` and, at the end,
+    ``report.html`` (``io.report``). ``writers``
     processes (``pool="process"``) or threads (``"thread"``) encode files (default: the CPU
     count; ``"auto"``: processes above ``writers.THREADS_UP_TO_CORES`` cores, else threads).
     ``writer`` is the per-face output function (benchmarks and tests swap it; with processes
@@ -302,7 +304,9 @@ def run(
             bar.update(summary)
     bar.close(summary)
     if "preview" in options.outputs:
-        write_contact_sheet(directory, manifest.latest(directory).values())
+        write_contact_sheet(directory, manifest.stream(directory))
+    if pipeline.disk_full is None:
+        write_report(directory)
     summary.seconds = time.perf_counter() - started
     if pipeline.disk_full is not None:
         raise pipeline.disk_full
@@ -633,6 +637,7 @@ def _prepare_directory(
         "outputs": options.to_dict(),
         "grid_convention": "row i, column j: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
         "frame": "x right, y up, z toward the camera; centred on the landmarks' centroid",
+        "started": round(time.time(), 3),  # unix time; rows of earlier runs have an earlier "t"
     }
     finished = {} if overwrite else _finished_rows(directory)
     previous = directory / "config.json"

@@ -1,13 +1,16 @@
 """The manifest: ``manifest.jsonl``, one JSON object per face, appended and flushed per face.
 
 Each row holds at least ``id``, ``status`` (``ok`` or ``failed``), ``reason`` (null when ok),
-``rmse``, ``max_error`` and ``files`` (paths relative to the manifest's directory).
+``rmse``, ``max_error``, ``files`` (paths relative to the manifest's directory) and ``t``: when
+the face finished (unix time, seconds).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 NAME = "manifest.jsonl"
@@ -18,8 +21,10 @@ def _finite(value):
 
 
 def line(row: dict) -> str:
-    """A row as the manifest's JSON line (missing fields null, non-finite numbers null)."""
+    """A row as the manifest's JSON line (missing fields null, non-finite numbers null, ``t``
+    now unless given)."""
     row = {"reason": None, "rmse": None, "max_error": None, "files": [], **row}
+    row.setdefault("t", round(time.time(), 3))
     return json.dumps({k: _finite(v) for k, v in row.items()}) + "\n"
 
 
@@ -67,3 +72,19 @@ def read(directory: str | Path) -> list[dict]:
 def latest(directory: str | Path) -> dict[str, dict]:
     """id -> the last row written for it."""
     return {row["id"]: row for row in read(directory) if "id" in row}
+
+
+def stream(directory: str | Path) -> Iterator[dict]:
+    """Rows of a manifest in order, one line at a time (memory stays flat however long it is);
+    lines that are not a JSON object (cut off by an interrupted run) are skipped."""
+    path = Path(directory) / NAME
+    if not path.exists():
+        return
+    with open(path, encoding="utf-8", errors="replace") as lines:
+        for text in lines:
+            try:
+                row = json.loads(text)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(row, dict):
+                yield row

@@ -8,7 +8,6 @@ the batch is done, calls ``write_contact_sheet`` with the manifest's rows.
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,14 +18,16 @@ from ..config import ConfigError, GridSpec, parse_channels
 from . import exr, mesh, preview
 
 OUTPUTS = ("exr", "mesh", "preview")
+DEFAULT_OUTPUTS = ("exr",)  # a dataset's maps; meshes and previews when asked
 PREVIEW_GRID = GridSpec(160)
 CONTACT_SHEET = "contact_sheet.png"
-CONTACT_SHEET_LIMIT = 100
+CONTACT_SHEET_LIMIT = 64
 
 
 @dataclass(frozen=True)
 class OutputOptions:
-    """What to write for each face: ``outputs`` among exr, mesh, preview (empty: metrics only).
+    """What to write for each face: ``outputs`` among exr, mesh, preview (default exr; empty:
+    metrics only).
 
     ``channels``: EXR maps (depth, mask, normal, position); ``layout``, ``dtype``,
     ``compression``: see ``io.exr``; ``data_window``: ``full`` or ``mask`` (store only the
@@ -34,7 +35,7 @@ class OutputOptions:
     list).
     """
 
-    outputs: tuple[str, ...] = OUTPUTS
+    outputs: tuple[str, ...] = DEFAULT_OUTPUTS
     grid: GridSpec = field(default_factory=lambda: GridSpec(256))
     channels: tuple[str, ...] = ("depth", "mask")
     dtype: str = "half"
@@ -149,20 +150,20 @@ def write_face(directory: Path, face: FaceOutput, options: OutputOptions) -> lis
 def write_contact_sheet(
     directory: Path, rows: Iterable[dict], limit: int = CONTACT_SHEET_LIMIT
 ) -> str | None:
-    """Tile the previews of the ``ok`` rows (manifest rows, in order) into ``contact_sheet.png``
-    in ``directory``, the first ``limit`` that exist; returns its name, or None when there is
-    no preview (an old sheet, if any, is left alone)."""
-    names = [
-        name
-        for row in rows
-        if row.get("status") == "ok"
-        for name in row.get("files", [])
-        if name.endswith(".png")
-    ]
-    existing = (directory / name for name in names if (directory / name).exists())
-    shown = list(itertools.islice(existing, limit))
+    """Tile the previews of the ``ok`` rows (manifest rows, in order, streamed) into
+    ``contact_sheet.png`` in ``directory``, the first ``limit`` that exist; returns its name, or
+    None when there is no preview (an old sheet, if any, is left alone)."""
+    shown, previews = [], 0
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        for name in row.get("files", []):
+            if name.endswith(".png"):
+                previews += 1
+                if len(shown) < limit and (directory / name).exists():
+                    shown.append(directory / name)
     if not shown:
         return None
-    title = f"{len(shown)} of {len(names)} faces" if len(shown) < len(names) else None
+    title = f"{len(shown)} of {previews} faces" if len(shown) < previews else None
     preview.contact_sheet(shown, directory / CONTACT_SHEET, title=title)
     return CONTACT_SHEET
