@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
+import warnings
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -248,7 +250,12 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "default auto: processes on machines of more than 4 cores",
     )
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
-    run_group.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    run_group.add_argument(
+        "--quiet",
+        "-q",
+        action="store_true",
+        help="no progress bar or warnings: failures and the summary line only",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -383,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _fit(args: argparse.Namespace) -> int:
+    if args.quiet:
+        _silence_warnings()
     config = FitConfig(
         patches=args.patches,
         overlap=args.overlap,
@@ -431,6 +440,13 @@ def _fit(args: argparse.Namespace) -> int:
         return 1
     every_new_failed = summary.failed > 0 and summary.ok == 0 and summary.skipped == 0
     return 1 if every_new_failed or (args.strict and summary.failed) else 0
+
+
+def _silence_warnings() -> None:
+    """--quiet: no Python warnings (NumPy's overflow on extreme landmarks, trimesh's, ...) here
+    or in the writer processes this run starts; the manifest records what failed."""
+    warnings.simplefilter("ignore")
+    os.environ["PYTHONWARNINGS"] = "ignore"
 
 
 def _landmarks(args: argparse.Namespace) -> int:

@@ -81,9 +81,10 @@ def _config(directory: Path) -> dict:
 
 def _number(value) -> float | None:
     """A finite JSON number as a float, else None."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
-    value = float(value)
+    if type(value) is not float:  # exact types: a bool is no number here
+        if type(value) is not int:
+            return None
+        value = float(value)
     return value if math.isfinite(value) else None
 
 
@@ -201,15 +202,17 @@ class _Tally:
         share = _number(row.get("rmse_rel"))
         if share is not None and share >= 0:
             self.errors.add(share)
-            keep = {k: row.get(k) for k in ("id", "rmse", "max_error", "files")}
-            entry = (share, self.rows, {**keep, "rmse_rel": share})
-            if len(self.worst) < WORST:
-                heapq.heappush(self.worst, entry)
-            elif share > self.worst[0][0]:
-                heapq.heapreplace(self.worst, entry)
-        held, extent = _number(row.get(HELD_OUT)), _number(row.get("extent"))
-        if held is not None and held >= 0 and extent:
-            self.held_out.add(held / extent)
+            if len(self.worst) < WORST or share > self.worst[0][0]:
+                keep = {k: row.get(k) for k in ("id", "rmse", "max_error", "files")}
+                entry = (share, self.rows, {**keep, "rmse_rel": share})
+                if len(self.worst) < WORST:
+                    heapq.heappush(self.worst, entry)
+                else:
+                    heapq.heapreplace(self.worst, entry)
+        if HELD_OUT in row:
+            held, extent = _number(row[HELD_OUT]), _number(row.get("extent"))
+            if held is not None and held >= 0 and extent:
+                self.held_out.add(held / extent)
 
     def _group(self, row: dict) -> None:
         reason = str(row.get("reason") or "no reason given")
@@ -535,7 +538,7 @@ def _thumbnail(directory: Path, files: list[str]) -> bytes | None:
     PNG scaled down; None when it has neither (or they cannot be read)."""
     from PIL import Image
 
-    for name in (f for f in files if f.endswith(".exr")):
+    for name in (f for f in files if f.endswith(".exr") and (directory / f).is_file()):
         try:
             channels, _ = exr.read(directory / name)
         except Exception:  # noqa: BLE001 (any unreadable file: try the next)
