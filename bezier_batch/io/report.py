@@ -20,6 +20,7 @@ The page shows:
 from __future__ import annotations
 
 import base64
+import copy
 import heapq
 import html
 import io
@@ -45,6 +46,7 @@ SHOWN_BARS = 40
 MAX_GROUPS = 50
 EXAMPLES = 5
 MAX_TIME_BINS = 120
+FACES_PER_BAR = 10  # the throughput chart merges bins until its bars hold this many on average
 THUMBNAIL = 160  # pixels, the longer side
 HELD_OUT = "holdout_rmse"  # a row's held-out RMSE, when its producer measured one
 OTHER = "(other reasons)"
@@ -140,28 +142,31 @@ class _Histogram:
 
 
 class _Times:
-    """Counts of timestamps in bins of ``width`` seconds from ``origin``; the width doubles
-    whenever more than MAX_TIME_BINS bins would be needed."""
+    """Counts of timestamps in bins of ``width`` seconds from ``origin`` (the first timestamp
+    when None), 1 ms at first; the width doubles whenever more than MAX_TIME_BINS bins would be
+    needed from the origin (or the earliest timestamp) to the latest one."""
 
     def __init__(self, origin: float | None):
-        self.origin, self.width = origin, 1.0
+        self.origin, self.width = origin, 0.001
         self.counts: dict[int, int] = {}
-        self.first = self.last = None
+        self.first = self.last = origin
 
     def add(self, t: float) -> None:
         if self.origin is None:
-            self.origin = t
-        if self.first is None:
-            self.first = self.last = t
+            self.origin = self.first = self.last = t
         self.first, self.last = min(self.first, t), max(self.last, t)
         while (self.last - self.first) / self.width >= MAX_TIME_BINS - 1:
-            self.width *= 2
-            merged: dict[int, int] = {}
-            for k, n in self.counts.items():
-                merged[k // 2] = merged.get(k // 2, 0) + n
-            self.counts = merged
+            self.merge()
         key = math.floor((t - self.origin) / self.width)
         self.counts[key] = self.counts.get(key, 0) + 1
+
+    def merge(self) -> None:
+        """Double the bins' width."""
+        self.width *= 2
+        merged: dict[int, int] = {}
+        for k, n in self.counts.items():
+            merged[k // 2] = merged.get(k // 2, 0) + n
+        self.counts = merged
 
 
 class _Tally:
@@ -195,8 +200,7 @@ class _Tally:
         """The latest run's start (unix time: config.json's, else its first finish), its
         seconds up to the last finish and its faces finished (needs a timed row)."""
         times = self.times
-        start = self.started if self.started is not None else times.first
-        return start, max(times.last - start, 0.0), sum(times.counts.values())
+        return times.first, max(times.last - times.first, 0.0), sum(times.counts.values())
 
     def _measure(self, row: dict) -> None:
         share = _number(row.get("rmse_rel"))
@@ -328,12 +332,12 @@ def _page(directory: Path, config: dict, tally: _Tally) -> str:
 
 
 def _run_line(tally: _Tally) -> str:
-    if tally.times.last is None:
+    if not tally.times.counts:
         return '<p class="muted">No row of the latest run carries a finish time.</p>'
     start, seconds, finished = tally.latest_run()
-    rate = f" (<b>{finished / seconds:,.3g}</b> faces/s)" if seconds > 0 else ""
+    rate = f" (<b>{_amount(finished / seconds)}</b> faces/s)" if seconds > 0 else ""
     return (
-        f'<p class="run">Latest run: <b>{finished:,}</b> faces finished in '
+        f'<p class="run">Latest run: <b>{finished:,}</b> faces finished (ok or failed) in '
         f"<b>{_duration(seconds)}</b>{rate}; started "
         f"{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime(start))}.</p>"
     )
@@ -384,7 +388,7 @@ def _errors_section(tally: _Tally) -> str:
 
 def _histogram_svg(series: list[tuple[str, _Histogram, str]]) -> str:
     """Bars of each histogram on one log-scaled axis of the share (%)."""
-    width, height, left, right, top, bottom = 1040, 280, 64, 20, 14, 46
+    width, height, left, right, top, bottom = 1040, 280, 78, 20, 14, 46
     low = min(h.edge(int(np.flatnonzero(h.counts)[0])) for _, h, _ in series)
     high = max(h.edge(int(np.flatnonzero(h.counts)[-1]) + 1) for _, h, _ in series)
     low, high = math.log10(low), math.log10(high)
@@ -426,7 +430,7 @@ def _histogram_svg(series: list[tuple[str, _Histogram, str]]) -> str:
             "middle",
         )
     )
-    svg.append(_text(14, (top + height - bottom) / 2, "faces", "middle", rotate=True))
+    svg.append(_text(16, (top + height - bottom) / 2, "faces", "middle", rotate=True))
     svg.append("</svg>")
     return "".join(svg)
 
@@ -444,17 +448,28 @@ def _log_ticks(low: float, high: float) -> list[float]:
 
 
 def _throughput_section(tally: _Tally) -> str:
+    """Faces finished per second in bins over the latest run (the last bin's over the part of
+    it that the run lasted, merged into the one before when that is short), with the mean rate
+    dashed."""
     times = tally.times
     if not times.counts:
         return '<p class="muted">No face finished in the latest run.</p>'
-    width, height, left, right, top, bottom = 1040, 240, 64, 20, 14, 46
-    first = 0 if tally.started is not None else min(times.counts)  # from the run's start
-    keys = range(min(first, min(times.counts)), max(times.counts) + 1)
-    rates = [times.counts.get(k, 0) / times.width for k in keys]
-    start, end = keys[0] * times.width, (keys[-1] + 1) * times.width
+    times = copy.deepcopy(times)
+    while len(times.counts) > 1 and sum(times.counts.values()) / len(times.counts) < FACES_PER_BAR:
+        times.merge()
+    width, height, left, right, top, bottom = 1040, 240, 78, 20, 14, 46
+    keys = range(min(0, min(times.counts)), max(times.counts) + 1)  # from the origin
+    start, end = keys[0] * times.width, times.last - times.origin
+    spans = [[k * times.width, (k + 1) * times.width, times.counts.get(k, 0)] for k in keys]
+    spans[-1][1] = max(end, spans[-1][0] + 1e-9)  # the run ended inside its last bin
+    if len(spans) > 1 and spans[-1][1] - spans[-1][0] < times.width / 4:  # too short
+        _, stop, count = spans.pop()
+        spans[-1][1], spans[-1][2] = stop, spans[-1][2] + count
+    bars = [(a, b, count / (b - a)) for a, b, count in spans]
+    end = bars[-1][1]
     _, seconds, finished = tally.latest_run()
     mean = finished / seconds if seconds > 0 else None
-    peak = max(max(rates), mean or 0)
+    peak = 1.12 * max(max(rate for *_, rate in bars), mean or 0)  # room for the mean's label
 
     def x(seconds: float) -> float:
         return left + (seconds - start) / max(end - start, 1e-9) * (width - left - right)
@@ -465,38 +480,35 @@ def _throughput_section(tally: _Tally) -> str:
     svg = [_svg_open(width, height, "faces finished per second over the latest run")]
     for tick in round_ticks(0, peak, 4):
         svg.append(_hline(left, width - right, y(tick)))
-        svg.append(_text(left - 8, y(tick) + 4, f"{tick:,.3g}", "end"))
-    points = [f"{x(start):.1f},{y(0):.1f}"]
-    for k, rate in zip(keys, rates, strict=True):
-        a, b = k * times.width, (k + 1) * times.width
-        points += [f"{x(a):.1f},{y(rate):.1f}", f"{x(b):.1f},{y(rate):.1f}"]
-    points.append(f"{x(end):.1f},{y(0):.1f}")
+        svg.append(_text(left - 8, y(tick) + 4, _amount(tick), "end"))
+    points = [(start, 0.0)] + [p for a, b, rate in bars for p in ((a, rate), (b, rate))]
+    points.append((end, 0.0))
     svg.append(
-        f'<polygon points="{" ".join(points)}" fill="#2da44e" fill-opacity="0.25" '
-        'stroke="#2da44e" stroke-width="1.5"/>'
+        '<polygon points="'
+        + " ".join(f"{x(a):.1f},{y(r):.1f}" for a, r in points)
+        + '" fill="#2da44e" fill-opacity="0.25" stroke="#2da44e" stroke-width="1.5"/>'
     )
     if mean is not None:
         svg.append(
             f'<line x1="{left}" x2="{width - right}" y1="{y(mean):.1f}" y2="{y(mean):.1f}" '
             'stroke="#1f2328" stroke-dasharray="5 4"/>'
         )
-        svg.append(_text(width - right - 4, y(mean) - 6, f"mean {mean:,.3g} faces/s", "end"))
+        svg.append(_text(width - right - 4, y(mean) - 6, f"mean {_amount(mean)} faces/s", "end"))
     svg.append(_hline(left, width - right, y(0), "#57606a"))
     for tick in round_ticks(start, end, 8):
         svg.append(_text(x(tick), y(0) + 19, f"{tick:,.4g}", "middle"))
-    svg.append(
-        _text(
-            (left + width - right) / 2,
-            height - 4,
-            f"seconds since the run started (bins of {times.width:g} s)"
-            if tally.started is not None
-            else f"seconds since the first face finished (bins of {times.width:g} s)",
-            "middle",
-        )
-    )
-    svg.append(_text(14, (top + height - bottom) / 2, "faces/s", "middle", rotate=True))
+    since = "the run started" if tally.started is not None else "the first face finished"
+    label = f"seconds since {since} (bins of {times.width:.3g} s)"
+    svg.append(_text((left + width - right) / 2, height - 4, label, "middle"))
+    svg.append(_text(16, (top + height - bottom) / 2, "faces/s", "middle", rotate=True))
     svg.append("</svg>")
     return f'<div class="panel">{"".join(svg)}</div>'
+
+
+def _amount(value: float) -> str:
+    """A rate or count for a label: whole above 100 (with thousands separators), else 3
+    significant digits."""
+    return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3g}"
 
 
 def _worst_section(directory: Path, tally: _Tally) -> str:
