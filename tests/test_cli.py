@@ -45,6 +45,8 @@ def test_demo_writes_every_output(demo_dir):
         for name in row["files"]:
             assert (demo_dir / name).stat().st_size > 0
         assert {f"{row['id']}.exr", f"{row['id']}.glb", f"{row['id']}.png"} <= set(row["files"])
+    assert (demo_dir / "contact_sheet.png").exists()  # the demo shows everything
+    assert 'id="count-ok">2<' in (demo_dir / "report.html").read_text()
     config = json.loads((demo_dir / "config.json").read_text())
     assert config["fit"] == bb.FitConfig().to_dict()
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import io
+import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -42,7 +43,9 @@ BLUE, RED, CYAN, GREY = (31, 119, 180), (214, 39, 40), (23, 190, 207), (200, 200
 #: the 12 edges of a box whose corner c has axis a at its high end when bit a of c is set
 BOX_EDGES = [(a, a | 1 << axis) for a in range(8) for axis in range(3) if not a >> axis & 1]
 MAX_SQUARE = 10  # pixels: the widest square a surface sample is drawn as
-PNG_LEVEL = 1  # zlib level: level 6 took longer than the drawing and saved a fifth of the bytes
+#: zlib level and strategy: level 6 took longer than the drawing and saved a fifth of the bytes;
+#: run-length matches (Z_RLE) a quarter faster than the default strategy, as small
+PNG_ZLIB = {"compress_level": 1, "compress_type": zlib.Z_RLE}
 
 
 @dataclass(frozen=True)
@@ -119,7 +122,7 @@ def render(
                 (sheet.width / 2, 22), title, fill="black", font=_font(17), anchor="mm"
             )
     buffer = io.BytesIO()
-    sheet.save(buffer, format="PNG", compress_level=PNG_LEVEL)
+    sheet.save(buffer, format="PNG", **PNG_ZLIB)
     return buffer.getvalue()
 
 
@@ -429,7 +432,7 @@ def _polyline(draw, xy: np.ndarray, keep: np.ndarray, colour) -> None:
     edges = np.flatnonzero(np.diff(np.concatenate([[False], keep, [False]]).astype(np.int8)))
     for start, stop in zip(edges[::2], edges[1::2], strict=True):
         if stop - start > 1:
-            draw.line([tuple(p) for p in xy[start:stop]], fill=colour, width=1)
+            draw.line(xy[start:stop].ravel().tolist(), fill=colour, width=1)
 
 
 def _dots(draw, xy: np.ndarray, colours, radius: float) -> None:
