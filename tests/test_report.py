@@ -135,22 +135,15 @@ def batch(tmp_path_factory):
     (inputs / "bad.csv").write_text("id,x0,y0,z0\nq,1,oops,3\n")
     np.save(inputs / "short.npy", faces[0, :400])
     out = root / "out"
-    first = dispatch.run(
-        dispatch.faces_from_files([inputs]),
-        out,
-        options=OutputOptions(grid=bb.GridSpec(24)),
-        progress=False,
-        pool="thread",
-    )
+
+    def fit() -> dispatch.Summary:
+        faces = dispatch.faces_from_files([inputs])
+        options = OutputOptions(grid=bb.GridSpec(24))  # the default outputs: EXR maps
+        return dispatch.run(faces, out, options=options, progress=False, pool="thread")
+
+    first = fit()
     np.save(inputs / "more.npy", faces[6:])
-    second = dispatch.run(
-        dispatch.faces_from_files([inputs]),
-        out,
-        options=OutputOptions(grid=bb.GridSpec(24)),
-        progress=False,
-        pool="thread",
-    )
-    return out, first, second
+    return out, first, fit()
 
 
 def test_the_report_counts_groups_and_shows_the_worst_faces(batch):

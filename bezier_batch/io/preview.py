@@ -196,7 +196,9 @@ def contact_sheet(
         with Image.open(path) as image:
             scale = tile_width / image.width
             size = (tile_width, max(1, round(image.height * scale)))
-            thumbs.append((Path(path).stem, image.convert("RGB").resize(size, Image.LANCZOS)))
+            thumbs.append(
+                (Path(path).stem, image.convert("RGB").resize(size, Image.LANCZOS, reducing_gap=2))
+            )
     columns = columns or int(np.ceil(np.sqrt(len(thumbs))))
     rows = int(np.ceil(len(thumbs) / columns))
     label, top = 18, (28 if title else 0)
@@ -210,7 +212,7 @@ def contact_sheet(
         sheet.paste(thumb, (x, y))
         draw.text((x + 4, y + thumb.height + 2), name, fill="black")
     buffer = io.BytesIO()
-    sheet.save(buffer, format="PNG")
+    sheet.save(buffer, format="PNG", **PNG_ZLIB)
     write_bytes(out_path, buffer.getvalue())
     return Path(out_path)
 
