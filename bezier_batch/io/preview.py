@@ -384,7 +384,7 @@ def _splat(canvas, screen: np.ndarray, inside: np.ndarray, colours: np.ndarray) 
     (the canvas's height, width; -inf where nothing was drawn)."""
     from PIL import Image
 
-    sizes = np.ceil(_reach(screen[..., :2]) + 1).clip(1, MAX_SQUARE)[inside].astype(np.intp)
+    sizes = (np.floor(_reach(screen[..., :2])) + 1).clip(1, MAX_SQUARE)[inside].astype(np.intp)
     points = screen[inside]
     corner = np.rint(points[:, :2]).astype(np.intp) - (sizes[:, None] - 1) // 2
     fits = (corner >= 0).all(axis=1) & (corner[:, 0] + sizes <= canvas.width)
@@ -408,8 +408,8 @@ def _splat(canvas, screen: np.ndarray, inside: np.ndarray, colours: np.ndarray) 
 
 def _reach(xy: np.ndarray) -> np.ndarray:
     """(H, W): the largest Chebyshev distance in pixels from each sample of ``xy`` (H, W, 2) to
-    its 8 grid neighbours (NaN neighbours ignored; 0 with none): a square that wide, centred
-    on each sample, leaves no gap inside a grid cell."""
+    its 8 grid neighbours (NaN neighbours ignored; 0 with none). Rounded to pixels, neighbours
+    lie at most floor(reach) + 1 apart: squares that wide leave no gap inside a grid cell."""
     reach = np.zeros(xy.shape[:2])
     for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
         a = xy[: xy.shape[0] - dy, max(0, -dx) : xy.shape[1] - max(0, dx)]
