@@ -8,8 +8,9 @@ pipeline writing previews end to end.
   ``--baseline`` (default de7d76c: matplotlib's 3-D axes), loaded from git when git and that
   revision are there; ``--baseline none`` skips it;
 - ``pipeline``: ``dispatch.run`` with outputs exr and preview, writer threads
-  (``--writers``), numpy backend: faces/s from the call's start to its end, contact sheet and
-  report included.
+  (``--writers``), numpy backend: faces/s in steady state (between 10% and 90% of the faces
+  finished, what a dataset sees) and over the whole call (start-up, contact sheet and report
+  included).
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ def main() -> None:
             )
         elif args.baseline != "none":
             print(f"baseline  {args.baseline}: not found in git here; skipped")
+        marks: list[tuple[float, int]] = []
         started = time.perf_counter()
         summary = dispatch.run(
             dispatch.faces_from_array(faces),
@@ -97,13 +99,21 @@ def main() -> None:
             backend="numpy",
             writers=args.writers,
             pool="thread",
-            progress=False,
+            progress=lambda s: marks.append((time.perf_counter(), s.total)),
         )
         seconds = time.perf_counter() - started
         print(
             f"pipeline  (exr + preview, {args.writers} writer threads): "
-            f"{summary.ok / seconds:7.2f} faces/s ({summary.ok} faces in {seconds:.1f} s)"
+            f"{steady(marks, summary.total):7.2f} faces/s steady, {summary.ok / seconds:.2f} "
+            f"whole call ({summary.ok} faces in {seconds:.1f} s, contact sheet and report included)"
         )
+
+
+def steady(marks: list[tuple[float, int]], total: int) -> float:
+    """Faces/s between the moments 10% and 90% of ``total`` faces had finished."""
+    low = next(m for m in marks if m[1] >= 0.1 * total)
+    high = next(m for m in marks if m[1] >= 0.9 * total)
+    return (high[1] - low[1]) / max(high[0] - low[0], 1e-9)
 
 
 if __name__ == "__main__":

@@ -75,7 +75,7 @@ class OutputOptions:
         wanted = {
             "exr": (self.grid, self.channels + (("mask",) if needs_mask else ())),
             "mesh": (self.mesh_grid, ("position", "normal", "mask")),
-            "preview": (PREVIEW_GRID, ("position", "normal", "depth", "mask")),
+            "preview": (PREVIEW_GRID, ("position", "depth", "mask")),  # normals from positions
         }
         return {kind: wanted[kind] for kind in self.outputs}
 

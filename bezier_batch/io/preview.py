@@ -88,9 +88,10 @@ def render(
 ) -> bytes:
     """PNG bytes of ``panels`` side by side, (PANEL_PIXELS, n * PANEL_PIXELS) pixels.
 
-    maps: position, normal (H, W, 3), depth, mask (H, W) on one grid; landmarks (L, 3) prepared
-    (centred frame, y up); photo: required by the ``photo`` panel. Samples outside the mask or
-    not finite are left out.
+    maps: position (H, W, 3), depth, mask (H, W) on one grid, and normal (H, W, 3) if known
+    (else the surface panel takes them from the positions' differences); landmarks (L, 3)
+    prepared (centred frame, y up); photo: required by the ``photo`` panel. Samples outside the
+    mask or not finite are left out.
     """
     from PIL import Image, ImageDraw
 
@@ -112,7 +113,8 @@ def render(
             elif panel == "landmarks":
                 _draw_landmarks(canvas, landmarks)
             elif panel == "surface":
-                _draw_surface(canvas, position, maps["normal"], landmarks, net_every)
+                normal = maps["normal"] if "normal" in maps else grid_normals(position)
+                _draw_surface(canvas, position, normal, landmarks, net_every)
             else:
                 depth = np.where(inside, np.asarray(maps["depth"], np.float64), np.nan)
                 _draw_depth(canvas, depth, depth_label)
@@ -351,6 +353,26 @@ def _draw_depth(canvas, depth: np.ndarray, label: str) -> None:
         y = top + (high - tick) / max(high - low, 1e-300) * (side - 1)
         draw.line([(bar + 16, y), (bar + 20, y)], fill="black")
         draw.text((bar + 23, y), f"{tick:.3g}", "black", _font(12), "lm")
+
+
+def grid_normals(position: np.ndarray) -> np.ndarray:
+    """Unit normals (H, W, 3) of a surface sampled on a grid (H, W, 3; NaN outside, row 0 at
+    the top) from its differences: central inside, one-sided at the border and the mask's
+    edge; NaN where a sample has no neighbour across a row or a column."""
+    tangents = []
+    for axis in (0, 1):
+        step = np.diff(position, axis=axis)
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 0)
+        back = np.pad(step, pad, constant_values=np.nan)
+        pad[axis] = (0, 1)
+        ahead = np.pad(step, pad, constant_values=np.nan)
+        tangents.append(
+            np.where(np.isnan(back), ahead, np.where(np.isnan(ahead), back, back + ahead))
+        )
+    normal = np.cross(*tangents)  # down the rows x along the columns: toward the camera
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
 
 
 class _Projection:
