@@ -159,7 +159,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         default=",".join(DEFAULT_OUTPUTS),
         metavar="LIST",
         help=f"comma list of {', '.join(OUTPUTS)}, or none (default: exr, the maps; previews "
-        f"take about 0.1 s a face, the contact sheet shows the first {CONTACT_SHEET_LIMIT})",
+        f"add about 50 ms a face; the contact sheet shows the first {CONTACT_SHEET_LIMIT})",
     )
     out.add_argument(
         "--grid",

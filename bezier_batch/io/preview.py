@@ -10,7 +10,7 @@ Panels, each ``PANEL_PIXELS`` square, side by side in one PNG (``render``):
 - ``depth``: the colour-mapped depth (or UV displacement) map with a colour bar.
 
 The 3-D panels are an orthographic projection from ``VIEW`` rasterised here (a z-buffer of the
-surface's samples, net lines hidden where the surface covers them): about 60 ms a face, where
+surface's samples, net lines hidden where the surface covers them): about 50 ms a face, where
 matplotlib's 3-D axes took over half a second. ``render_mesh`` shades a written mesh file (the
 GLB scene's surface and net lines) and ``contact_sheet`` tiles a batch's previews into one
 picture.
