@@ -62,8 +62,7 @@ def write_report(directory: str | Path) -> Path:
             f"{directory} writes one)"
         )
     config = _config(directory)
-    started = config.get("started")
-    tally = _Tally(started if _number(started) is not None else None)
+    tally = _Tally(_number(config.get("started")))
     for row in manifest.stream(directory):
         tally.add(row)
     page = _page(directory, config, tally)
@@ -318,7 +317,7 @@ def _page(directory: Path, config: dict, tally: _Tally) -> str:
         _errors_section(tally),
         "<h2>Throughput</h2>",
         _throughput_section(tally),
-        f"<h2>The {min(WORST, len(tally.worst))} worst faces</h2>",
+        f"<h2>The {len(tally.worst)} worst faces</h2>" if tally.worst else "<h2>Worst faces</h2>",
         _worst_section(directory, tally),
         "<h2>Failures by reason</h2>",
         _failures_section(tally),
