@@ -1,16 +1,16 @@
 """Previews per second: the renderer alone, beside the renderer of an earlier revision, and the
 pipeline writing previews end to end.
 
-    python bench/bench_preview.py [--faces 100] [--writers 2] [--baseline de7d76c]
+    python bench/bench_preview.py [--faces 100] [--writers 2] [--chunk 16] [--baseline de7d76c]
 
 - ``render``: ``io.preview.write`` of each face in one thread (maps evaluated beforehand);
 - ``baseline``: the same loop with ``bezier_batch/io/preview.py`` as it was at git revision
   ``--baseline`` (default de7d76c: matplotlib's 3-D axes), loaded from git when git and that
   revision are there; ``--baseline none`` skips it;
 - ``pipeline``: ``dispatch.run`` with outputs exr and preview, writer threads
-  (``--writers``), numpy backend: faces/s in steady state (between 10% and 90% of the faces
-  finished, what a dataset sees) and over the whole call (start-up, contact sheet and report
-  included).
+  (``--writers``), chunks of ``--chunk`` faces, numpy backend: faces/s in steady state
+  (between 10% and 90% of the faces finished, what a dataset sees) and over the whole call
+  (start-up, contact sheet and report included).
 """
 
 from __future__ import annotations
@@ -68,6 +68,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--faces", type=int, default=100)
     parser.add_argument("--writers", type=int, default=2)
+    parser.add_argument("--chunk", type=int, default=16, help="faces a chunk: rows flow steadily")
     parser.add_argument("--baseline", default="de7d76c", help="git revision, or none")
     args = parser.parse_args()
     faces = bb.synthetic_faces(args.faces, seed=0)
@@ -97,6 +98,7 @@ def main() -> None:
             folder / "out",
             options=OutputOptions(outputs=("exr", "preview")),
             backend="numpy",
+            chunk=args.chunk,
             writers=args.writers,
             pool="thread",
             progress=lambda s: marks.append((time.perf_counter(), s.total)),
