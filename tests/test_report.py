@@ -1,5 +1,7 @@
 """Dataset defaults, fast previews, the contact sheet's cap and the batch report (report.html),
-the report also rendered by a real headless browser (Debian's chromium)."""
+the report also rendered by a real headless browser (Debian's chromium: skipped without it
+unless BEZIER_BATCH_REQUIRE_CHROMIUM=1 or BEZIER_BATCH_REQUIRE_BACKENDS=1;
+BEZIER_BATCH_KEEP_SCREENSHOT=PATH keeps its screenshot to look at)."""
 
 from __future__ import annotations
 
