@@ -317,7 +317,9 @@ def _page(directory: Path, config: dict, tally: _Tally) -> str:
         _errors_section(tally),
         "<h2>Throughput</h2>",
         _throughput_section(tally),
-        f"<h2>The {len(tally.worst)} worst faces</h2>" if tally.worst else "<h2>Worst faces</h2>",
+        f"<h2>The {len(tally.worst)} worst {_faces(len(tally.worst))}</h2>"
+        if tally.worst
+        else "<h2>Worst faces</h2>",
         _worst_section(directory, tally),
         "<h2>Failures by reason</h2>",
         _failures_section(tally),
@@ -336,15 +338,20 @@ def _run_line(tally: _Tally) -> str:
     start, seconds, finished = tally.latest_run()
     rate = f" (<b>{_amount(finished / seconds)}</b> faces/s)" if seconds > 0 else ""
     return (
-        f'<p class="run">Latest run: <b>{finished:,}</b> faces finished (ok or failed) in '
+        f'<p class="run">Latest run: <b>{finished:,}</b> {_faces(finished)} finished (ok or '
+        "failed) in "
         f"<b>{_duration(seconds)}</b>{rate}; started "
         f"{time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime(start))}.</p>"
     )
 
 
+def _faces(count: int) -> str:
+    return "face" if count == 1 else "faces"
+
+
 def _duration(seconds: float) -> str:
     if seconds < 120:
-        return f"{seconds:.1f} s"
+        return f"{seconds:.3g} s"
     if seconds < 7200:
         return f"{seconds / 60:.1f} min"
     return f"{seconds / 3600:.1f} h"
@@ -453,8 +460,12 @@ def _throughput_section(tally: _Tally) -> str:
     times = tally.times
     if not times.counts:
         return '<p class="muted">No face finished in the latest run.</p>'
-    times = copy.deepcopy(times)
-    while len(times.counts) > 1 and sum(times.counts.values()) / len(times.counts) < FACES_PER_BAR:
+    times, count = copy.deepcopy(times), sum(times.counts.values())
+
+    def bars() -> int:  # from 0, the origin, on
+        return max(times.counts) - min(0, min(times.counts)) + 1
+
+    while bars() > 1 and count / bars() < FACES_PER_BAR:
         times.merge()
     width, height, left, right, top, bottom = 1040, 240, 78, 20, 14, 46
     keys = range(min(0, min(times.counts)), max(times.counts) + 1)  # from the origin
