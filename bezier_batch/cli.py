@@ -7,6 +7,8 @@ import os
 import platform
 import sys
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -283,16 +285,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--backend", default="numpy", help="backend to fit with (default numpy)")
 
-    report = commands.add_parser(
-        "report",
-        help="remake a folder's report.html from its manifest",
-        description="Write OUT/report.html again from OUT/manifest.jsonl and OUT/config.json "
-        "(fit writes it at the end of every run): one self-contained page with the counts (ok, "
-        "failed, skipped), the RMSE distribution, the worst faces with thumbnails, the failures "
-        "grouped by reason, the throughput over time and the configuration.",
-    )
-    report.add_argument("output", type=Path, metavar="OUT", help="a folder that fit wrote into")
-
     fit = commands.add_parser(
         "fit",
         help="fit landmark files and write maps (meshes, previews when asked)",
@@ -358,6 +350,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="face detection threshold in (0, 1] (default 0.5)",
     )
 
+    report = commands.add_parser(
+        "report",
+        help="remake a folder's report.html from its manifest",
+        description="Write OUT/report.html again from OUT/manifest.jsonl and OUT/config.json "
+        "(fit writes it at the end of every run): one self-contained page with the counts (ok, "
+        "failed, skipped), the RMSE distribution, the worst faces with thumbnails, the failures "
+        "grouped by reason, the throughput over time and the configuration.",
+    )
+    report.add_argument("output", type=Path, metavar="OUT", help="a folder that fit wrote into")
+
     commands.add_parser("info", help="versions, backends and devices available here")
     return parser
 
@@ -368,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             return _demo(args)
         if args.command == "fit":
-            return _fit(args)
+            with _warnings_silenced(args.quiet):
+                return _fit(args)
         if args.command == "landmarks":
             return _landmarks(args)
         if args.command == "synth":
@@ -390,8 +393,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _fit(args: argparse.Namespace) -> int:
-    if args.quiet:
-        _silence_warnings()
     config = FitConfig(
         patches=args.patches,
         overlap=args.overlap,
@@ -442,11 +443,25 @@ def _fit(args: argparse.Namespace) -> int:
     return 1 if every_new_failed or (args.strict and summary.failed) else 0
 
 
-def _silence_warnings() -> None:
-    """--quiet: no Python warnings (NumPy's overflow on extreme landmarks, trimesh's, ...) here
-    or in the writer processes this run starts; the manifest records what failed."""
-    warnings.simplefilter("ignore")
+@contextmanager
+def _warnings_silenced(silenced: bool) -> Iterator[None]:
+    """With ``silenced`` (--quiet), no Python warnings (NumPy's overflow on extreme landmarks,
+    trimesh's, ...) while the block runs, here or in writer processes it starts (the manifest
+    records what failed); as before afterwards."""
+    if not silenced:
+        yield
+        return
+    before = os.environ.get("PYTHONWARNINGS")
     os.environ["PYTHONWARNINGS"] = "ignore"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        if before is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = before
 
 
 def _landmarks(args: argparse.Namespace) -> int:
