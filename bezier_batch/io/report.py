@@ -503,7 +503,7 @@ def _throughput_section(tally: _Tally) -> str:
             f'<line x1="{left}" x2="{width - right}" y1="{y(mean):.1f}" y2="{y(mean):.1f}" '
             'stroke="#1f2328" stroke-dasharray="5 4"/>'
         )
-        svg.append(_text(width - right - 4, y(mean) - 6, f"mean {_amount(mean)} faces/s", "end"))
+        svg.append(_text(left + 6, y(mean) - 6, f"mean {_amount(mean)} faces/s", "start"))
     svg.append(_hline(left, width - right, y(0), "#57606a"))
     for tick in round_ticks(start, end, 8):
         svg.append(_text(x(tick), y(0) + 19, f"{tick:,.4g}", "middle"))
