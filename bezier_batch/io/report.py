@@ -442,14 +442,14 @@ def _histogram_svg(series: list[tuple[str, _Histogram, str]]) -> str:
 
 
 def _log_ticks(low: float, high: float) -> list[float]:
-    """Round values in [low, high] for a log axis: 1, 2 and 5 times powers of ten, or evenly
-    spaced ones on an axis too narrow to hold three of those."""
-    ticks = [
-        d * 10.0**power
-        for power in range(math.floor(math.log10(low)), math.ceil(math.log10(high)) + 1)
-        for d in (1, 2, 5)
-        if low <= d * 10.0**power <= high
-    ]
+    """Round values in [low, high] for a log axis: 1, 2 and 5 times powers of ten (powers of
+    ten alone, every few, on a wide axis), or evenly spaced ones on an axis too narrow to hold
+    three of those."""
+    powers = range(math.floor(math.log10(low)), math.ceil(math.log10(high)) + 1)
+    for digits, every in (((1, 2, 5), 1), ((1,), 1), ((1,), 3)):
+        ticks = [d * 10.0**p for p in powers[::every] for d in digits if low <= d * 10.0**p <= high]
+        if len(ticks) <= 9:
+            break
     return ticks if len(ticks) >= 3 else round_ticks(low, high, 6)
 
 
