@@ -27,7 +27,7 @@ from pathlib import Path
 import bezier_batch as bb
 from bezier_batch import dispatch
 from bezier_batch.io import preview
-from bezier_batch.io.outputs import PREVIEW_GRID, OutputOptions
+from bezier_batch.io.outputs import OutputOptions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,11 +73,13 @@ def main() -> None:
     args = parser.parse_args()
     faces = bb.synthetic_faces(args.faces, seed=0)
     result = bb.fit(faces)
-    maps = result.evaluate(PREVIEW_GRID, ("position", "normal", "depth", "mask"))
-    print(f"{args.faces} faces, {os.cpu_count()} cores, preview grid {PREVIEW_GRID.shape}")
+    grid, channels = OutputOptions(outputs=("preview",)).requests()["preview"]
+    maps = result.evaluate(grid, channels + ("normal",))  # the baseline shades by normals
+    print(f"{args.faces} faces, {os.cpu_count()} cores, preview grid {grid.shape}")
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        new, cpu = render_rate(preview, faces, result, maps, folder)
+        ours = {k: v for k, v in maps.items() if k in channels}  # what the pipeline hands it
+        new, cpu = render_rate(preview, faces, result, ours, folder)
         print(
             f"render    (this tree, NumPy + Pillow): {new:7.2f} previews/s, {cpu:5.0f} CPU ms each"
         )
