@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -13,6 +17,8 @@ from ._version import __version__
 from .config import BLENDS, NORMALISES, ConfigError, FitConfig, GridSpec
 from .dispatch import (
     DiskFullError,
+    OutputError,
+    RunInterrupted,
     Summary,
     count_faces,
     faces_from_array,
@@ -24,27 +30,31 @@ from .extract import ExtractionUnavailable, FaceMesh, expand_images, extract
 from .io import exr, mesh
 from .io import landmarks as landmark_io
 from .io import store as store_io
-from .io.outputs import OUTPUTS, STORE, OutputOptions
+from .io.outputs import CONTACT_SHEET_LIMIT, DEFAULT_OUTPUTS, OUTPUTS, STORE, OutputOptions
+from .io.report import write_report
 from .params import sample_faces
 from .synth import write_synthetic
 from .writers import POOLS
 
 DESCRIPTION = """\
 Fit piecewise Bezier surfaces to MediaPipe Face Mesh landmarks (468 per face) and write depth or
-UV displacement maps (OpenEXR), meshes with their net lines (GLB/PLY/OBJ), previews (PNG) and a
-manifest of per-face metrics (manifest.jsonl).
+UV displacement maps (OpenEXR), meshes with their net lines (GLB/PLY/OBJ), previews (PNG), a
+manifest of per-face metrics (manifest.jsonl) and a report of the batch (report.html).
 
 Start here:
   bezier-batch demo                     fit the bundled faces into ./bezier-batch-demo
   bezier-batch fit faces.npy -o out     fit your own landmarks (.npy/.npz/.csv/.json/.parquet)
   bezier-batch landmarks photos/ -o faces.npz
                                         find the landmarks in photographs (mediapipe extra)
+  bezier-batch report out               remake out/report.html from its manifest
   bezier-batch info                     versions, backends and devices on this machine
 """
 
 FIT_EPILOG = """\
 examples:
-  bezier-batch fit face.npy -o out                       depth map, mesh and preview
+  bezier-batch fit faces.npy -o out                      depth maps (EXR) and the manifest
+  bezier-batch fit face.npy -o out --outputs exr,mesh,preview
+                                                         and meshes and previews (PNG)
   bezier-batch fit faces/ -o out --param canonical       UV displacement maps (same pixel =
                                                          same facial location on every face)
   bezier-batch fit batch.npz -o out --outputs none       metrics only (manifest.jsonl)
@@ -56,7 +66,13 @@ examples:
 Each face gets one manifest row (id, status ok/failed, reason, rmse, max_error, files). Bad faces
 are recorded as failed and the others still finish; the exit code is 1 only with --strict or
 when every face failed. Re-running the same command skips faces already done (--overwrite redoes
-them). config.json beside the outputs records the effective configuration.
+them). config.json beside the outputs records the effective configuration; report.html shows
+the counts, the error distribution, the worst faces, the failures by reason and the throughput.
+
+exit codes: 0 done; 1 every face failed (or any, with --strict); 2 a bad option, or an output
+folder that is in use by another run, not writable or holds another tool's files; 3 the disk
+filled or a write failed (free space, run again: it resumes); 130 interrupted by Ctrl-C (run
+again: it resumes).
 """
 
 EXPORT_EPILOG = """\
@@ -94,6 +110,29 @@ def _pair(text: str, what: str) -> tuple[int, int]:
     if len(parts) != 2:
         raise argparse.ArgumentTypeError(f"{what} must look like N or NxM, got {text!r}")
     return parts[0], parts[1]
+
+
+def _at_least_one(text: str, whole: bool = True) -> float:
+    """An argparse type: a whole (or, ``whole=False``, a finite) number >= 1."""
+    kind = "a whole number" if whole else "a finite number"
+    try:
+        value = int(text) if whole else float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {kind} >= 1, got {text!r}") from None
+    if not 1 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be {kind} >= 1, got {text!r}")
+    return value
+
+
+def _gib(text: str) -> float:
+    """An argparse type: a finite size in GiB of at least one byte."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 2**-30 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite size in GiB > 0, got {text!r}")
+    return value
 
 
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
@@ -162,10 +201,11 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     out = parser.add_argument_group("outputs")
     out.add_argument(
         "--outputs",
-        default=",".join(OUTPUTS),
+        default=",".join(DEFAULT_OUTPUTS),
         metavar="LIST",
-        help=f"comma list of exr, mesh, preview, {STORE} (one Zarr v3 store OUT/faces.zarr of "
-        "nets, metrics and maps: docs/stores.md), or none (default exr, mesh, preview)",
+        help=f"comma list of {', '.join(OUTPUTS)}, {STORE} (one Zarr v3 store OUT/faces.zarr of "
+        "nets, metrics and maps: docs/stores.md), or none (default: exr, the maps; previews "
+        f"add about 50 ms a face; the contact sheet shows the first {CONTACT_SHEET_LIMIT})",
     )
     out.add_argument(
         "--grid",
@@ -249,17 +289,28 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "(every CUDA GPU), cpu, or backend names; repeat an item for more workers",
     )
     run_group.add_argument(
-        "--chunk", type=int, default=256, help="most faces per batch (default 256)"
+        "--chunk", type=_at_least_one, default=256, help="most faces per batch (default 256)"
     )
     run_group.add_argument(
         "--memory-budget",
-        type=float,
+        type=_gib,
         default=1.0,
         metavar="GIB",
         help="memory for maps in flight, in GiB; sets the faces per batch (default 1)",
     )
     run_group.add_argument(
-        "--writers", type=int, help="processes (or threads) writing files (default: the CPU count)"
+        "--writers",
+        type=_at_least_one,
+        help="processes (or threads) writing files, >= 1 (default: the CPU count)",
+    )
+    run_group.add_argument(
+        "--max-input-bytes",
+        type=lambda t: int(_at_least_one(t, whole=False)),
+        default=landmark_io.DEFAULT_MAX_BYTES,
+        metavar="N",
+        help="the most one input file may take once loaded: a larger .npz or .parquet "
+        "(uncompressed) becomes that file's failed row (default 4 GiB); .csv and .json are "
+        "read up to 128 MiB (convert larger ones to .npz); .npy files stream at any size",
     )
     run_group.add_argument(
         "--pool",
@@ -271,7 +322,12 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "default auto: processes on machines of more than 4 cores",
     )
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
-    run_group.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    run_group.add_argument(
+        "--quiet",
+        "-q",
+        action="store_true",
+        help="no progress bar or warnings: failures and the summary line only",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -301,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = commands.add_parser(
         "fit",
-        help="fit landmark files and write maps, meshes, previews",
+        help="fit landmark files and write maps (meshes, previews when asked)",
         description="Fit landmark files in MediaPipe's normalised image coordinates: "
         ".npy/.npz arrays of shape (L, 3) or (F, L, 3) (an .npz may hold 'ids'), CSV (a row "
         "per face: id, x0, y0, z0, x1, ...; or id, index, x, y, z), JSON (a list of faces, "
@@ -364,6 +420,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="face detection threshold in (0, 1] (default 0.5)",
     )
 
+    report = commands.add_parser(
+        "report",
+        help="remake a folder's report.html from its manifest",
+        description="Write OUT/report.html again from OUT/manifest.jsonl and OUT/config.json "
+        "(fit writes it at the end of every run): one self-contained page with the counts (ok, "
+        "failed, skipped), the RMSE distribution, the worst faces with thumbnails, the failures "
+        "grouped by reason, the throughput over time and the configuration.",
+    )
+    report.add_argument("output", type=Path, metavar="OUT", help="a folder that fit wrote into")
+
     info = commands.add_parser(
         "info",
         help="versions, backends and devices available here; or a store's contents",
@@ -410,24 +476,33 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             return _demo(args)
         if args.command == "fit":
-            return _fit(args)
+            with _warnings_silenced(args.quiet):
+                return _fit(args)
         if args.command == "landmarks":
             return _landmarks(args)
         if args.command == "synth":
             return _synth(args)
+        if args.command == "report":
+            print(f"wrote {write_report(args.output)}")
+            return 0
         if args.command == "export":
             return _export(args)
         return _info(args.store)
     except (ConfigError, backends.BackendUnavailable, ExtractionUnavailable) as exc:
         print(f"bezier-batch: error: {exc}", file=sys.stderr)
         return 2
-    except DiskFullError as exc:
+    except OutputError as exc:  # DiskFullError included
+        fix = "Free space" if isinstance(exc, DiskFullError) else "Fix that"
         print(
-            f"bezier-batch: error: {exc.strerror}. Free space and run the same command again: "
+            f"bezier-batch: error: {exc.strerror}. {fix} and run the same command again: "
             "finished faces are kept and skipped.",
             file=sys.stderr,
         )
         return 3
+    except KeyboardInterrupt as exc:
+        message = exc if isinstance(exc, RunInterrupted) else "interrupted; rerun to resume"
+        print(f"bezier-batch: {message}", file=sys.stderr)
+        return 130
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -461,7 +536,9 @@ def _fit(args: argparse.Namespace) -> int:
         shard_faces=args.shard_faces,
     )
     summary = run(
-        faces_from_files(args.inputs, args.images),
+        faces_from_files(
+            args.inputs, args.images, output=args.output, max_input_bytes=args.max_input_bytes
+        ),
         args.output,
         config,
         options,
@@ -473,7 +550,7 @@ def _fit(args: argparse.Namespace) -> int:
         pool=args.pool,
         overwrite=args.overwrite,
         progress=False if args.quiet else None,
-        total=count_faces(args.inputs),
+        total=count_faces(args.inputs, args.output),
     )
     _report(summary, quiet=args.quiet)
     if summary.total == 0:
@@ -481,6 +558,27 @@ def _fit(args: argparse.Namespace) -> int:
         return 1
     every_new_failed = summary.failed > 0 and summary.ok == 0 and summary.skipped == 0
     return 1 if every_new_failed or (args.strict and summary.failed) else 0
+
+
+@contextmanager
+def _warnings_silenced(silenced: bool) -> Iterator[None]:
+    """With ``silenced`` (--quiet), no Python warnings (NumPy's overflow on extreme landmarks,
+    trimesh's, ...) while the block runs, here or in writer processes it starts (the manifest
+    records what failed); as before afterwards."""
+    if not silenced:
+        yield
+        return
+    before = os.environ.get("PYTHONWARNINGS")
+    os.environ["PYTHONWARNINGS"] = "ignore"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        if before is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = before
 
 
 def _landmarks(args: argparse.Namespace) -> int:
@@ -524,7 +622,9 @@ def _landmarks(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     faces = sample_faces()
-    options = OutputOptions(channels="all", mesh_format=mesh.FORMATS)
+    options = OutputOptions(
+        outputs=("exr", "mesh", "preview"), channels="all", mesh_format=mesh.FORMATS
+    )
     summary = run(
         faces_from_array(list(faces.values()), list(faces)),
         args.output,
@@ -570,7 +670,7 @@ def _report(summary: Summary, quiet: bool) -> None:
     print(
         f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}; "
         f"{rate:.1f} faces/s on {', '.join(summary.backends)}, {summary.writers} writers); "
-        f"see {summary.directory / 'manifest.jsonl'}"
+        f"see {summary.directory / 'manifest.jsonl'} and {summary.directory / 'report.html'}"
     )
 
 

@@ -23,14 +23,18 @@ compacted so that every face ends with exactly one row.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import functools
 import hashlib
+import inspect
 import json
+import math
 import os
 import queue
 import re
+import signal
 import sys
 import threading
 import time
@@ -44,12 +48,13 @@ from ._version import __version__
 from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend, no_wait
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec
-from .io import atomic, manifest
+from .io import atomic, folder, manifest
 from .io.exr import VECTORS
-from .io.landmarks import LandmarkFileError, expand, image_paths, read
+from .io.landmarks import DEFAULT_MAX_BYTES, LandmarkFileError, expand, image_paths, read
 from .io.outputs import STORE, OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
-from .io.store import STORE_NAME, ShardSink, StoreWriter
+from .io.report import write_report
+from .io.store import RECORDS, STORE_NAME, ShardSink, StoreWriter
 from .params import face_problems, outline_indices
 from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
@@ -58,8 +63,32 @@ DEFAULT_MEMORY_BUDGET = 1 << 30  # bytes of evaluated maps in flight
 BUFFERS_PER_WORKER = 3  # chunks of maps per worker: arriving, being written, spare
 
 
-class DiskFullError(OSError):
+class OutputError(OSError):
+    """Writing the run's own files (manifest, config.json) failed: the run stops; the manifest
+    keeps whole rows only and a re-run resumes."""
+
+
+class DiskFullError(OutputError):
     """The output disk is full: the run stops; the manifest stays consistent."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """The run stopped at Ctrl-C once the faces in progress were written; ``summary`` says
+    what it did, and a re-run of the same command resumes."""
+
+    def __init__(self, summary: Summary):
+        done = summary.ok + summary.failed
+        super().__init__(f"interrupted: {done} done; rerun the same command to resume")
+        self.summary = summary
+
+
+FINGERPRINT = "landmarks_blake2b"  # manifest field: the face's landmarks, to redo changed faces
+
+
+def fingerprint(landmarks: np.ndarray) -> str:
+    """32 hex digits of BLAKE2b over the landmarks as float64 (L, 3) in C order."""
+    data = np.ascontiguousarray(landmarks, np.float64).tobytes()
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -72,6 +101,8 @@ class Face:
     problem: str | None = None
     photo: Path | None = None
     stem: str = ""  # its outputs' file-name stem, given by the pipeline's reader
+    source: str = ""  # where it was read: "file" or "file, face k" (for messages)
+    fingerprint: str | None = None  # of its landmarks (``fingerprint``), given by the reader
     index: int = -1  # its place in the store (input order), given by the reader with a store
 
 
@@ -123,23 +154,42 @@ class Summary:
 
 
 def faces_from_files(
-    inputs: Iterable[str | Path], images: str | Path | None = None
+    inputs: Iterable[str | Path],
+    images: str | Path | None = None,
+    *,
+    output: str | Path | None = None,
+    max_input_bytes: int = DEFAULT_MAX_BYTES,
 ) -> Iterator[Face]:
     """Faces of landmark files and directories, one file at a time (``.npy`` memory-mapped).
-    An unreadable file yields one failed Face named after it; so does each image in which the
-    landmark extraction found no face. Photographs (for the preview's Fig. 1) come from the
-    ``images`` folder, else from the paths kept in the landmark files."""
-    for path in expand(list(inputs)):
+    An unreadable file (any error while reading it, a file over ``max_input_bytes`` once
+    loaded included) yields one failed Face named after it; so does each image in which the
+    landmark extraction found no face. The run's own files in the ``output`` folder are never
+    read. Photographs (for the preview's Fig. 1) come from the ``images`` folder, else from the
+    paths kept in the landmark files."""
+    for path in input_files(inputs, output):
         try:
-            batch = read(path)
+            batch = read(path, max_bytes=max_input_bytes)
         except LandmarkFileError as exc:
-            yield Face(Path(path).stem, problem=str(exc))
+            yield Face(Path(path).stem, problem=str(exc), source=str(path))
             continue
         for face_id, reason in batch.skipped.items():
-            yield Face(face_id, problem=reason)
+            yield Face(face_id, problem=reason, source=str(path))
         photos = image_paths(batch, images)
-        for face_id, landmarks, photo in zip(batch.ids, batch.landmarks, photos, strict=True):
-            yield Face(face_id, np.asarray(landmarks, np.float64), photo=photo)
+        several = len(batch.ids) > 1
+        for k, (face_id, landmarks, photo) in enumerate(
+            zip(batch.ids, batch.landmarks, photos, strict=True)
+        ):
+            source = f"{path}, face {k}" if several else str(path)
+            yield Face(face_id, np.asarray(landmarks, np.float64), photo=photo, source=source)
+
+
+def input_files(inputs: Iterable[str | Path], output: str | Path | None = None) -> list[Path]:
+    """``expand(inputs)`` without the run's own files (config.json, manifest.jsonl, ...) in the
+    ``output`` folder, which may be an input folder too."""
+    paths = expand(list(inputs))
+    if output is None:
+        return paths
+    return [p for p in paths if not folder.is_run_file(p, Path(output))]
 
 
 def faces_from_array(
@@ -151,16 +201,16 @@ def faces_from_array(
         yield Face(str(face_id), np.asarray(face, np.float64))
 
 
-def count_faces(inputs: Iterable[str | Path]) -> int | None:
+def count_faces(inputs: Iterable[str | Path], output: str | Path | None = None) -> int | None:
     """Faces in the inputs when cheap to know (every file an .npy: its header), else None."""
     total = 0
-    for path in expand(list(inputs)):
+    for path in input_files(inputs, output):
         if path.suffix != ".npy":
             return None
         try:
             shape = np.load(path, mmap_mode="r").shape
-        except (OSError, ValueError, EOFError):
-            total += 1  # an unreadable file becomes one failed row
+        except Exception:  # noqa: BLE001 (an unreadable file becomes one failed row)
+            total += 1
             continue
         total += shape[0] if len(shape) == 3 else 1
     return total
@@ -171,14 +221,28 @@ def safe_name(face_id: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", face_id) or "_"
 
 
+WINDOWS_RESERVED = frozenset(
+    ["CON", "PRN", "AUX", "NUL", *(f"{port}{k}" for port in ("COM", "LPT") for k in range(1, 10))]
+)
+MAX_STEM = 255 - len("_position.exr")  # a face's longest file name stays within 255 bytes
+
+
 class FileStems:
     """Gives each face a file-name stem that no other face of the directory uses.
 
     The stem is ``safe_name(id)``, unless that, or one of the texture layout's extra names
     (``<stem>_normal``, ``<stem>_position``: face "a" writes a_normal.exr), is taken by another
-    face: then 8 hex digits of the id's SHA-1 are appended (so "a b" and "a_b" do not share
-    files). Faces are named in input order, after the finished faces' files.
+    face when compared case-insensitively ("Case" and "case" share files on macOS and Windows),
+    is a name Windows reserves (CON, NUL, COM1, ... with any extension), is one of the run's own
+    names (``folder.RUN_FILES`` and their stems: manifest, config, contact_sheet, report, ...),
+    or is longer than MAX_STEM: then it is cut to fit and 8 hex digits of the id's SHA-1 are
+    added before its first dot (so "a b" and "a_b" do not share files). Faces are named in
+    input order, after the finished faces' files.
     """
+
+    RESERVED = frozenset(
+        name.lower() for file in folder.RUN_FILES for name in (file, Path(file).stem)
+    )
 
     def __init__(self, options: OutputOptions, finished: dict[str, dict]):
         vectors = (
@@ -188,15 +252,28 @@ class FileStems:
         self.owner: dict[str, str] = {}
         for face_id, row in finished.items():
             for name in row.get("files", []):
-                self.owner[name.rsplit(".", 1)[0]] = face_id
+                self.owner[name.rsplit(".", 1)[0].lower()] = face_id
 
     def __call__(self, face_id: str) -> str:
         stem = safe_name(face_id)
-        if any(self.owner.get(stem + s, face_id) != face_id for s in self.suffixes):
-            stem = f"{stem}-{hashlib.sha1(face_id.encode()).hexdigest()[:8]}"
+        digest = hashlib.sha1(face_id.encode()).hexdigest()
+        for length in (0, 8, 40):
+            if length:  # before the first dot: "nul.txt" -> "nul-<hash>.txt"
+                head, dot, tail = safe_name(face_id)[: MAX_STEM - length - 1].partition(".")
+                stem = f"{head}-{digest[:length]}{dot}{tail}"
+            if self._free(stem, face_id):
+                break
         for suffix in self.suffixes:
-            self.owner[stem + suffix] = face_id
+            self.owner[(stem + suffix).lower()] = face_id
         return stem
+
+    def _free(self, stem: str, face_id: str) -> bool:
+        return (
+            len(stem) <= MAX_STEM
+            and stem.split(".")[0].upper() not in WINDOWS_RESERVED
+            and stem.lower() not in self.RESERVED
+            and all(self.owner.get((stem + s).lower(), face_id) == face_id for s in self.suffixes)
+        )
 
 
 def worker_backends(backend: str, devices: str | Sequence[str] | None) -> list[str]:
@@ -246,6 +323,40 @@ def faces_per_job(per_chunk: int, writers: int) -> int:
     return max(1, -(-per_chunk // (2 * writers)))
 
 
+def check_run_numbers(chunk: int, memory_budget: float, writers: int | None) -> None:
+    """ConfigError unless ``chunk`` and ``writers`` (None: the CPU count) are whole numbers >= 1
+    and ``memory_budget`` (bytes) a finite number >= 1."""
+    for name, value, whole in (
+        ("chunk", chunk, True),
+        ("memory budget", memory_budget, False),
+        ("writers", 1 if writers is None else writers, True),
+    ):
+        number = isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+            value, bool
+        )
+        if not number or (whole and value != int(value)) or not (1 <= value < math.inf):
+            kind = "a whole number" if whole else "a finite number"
+            raise ConfigError(f"{name} must be {kind} >= 1, got {value!r}")
+
+
+def _locked(run_function):
+    """``run`` with its numbers checked, then its output folder locked (``folder.FolderLock``)
+    for the whole run: a second run into the folder is refused at once."""
+    signature = inspect.signature(run_function)
+
+    @functools.wraps(run_function)
+    def locked(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        given = bound.arguments
+        check_run_numbers(given["chunk"], given["memory_budget"], given["writers"])
+        with folder.FolderLock(given["directory"]):
+            return run_function(*args, **kwargs)
+
+    return locked
+
+
+@_locked
 def run(
     faces: Iterable[Face],
     directory: str | Path,
@@ -265,14 +376,18 @@ def run(
 ) -> Summary:
     """Fit, evaluate and write every face into ``directory``; returns the run's Summary.
 
-    Writes ``config.json`` (the effective configuration) and ``manifest.jsonl``. ``writers``
+    Writes ``config.json`` (the effective configuration), ``manifest.jsonl`` and, at the end,
+    ``report.html`` (``io.report``). ``writers``
     processes (``pool="process"``) or threads (``"thread"``) encode files (default: the CPU
     count; ``"auto"``: processes above ``writers.THREADS_UP_TO_CORES`` cores, else threads).
     ``writer`` is the per-face output function (benchmarks and tests swap it; with processes
     it must be a module-level function). ``progress``: None (a bar on a terminal, log lines
     otherwise), False (silent), or a callable given the Summary so far whenever rows arrive, in
-    the calling thread (instead of the bar). Raises ConfigError when ``directory`` holds finished
-    faces of another configuration (use ``overwrite``), DiskFullError when the disk fills (rows
+    the calling thread (instead of the bar). Raises ConfigError when a number is not >= 1, when
+    ``directory`` holds finished faces of another configuration or another tool's config.json or
+    manifest.jsonl (use ``overwrite``); folder.FolderError when another run writes into it or it
+    cannot be a writable folder; DiskFullError when the disk fills and OutputError when writing
+    the manifest or config.json fails otherwise, RunInterrupted at Ctrl-C (in each case rows
     written so far stay valid and a re-run resumes).
     """
     pool = pool_kind(pool)
@@ -285,7 +400,6 @@ def run(
         else [get_backend(name) for name in worker_backends(backend, devices)]
     )
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     atomic.remove_partials(directory)
     store = None
     if STORE in options.outputs:
@@ -299,31 +413,64 @@ def run(
     pipeline.store = store
     summary = Summary(directory, backends=[e.name for e in engines], writers=f"{count} {pool}")
     bar = Progress(progress, total)
-    with manifest.Manifest(directory) as rows:
+    with manifest.Manifest(directory) as rows, _ctrl_c_stops(pipeline):
         for item in pipeline.rows(faces, pool, count):
-            if isinstance(item, Written):
-                rows.add_lines(item.lines)
-                summary.add_written(item)
-                if item.commit is not None:
-                    item.commit()
-            elif item["status"] == "skipped":
-                summary.skipped += 1
-            else:
-                rows.add(item)
-                summary.add_row(item)
+            pipeline.record(item, rows, summary)
             bar.update(summary)
     bar.close(summary)
-    if store is not None and pipeline.read_all and pipeline.disk_full is None:
-        store.finish(pipeline.sink.total)
-        if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
-            lines = (manifest.line(row) for row in store.keep(manifest.latest(directory)).values())
-            atomic.write_bytes(directory / manifest.NAME, "".join(lines).encode())
-    if "preview" in options.outputs:
-        write_contact_sheet(directory, manifest.latest(directory).values())
+    if store is not None and pipeline.read_all and pipeline.output_error is None:
+        try:
+            store.finish(pipeline.sink.total)
+            if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
+                kept = store.keep(manifest.latest(directory)).values()
+                atomic.write_bytes(rows.path, "".join(map(manifest.line, kept)).encode())
+        except OSError as exc:
+            pipeline.output_error = output_error(exc, store.path)
+    if "preview" in options.outputs and pipeline.output_error is None:
+        try:
+            write_contact_sheet(directory, manifest.stream(directory))
+        except OSError as exc:
+            pipeline.output_error = output_error(exc, directory / "contact_sheet.png")
+    if pipeline.output_error is None:
+        try:
+            write_report(directory)
+        except OSError as exc:
+            pipeline.output_error = output_error(exc, directory / "report.html")
     summary.seconds = time.perf_counter() - started
-    if pipeline.disk_full is not None:
-        raise pipeline.disk_full
+    if pipeline.output_error is not None:
+        raise pipeline.output_error
+    if pipeline.interrupted:
+        raise RunInterrupted(summary)
     return summary
+
+
+@contextlib.contextmanager
+def _ctrl_c_stops(pipeline: _Pipeline) -> Iterator[None]:
+    """While the run lasts, Ctrl-C stops it cleanly (``pipeline.interrupt``, in a thread of its
+    own) instead of raising; a second Ctrl-C raises KeyboardInterrupt at once. Only where
+    Ctrl-C is Python's default (the main thread, no handler of the caller's)."""
+    ours = threading.current_thread() is threading.main_thread()
+    if not ours or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+
+    def stop(signum, frame) -> None:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        threading.Thread(target=pipeline.interrupt, daemon=True).start()
+
+    signal.signal(signal.SIGINT, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def output_error(exc: OSError, path: Path) -> OutputError:
+    """The run's error for an OSError while writing ``path``: DiskFullError when the disk is
+    full, else OutputError."""
+    if exc.errno == errno.ENOSPC:
+        return DiskFullError(errno.ENOSPC, f"disk full while writing {path}")
+    return OutputError(exc.errno, f"could not write {path}: {exc.strerror or exc}")
 
 
 class _Pipeline:
@@ -332,10 +479,11 @@ class _Pipeline:
     def __init__(self, directory, config, options, engines, per_chunk, writer, finished):
         self.directory, self.config, self.options = directory, config, options
         self.engines, self.per_chunk, self.writer = engines, per_chunk, writer
-        self.done = set(finished)
+        self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
         self.stems = FileStems(options, finished)
         self.stop = threading.Event()
-        self.disk_full: DiskFullError | None = None
+        self.output_error: OutputError | None = None
+        self.interrupted = False
         self.failure: BaseException | None = None
         self.writers = None
         self.stagings: list[_Staging] = []
@@ -380,6 +528,38 @@ class _Pipeline:
         if self.failure is not None:
             raise self.failure
 
+    def record(self, item: dict | Written, rows: manifest.Manifest, summary: Summary) -> None:
+        """Write a row (or a job's rows) to the manifest and count it. When the manifest cannot
+        be written, the run stops; the rows not written are not counted (a re-run redoes their
+        faces)."""
+        try:
+            if isinstance(item, Written):
+                rows.add_lines(item.lines)
+            elif item["status"] != "skipped":
+                rows.add(item)
+        except OSError as exc:
+            self.output_error = self.output_error or output_error(exc, rows.path)
+            self._halt()
+            return
+        if isinstance(item, Written):
+            summary.add_written(item)
+            if item.commit is not None:  # a store shard: recorded once its rows are written
+                item.commit()
+        elif item["status"] == "skipped":
+            summary.skipped += 1
+        else:
+            summary.add_row(item)
+
+    def interrupt(self) -> None:
+        """Ctrl-C: stop once the faces being written are written."""
+        self.interrupted = True
+        print(
+            "stopping: finishing the faces being written (Ctrl-C again quits at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+        self._halt()
+
     def _halt(self) -> None:
         """Stop the run: no further chunk is computed, no further face written."""
         self.stop.set()
@@ -399,22 +579,24 @@ class _Pipeline:
 
     def _read(self, faces: Iterable[Face]) -> None:
         pending: list[Face] = []
-        seen: set[str] = set()
+        seen: dict[str, str] = {}  # id -> where it was read
         try:
             for face in faces:
                 if self.stop.is_set():
                     break
                 if face.id in seen:
+                    first, later = seen[face.id] or "an earlier input", face.source or "a later one"
                     reason = (
-                        f"duplicate face id {face.id!r}: an earlier input has it too; rename "
-                        "one file or give distinct ids"
+                        f"duplicate face id {face.id!r}: {first} and {later} both have it (the "
+                        "first is fitted): rename one file or give distinct ids"
                     )
                     self.out.put(
                         {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
                     )
                     continue
-                seen.add(face.id)
-                face = dataclasses.replace(face, stem=self.stems(face.id))
+                seen[face.id] = face.source
+                sums = fingerprint(face.landmarks) if face.landmarks is not None else None
+                face = dataclasses.replace(face, stem=self.stems(face.id), fingerprint=sums)
                 for admitted in [face] if self.sink is None else self._admit(face):
                     pending = self._take(admitted, pending)
             else:
@@ -427,9 +609,13 @@ class _Pipeline:
             for _ in self.engines:
                 self.chunks.put(None)
 
+    def _finished(self, face: Face) -> bool:
+        """Whether ``face`` is done: a finished row of the same landmarks."""
+        return face.id in self.done and self.done[face.id] in (None, face.fingerprint)
+
     def _take(self, face: Face, pending: list[Face]) -> list[Face]:
         """Skip a finished face, record a bad one, or add it to ``pending`` (sent when full)."""
-        if face.id in self.done:
+        if self._finished(face):
             self.out.put({"id": face.id, "status": "skipped"})
         elif face.problem:
             self._failed(face, face.problem)
@@ -444,16 +630,19 @@ class _Pipeline:
         """The store's view of the next face (None: the input is over): faces of recorded shards
         that match the input are held until their shard is complete, then skipped (their
         failures recorded again), or redone for the per-face files they lack."""
-        admitted = self.sink.admit(face, face.id) if face is not None else self.sink.end()
+        if face is not None:
+            admitted = self.sink.admit(face, face.id, face.fingerprint)
+        else:
+            admitted = self.sink.end()
         faces = []
         for seat in admitted:
             face = dataclasses.replace(seat.item, index=seat.index)
             if not seat.stored:
-                self.done.discard(face.id)  # its shard is written anew
+                self.done.pop(face.id, None)  # its shard is written anew
                 faces.append(face)
             elif seat.reason is not None:
                 self.out.put({"id": face.id, "status": "failed", "reason": seat.reason})
-            elif not self.options.files or face.id in self.done:
+            elif not self.options.files or self._finished(face):
                 self.out.put({"id": face.id, "status": "skipped"})
             else:
                 faces.append(face)
@@ -472,17 +661,14 @@ class _Pipeline:
             try:
                 commit()
             except OSError as exc:
-                if exc.errno != errno.ENOSPC:
-                    raise
-                self._full(f"disk full while recording a shard: {exc}")
+                path = self.directory / RECORDS
+                self.output_error = self.output_error or output_error(exc, path)
+                self._halt()
 
         self.out.put(Written(lines, shares, commit=record if commit is not None else None))
         if disk_full is not None:
-            self._full(disk_full)
-
-    def _full(self, message: str) -> None:
-        self.disk_full = self.disk_full or DiskFullError(errno.ENOSPC, message)
-        self._halt()
+            self.output_error = self.output_error or DiskFullError(errno.ENOSPC, disk_full)
+            self._halt()
 
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""
@@ -554,7 +740,8 @@ class _Pipeline:
         def on_done(written: Written) -> None:
             self.out.put(written)
             if written.disk_full is not None:
-                self.disk_full = self.disk_full or DiskFullError(errno.ENOSPC, written.disk_full)
+                full = DiskFullError(errno.ENOSPC, written.disk_full)
+                self.output_error = self.output_error or full
                 self._halt()
             lease.done()
 
@@ -566,7 +753,10 @@ class _Pipeline:
                 first=start,
                 ids=[face.id for face in part],
                 stems=[face.stem for face in part],
-                metrics=result.metric_columns(start, end),
+                metrics={
+                    **result.metric_columns(start, end),
+                    FINGERPRINT: [face.fingerprint for face in part],
+                },
                 maps=maps,
                 nets=result.nets.nets[start:end] if self.options.needs_nets else None,
                 points=result.points[start:end] if self.options.needs_nets else None,
@@ -593,7 +783,8 @@ class _Pipeline:
             **{name: views[name] for name in self.options.channels},
         }
         indices, ids = np.array([f.index for f in faces]), [f.id for f in faces]
-        self.sink.put(indices, ids, values, result.metric_columns(), release)
+        metrics = {**result.metric_columns(), FINGERPRINT: [f.fingerprint for f in faces]}
+        self.sink.put(indices, ids, values, metrics, release)
 
     def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
         if len(batch) == 1:
@@ -732,15 +923,24 @@ def _prepare_directory(
 
     Keeps one row per finished face (``ok`` with its files present, and kept by ``keep``: the
     store's recorded shards) and drops every other row: those faces are redone. With
-    ``overwrite`` the manifest starts empty.
+    ``overwrite`` the manifest starts empty; without, another tool's config.json or
+    manifest.jsonl is refused (folder.FolderError).
     """
+    foreign = [] if overwrite else folder.foreign_files(directory)
+    if foreign:
+        raise folder.FolderError(
+            f"-o {directory} holds {' and '.join(foreign)} that bezier-batch did not write: "
+            "choose another -o, or pass --overwrite to replace them"
+        )
     effective = {
+        "format": folder.CONFIG_FORMAT,
         "software": f"bezier-batch {__version__}",
         "backends": [e.name for e in engines],
         "fit": config.to_dict(),
         "outputs": options.to_dict(),
         "grid_convention": "row i, column j: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
         "frame": "x right, y up, z toward the camera; centred on the landmarks' centroid",
+        "started": round(time.time(), 3),  # unix time; rows of earlier runs have an earlier "t"
     }
     finished = {} if overwrite else _finished_rows(directory)
     finished = keep(finished) if keep is not None else finished
@@ -753,9 +953,15 @@ def _prepare_directory(
                 f"{directory} holds {len(finished)} faces made with another configuration "
                 "(see its config.json): pass --overwrite to redo them, or choose another -o"
             )
-    atomic.write_bytes(previous, json.dumps(effective, indent=2).encode())
     lines = "".join(json.dumps(row) + "\n" for row in finished.values())
-    atomic.write_bytes(directory / manifest.NAME, lines.encode())
+    for path, data in (  # the manifest first: its rows never outlive their config.json
+        (directory / manifest.NAME, lines.encode()),
+        (previous, json.dumps(effective, indent=2).encode()),
+    ):
+        try:
+            atomic.write_bytes(path, data)
+        except OSError as exc:
+            raise output_error(exc, path) from None
     return finished
 
 

@@ -1,13 +1,17 @@
 """The manifest: ``manifest.jsonl``, one JSON object per face, appended and flushed per face.
 
 Each row holds at least ``id``, ``status`` (``ok`` or ``failed``), ``reason`` (null when ok),
-``rmse``, ``max_error`` and ``files`` (paths relative to the manifest's directory).
+``rmse``, ``max_error``, ``files`` (paths relative to the manifest's directory) and ``t``: when
+the face finished (unix time, seconds).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 NAME = "manifest.jsonl"
@@ -18,27 +22,36 @@ def _finite(value):
 
 
 def line(row: dict) -> str:
-    """A row as the manifest's JSON line (missing fields null, non-finite numbers null)."""
+    """A row as the manifest's JSON line (missing fields null, non-finite numbers null, ``t``
+    now unless given)."""
     row = {"reason": None, "rmse": None, "max_error": None, "files": [], **row}
+    row.setdefault("t", round(time.time(), 3))
     return json.dumps({k: _finite(v) for k, v in row.items()}) + "\n"
 
 
 class Manifest:
-    """Appends rows to ``directory/manifest.jsonl``; rows are flushed when ``add`` (or
-    ``add_lines``) returns, so they survive the process being killed. Of several rows of one id,
-    the last one counts."""
+    """Appends rows to ``directory/manifest.jsonl``; rows are in the file (unbuffered) when
+    ``add`` (or ``add_lines``) returns, so they survive the process being killed. Of several
+    rows of one id, the last one counts."""
 
     def __init__(self, directory: str | Path):
         self.path = Path(directory) / NAME
-        self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        self._file = open(self.path, "ab", buffering=0)  # noqa: SIM115 (closed in close())
 
     def add(self, row: dict) -> None:
         self.add_lines([line(row)])
 
     def add_lines(self, lines: list[str]) -> None:
-        """Append rows already made into lines by ``line``, then flush."""
-        self._file.write("".join(lines))
-        self._file.flush()
+        """Append rows already made into lines by ``line``. A write that fails (a full disk,
+        Ctrl-C) is cut off again before the error goes on: the file holds whole rows only."""
+        data = memoryview("".join(lines).encode())
+        end = self._file.seek(0, os.SEEK_END)
+        try:
+            while data:
+                data = data[self._file.write(data) :]
+        except BaseException:
+            self._file.truncate(end)
+            raise
 
     def close(self) -> None:
         self._file.close()
@@ -67,3 +80,19 @@ def read(directory: str | Path) -> list[dict]:
 def latest(directory: str | Path) -> dict[str, dict]:
     """id -> the last row written for it."""
     return {row["id"]: row for row in read(directory) if "id" in row}
+
+
+def stream(directory: str | Path) -> Iterator[dict]:
+    """Rows of a manifest in order, one line at a time (memory stays flat however long it is);
+    lines that are not a JSON object (cut off by an interrupted run) are skipped."""
+    path = Path(directory) / NAME
+    if not path.exists():
+        return
+    with open(path, encoding="utf-8", errors="replace") as lines:
+        for text in lines:
+            try:
+                row = json.loads(text)
+            except (ValueError, RecursionError):
+                continue
+            if isinstance(row, dict):
+                yield row

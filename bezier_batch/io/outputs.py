@@ -8,7 +8,7 @@ the batch is done, calls ``write_contact_sheet`` with the manifest's rows.
 
 from __future__ import annotations
 
-import itertools
+import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,14 +21,16 @@ from .store import DEFAULT_STORE_CODEC, STORE_CODECS, StoreOptions
 
 OUTPUTS = ("exr", "mesh", "preview")
 STORE = "zarr"  # the dataset store OUT/faces.zarr (io.store), combinable with the others
+DEFAULT_OUTPUTS = ("exr",)  # a dataset's maps; meshes and previews when asked
 PREVIEW_GRID = GridSpec(160)
 CONTACT_SHEET = "contact_sheet.png"
-CONTACT_SHEET_LIMIT = 100
+CONTACT_SHEET_LIMIT = 64
 
 
 @dataclass(frozen=True)
 class OutputOptions:
-    """What to write for each face: ``outputs`` among exr, mesh, preview (empty: metrics only).
+    """What to write for each face: ``outputs`` among exr, mesh, preview (default exr; empty:
+    metrics only).
 
     ``channels``: EXR maps (depth, mask, normal, position); ``layout``, ``dtype``,
     ``compression``: see ``io.exr``; ``data_window``: ``full`` or ``mask`` (store only the
@@ -36,7 +38,7 @@ class OutputOptions:
     list).
     """
 
-    outputs: tuple[str, ...] = OUTPUTS
+    outputs: tuple[str, ...] = DEFAULT_OUTPUTS
     grid: GridSpec = field(default_factory=lambda: GridSpec(256))
     channels: tuple[str, ...] = ("depth", "mask")
     dtype: str = "half"
@@ -88,7 +90,7 @@ class OutputOptions:
         wanted = {
             "exr": (self.grid, self.channels + (("mask",) if needs_mask else ())),
             "mesh": (self.mesh_grid, ("position", "normal", "mask")),
-            "preview": (PREVIEW_GRID, ("position", "normal", "depth", "mask")),
+            "preview": (PREVIEW_GRID, ("position", "depth", "mask")),  # normals from positions
         }
         if STORE in self.outputs and self.channels and "exr" not in self.outputs:
             wanted[STORE] = (self.grid, self.channels)  # with exr, the store takes exr's maps
@@ -136,6 +138,43 @@ class FaceOutput:
     photo: preview.Photo | None = None
 
 
+HALF_MAX = float(np.finfo(np.float16).max)  # 65504
+
+
+def face_problem(face: FaceOutput, options: OutputOptions) -> str | None:
+    """Why a face must be failed rather than written, or None: its RMSE is not finite, or a map
+    is not finite where it is written (an EXR's stored pixels, in half precision up to
+    HALF_MAX; a mesh's or preview's pixels inside the mask)."""
+    rmse = face.attributes["metrics"].get("rmse")
+    if rmse is None or not math.isfinite(rmse):
+        return (
+            "its RMSE is not finite: the landmarks are too large to fit (give them in "
+            "MediaPipe's normalised image coordinates, about 0..1)"
+        )
+    for kind, maps in face.maps.items():
+        if kind == "exr":
+            window = exr.mask_window(maps["mask"]) if options.data_window == "mask" else None
+            x0, y0, x1, y1 = window or (0, 0, options.grid.width - 1, options.grid.height - 1)
+            stored = {c: maps[c][y0 : y1 + 1, x0 : x1 + 1] for c in options.channels}
+        else:
+            inside = maps["mask"] > 0.5
+            stored = {c: values[inside] for c, values in maps.items()}
+        for channel, values in stored.items():
+            bad = np.count_nonzero(~np.isfinite(values))
+            if bad:
+                where = "in its EXR" if kind == "exr" else f"inside the mask of its {kind}"
+                return f"{channel} is not finite at {bad} pixel(s) {where} (the fit diverged)"
+            if kind == "exr" and options.dtype == "half" and values.size:
+                peak = float(np.abs(values).max())
+                if peak > HALF_MAX:
+                    return (
+                        f"{channel} reaches {peak:.3g}, beyond half precision's {HALF_MAX:g}: "
+                        "write it with --dtype float, or give the landmarks in MediaPipe's "
+                        "normalised image coordinates"
+                    )
+    return None
+
+
 def write_face(directory: Path, face: FaceOutput, options: OutputOptions) -> list[str]:
     """Write every selected output of one face atomically; returns the file names written."""
     files: list[str] = []
@@ -178,20 +217,20 @@ def write_face(directory: Path, face: FaceOutput, options: OutputOptions) -> lis
 def write_contact_sheet(
     directory: Path, rows: Iterable[dict], limit: int = CONTACT_SHEET_LIMIT
 ) -> str | None:
-    """Tile the previews of the ``ok`` rows (manifest rows, in order) into ``contact_sheet.png``
-    in ``directory``, the first ``limit`` that exist; returns its name, or None when there is
-    no preview (an old sheet, if any, is left alone)."""
-    names = [
-        name
-        for row in rows
-        if row.get("status") == "ok"
-        for name in row.get("files", [])
-        if name.endswith(".png")
-    ]
-    existing = (directory / name for name in names if (directory / name).exists())
-    shown = list(itertools.islice(existing, limit))
+    """Tile the previews of the ``ok`` rows (manifest rows, in order, streamed) into
+    ``contact_sheet.png`` in ``directory``, the first ``limit`` that exist; returns its name, or
+    None when there is no preview (an old sheet, if any, is left alone)."""
+    shown, previews = [], 0
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        for name in row.get("files", []):
+            if name.endswith(".png"):
+                previews += 1
+                if len(shown) < limit and (directory / name).exists():
+                    shown.append(directory / name)
     if not shown:
         return None
-    title = f"{len(shown)} of {len(names)} faces" if len(shown) < len(names) else None
+    title = f"{len(shown)} of {previews} faces" if len(shown) < previews else None
     preview.contact_sheet(shown, directory / CONTACT_SHEET, title=title)
     return CONTACT_SHEET

@@ -526,7 +526,7 @@ class ShardSink:
         self.faces = writer.faces
         self.lock = threading.Lock()
         self.shards: dict[int, _Shard] = {}
-        self.ids: dict[int, list[str]] = {}
+        self.keys: dict[int, list[tuple[str, str | None]]] = {}  # (id, fingerprint) a face
         self.total: int | None = None
         self.count = 0
         self.held: list[Admitted] = []
@@ -537,29 +537,31 @@ class ShardSink:
         self.slots = threading.Semaphore(WRITES_WAITING)
         self.failure: BaseException | None = None
 
-    def admit(self, item, face_id: str) -> list[Admitted]:
-        """Give the next face of the input its index; returns the faces let through now."""
+    def admit(self, item, face_id: str, fingerprint: str | None = None) -> list[Admitted]:
+        """Give the next face of the input (its id and landmarks' fingerprint) its index;
+        returns the faces let through now."""
         index, self.count = self.count, self.count + 1
         shard, slot = divmod(index, self.faces)
         record = self.writer.records.get(shard) if shard not in self.invalid else None
         out: list[Admitted] = []
+        key = (face_id, fingerprint)
         if record is not None:
-            if slot < len(record["ids"]) and record["ids"][slot] == face_id:
-                self.held.append(Admitted(item, index))
+            if slot < len(record["ids"]) and _key(record, slot) in (key, (face_id, None)):
+                self.held.append((Admitted(item, index), key))
                 if len(self.held) == self.faces:
                     out += self._release(shard, stored=True)
                 return out
             self.invalid.add(shard)
             self.writer.stale = True
             out += self._release(shard, stored=False)
-        self._expect(index, face_id)
+        self._expect(index, key)
         return [*out, Admitted(item, index)]
 
     def end(self) -> list[Admitted]:
         """The input is over: returns the faces still held; completes the last shard."""
         out: list[Admitted] = []
         if self.held:
-            shard = self.held[0].index // self.faces
+            shard = self.held[0][0].index // self.faces
             complete = len(self.held) == len(self.writer.records[shard]["ids"])
             out = self._release(shard, stored=complete)
         with self.lock:
@@ -573,16 +575,16 @@ class ShardSink:
         if stored:
             self.verified.add(shard)
             failed = self.writer.records[shard].get("failed", {})
-            for face in held:
+            for face, _ in held:
                 face.stored = True
                 face.reason = failed.get(str(face.index - shard * self.faces))
         else:
-            for face in held:
-                self._expect(face.index, self.writer.records[shard]["ids"][face.index % self.faces])
-        return held
+            for face, key in held:
+                self._expect(face.index, key)
+        return [face for face, _ in held]
 
-    def _expect(self, index: int, face_id: str) -> None:
-        self.ids.setdefault(index // self.faces, []).append(face_id)
+    def _expect(self, index: int, key: tuple[str, str | None]) -> None:
+        self.keys.setdefault(index // self.faces, []).append(key)
 
     def put(
         self,
@@ -667,18 +669,19 @@ class ShardSink:
         if state.resolved != self._expected(shard):
             return
         del self.shards[shard]
-        ids = self.ids.pop(shard)
+        ids, prints = (list(column) for column in zip(*self.keys.pop(shard), strict=True))
         state.buffers["ids"][: len(ids)] = ids
         while not self.slots.acquire(timeout=0.1):
             if self.stopped():
                 return
-        self.writes.submit(self._write, shard, ids, state)
+        self.writes.submit(self._write, shard, ids, prints, state)
 
-    def _write(self, shard: int, ids: list[str], state: _Shard) -> None:
+    def _write(self, shard: int, ids: list[str], prints: list, state: _Shard) -> None:
         try:
             if self.stopped():
                 return
             record = {"shard": shard, "first": shard * self.faces, "count": len(ids), "ids": ids}
+            record["fingerprints"] = prints
             for attempt in range(1, WRITE_ATTEMPTS + 1):
                 try:
                     size = self.writer.write_shard(shard, len(ids), state.buffers, state.chunks)
@@ -702,6 +705,12 @@ class ShardSink:
         """Wait for the faces being encoded and the shards being written."""
         self.pool.shutdown(wait=True)
         self.writes.shutdown(wait=True)
+
+
+def _key(record: dict, slot: int) -> tuple[str, str | None]:
+    """(id, landmarks fingerprint) of a recorded face."""
+    prints = record.get("fingerprints")
+    return record["ids"][slot], prints[slot] if prints else None
 
 
 def ok_line(face_id: str, metrics: dict) -> str:
