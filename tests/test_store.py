@@ -333,3 +333,18 @@ def test_with_exr_a_missing_file_is_redone_and_the_store_kept(tmp_path):
     assert (summary.ok, summary.skipped) == (1, 11)
     assert (tmp_path / "5.exr").exists() and shard.stat().st_mtime_ns == written
     assert sorted(r["id"] for r in manifest.read(tmp_path)) == sorted(str(i) for i in range(12))
+
+
+def test_bb_stream_reads_a_real_store(exr_and_store):
+    store = bb.open_store(exr_and_store)
+    expected = store.evaluate(slice(None), 16, "depth,mask")
+    with bb.stream(exr_and_store / STORE_NAME, 7, 16, "depth,mask", "numpy") as batches:
+        seen = []
+        for batch in batches:
+            for name in ("depth", "mask"):
+                got = np.asarray(batch.maps[name])
+                np.testing.assert_allclose(got, expected[name][batch.index], atol=1e-6)
+            seen += list(batch.index)
+        failed = dict(batches.failed)
+    assert seen == [i for i in range(20) if i not in BAD]
+    assert set(failed) == {str(i) for i in BAD}
