@@ -348,3 +348,14 @@ def test_bb_stream_reads_a_real_store(exr_and_store):
         failed = dict(batches.failed)
     assert seen == [i for i in range(20) if i not in BAD]
     assert set(failed) == {str(i) for i in BAD}
+
+
+def test_a_face_with_other_landmarks_redoes_its_shard(tmp_path):
+    faces = bb.synthetic_faces(16)
+    run_store(tmp_path, faces, channels="depth")
+    faces[3, :, 2] += 0.01  # same id, other landmarks
+    summary = run_store(tmp_path, faces, channels="depth")
+    assert (summary.ok, summary.skipped) == (8, 8)
+    depth = bb.open_store(tmp_path).evaluate(3, 32, "depth")["depth"]
+    expected = bb.fit(faces[3:4]).evaluate(32, "depth")["depth"]
+    np.testing.assert_allclose(depth, expected, atol=1e-6 * np.ptp(expected))
