@@ -233,13 +233,12 @@ def cpu_ratio(backends: dict, faces: int, repeats: int) -> dict | None:
 def default_json() -> Path:
     label = platform.node() or "host"
     try:
-        import warp as wp
+        from bezier_batch.backends.warp_backend import _warp
 
-        wp.config.quiet = True
-        wp.init()
+        wp = _warp()
         if wp.is_cuda_available():
             label = wp.get_cuda_device(0).name
-    except ImportError:
+    except bb.BackendUnavailable:
         pass
     safe = "".join(ch if ch.isalnum() or ch in "-_." else "-" for ch in label.lower())
     return Path(__file__).resolve().parent / "results" / f"{safe}.json"

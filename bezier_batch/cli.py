@@ -83,6 +83,9 @@ def _pair(text: str, what: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+VERBOSE_HELP = "show the device libraries' messages (Warp's banner and module loads)"
+
+
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     defaults = FitConfig()
     method = parser.add_argument_group("method")
@@ -243,6 +246,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     )
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
     run_group.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    run_group.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -269,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="output directory (default ./bezier-batch-demo)",
     )
     demo.add_argument("--backend", default="numpy", help="backend to fit with (default numpy)")
+    demo.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
 
     fit = commands.add_parser(
         "fit",
@@ -341,6 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    backends.set_verbose(getattr(args, "verbose", False))
     try:
         if args.command == "demo":
             return _demo(args)

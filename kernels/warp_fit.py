@@ -42,9 +42,28 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
     UNROLLED = 17
     wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
 
-    def gram_numerator(i: int, j: int, k: int, l: int) -> int:  # noqa: E741
-        """C(p, i) C(p, k) C(q, j) C(q, l): integer, exact as a float64 constant."""
-        return math.comb(p, i) * math.comb(p, k) * math.comb(q, j) * math.comb(q, l)
+    # binomials and Gram factors as closure constants, not wp.static() of a loop variable:
+    # a static that needs an unrolled loop's index is resolved by running the whole code
+    # generation whenever the module's hash is computed, i.e. on every process start
+    def binomials(n: int):
+        return wp.types.vector(length=n + 1, dtype=wp.float64)(
+            *[float(math.comb(n, a)) for a in range(n + 1)]
+        )
+
+    BINOMIAL_P, BINOMIAL_Q = binomials(p), binomials(q)
+    BINOMIAL_2P, BINOMIAL_2Q = binomials(2 * p), binomials(2 * q)
+    # A's moment factor c_ik c_jl = C(p, i) C(p, k) C(q, j) C(q, l) / (C(2p, i + k) C(2q, j + l))
+    GRAM_FACTOR = System(
+        *[
+            math.comb(p, r // Q)
+            * math.comb(p, c // Q)
+            * math.comb(q, r % Q)
+            * math.comb(q, c % Q)
+            / (math.comb(2 * p, r // Q + c // Q) * math.comb(2 * q, r % Q + c % Q))
+            for r in range(C)
+            for c in range(C)
+        ]
+    )
 
     @wp.func(module=module, inline=True)
     def multiply(chol: System, x: Coeffs) -> Coeffs:
@@ -214,17 +233,17 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
                     qt[b] = qt[b - 1] * (one - t)
                 # moments[a, b] += w B^{2p}_a(s) B^{2q}_b(t)
                 for a in range(NS):
-                    wu = w * wp.float64(wp.static(math.comb(2 * p, a))) * ps[a] * qs[NS - 1 - a]
+                    wu = w * BINOMIAL_2P[a] * ps[a] * qs[NS - 1 - a]
                     for b in range(NT):
-                        wv = wp.float64(wp.static(math.comb(2 * q, b))) * pt[b] * qt[NT - 1 - b]
+                        wv = BINOMIAL_2Q[b] * pt[b] * qt[NT - 1 - b]
                         moments[a * NT + b] += wu * wv
                 # rhs[c] += w b^p_i(s) b^q_j(t) X
                 y = points[f, m]
                 wx = w * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
                 for i in range(P):
-                    wxi = wp.float64(wp.static(math.comb(p, i))) * ps[i] * qs[p - i] * wx
+                    wxi = BINOMIAL_P[i] * ps[i] * qs[p - i] * wx
                     for j in range(Q):
-                        bj = wp.float64(wp.static(math.comb(q, j))) * pt[j] * qt[q - j]
+                        bj = BINOMIAL_Q[j] * pt[j] * qt[q - j]
                         for d in range(3):
                             rhs[i * Q + j, d] += bj * wxi[d]
         # A[(i, j), (k, l)] = c_ik c_jl M[i + k, j + l] + n_k penalty
@@ -235,14 +254,10 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
                 for j in range(Q):
                     for kk in range(P):
                         for ll in range(Q):
-                            factor = wp.float64(wp.static(gram_numerator(i, j, kk, ll)))
-                            factor /= wp.float64(
-                                wp.static(math.comb(2 * p, i + kk) * math.comb(2 * q, j + ll))
-                            )
                             row = i * Q + j
                             col = kk * Q + ll
                             system[row, col] = (
-                                factor * moments[(i + kk) * NT + j + ll]
+                                GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll]
                                 + n_ref * gram[row * C + col][2]
                             )
         else:  # large nets: a loop over the table, quick to compile

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import numpy as np
@@ -49,6 +50,33 @@ def test_missing_warp_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "warp", None)  # import warp now raises ImportError
     with pytest.raises(bb.BackendUnavailable, match="pip install warp-lang"):
         warp_backend.cpu_backend()
+
+
+def test_warp_prints_nothing_unless_verbose(tmp_path, real_face):
+    np.save(tmp_path / "faces.npy", np.stack([real_face, real_face * 1.1]))
+    for flags, loud in (([], False), (["--verbose"], True)):
+        done = subprocess.run(
+            [sys.executable, "-m", "bezier_batch.cli", "fit", str(tmp_path / "faces.npy")]
+            + ["-o", str(tmp_path / "out"), "--outputs", "none", "--backend", "warp-cpu", "-q"]
+            + ["--overwrite", *flags],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert done.returncode == 0, done.stderr
+        assert done.stderr == "" or loud, done.stderr
+        assert ("Warp " in done.stdout + done.stderr) == loud, done.stdout + done.stderr
+
+
+def test_kernel_hashes_need_no_code_generation(cpu):
+    """A warm start loads cached kernels by their hash: computing it must not generate the
+    code (a wp.static() of a loop variable would make it, seconds for the fit kernels)."""
+    for kernel in (
+        cpu.kernels_fit.fit_kernels(3, 3).fit_patches,
+        cpu.kernels_eval.eval_kernels(3, 3).evaluate_points,
+        cpu.kernels_eval.cross_outline,
+    ):
+        assert not kernel.module.has_unresolved_static_expressions, kernel.module.name
 
 
 def test_fitted_nets_stay_on_the_device(cpu, real_face, monkeypatch):

@@ -26,6 +26,7 @@ land in recycled buffers.)
 
 from __future__ import annotations
 
+import sys
 from importlib import import_module
 from typing import Protocol, runtime_checkable
 
@@ -81,6 +82,25 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "opencl": (".opencl_backend", "OpenCLBackend"),
     "numpy": (".numpy_backend", "NumpyBackend"),
 }
+
+
+_verbose = False
+
+
+def set_verbose(verbose: bool) -> None:
+    """Show (True) or silence (False, the default) the device libraries' own messages: Warp's
+    banner, its module loads and its warning that no CUDA driver is here (the CLI's
+    ``--verbose``)."""
+    global _verbose
+    _verbose = verbose
+    warp = sys.modules.get("warp")
+    if warp is not None and hasattr(warp, "LOG_INFO"):
+        warp.config.log_level = warp.LOG_INFO if verbose else warp.LOG_WARNING
+
+
+def verbose() -> bool:
+    """Whether ``set_verbose`` asked for the device libraries' messages."""
+    return _verbose
 
 
 def families() -> list[str]:

@@ -14,12 +14,16 @@ vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float
 from __future__ import annotations
 
 import ctypes
+import gc
 import hashlib
 import math
 import os
+import sys
+import tempfile
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 
@@ -29,7 +33,7 @@ from .. import reference
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..reference import ControlNets
-from . import BackendUnavailable, check_maps_buffer, no_wait
+from . import BackendUnavailable, check_maps_buffer, no_wait, verbose
 
 CU_MEMHOSTREGISTER_PORTABLE = 1
 COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
@@ -42,6 +46,9 @@ BLAS_BLOCK = 1 << 19
 
 
 def _warp():
+    """Warp, initialised (once: see ``_start``)."""
+    collecting = gc.isenabled()
+    gc.disable()  # its import makes ~85 k objects, all long-lived: collections there are waste
     try:
         import warp as wp
     except ImportError as exc:
@@ -49,9 +56,49 @@ def _warp():
             f"the warp backends need NVIDIA Warp, which does not import here ({exc}): "
             "pip install warp-lang, or use backend 'numpy'"
         ) from None
-    wp.config.quiet = True
-    wp.init()
+    finally:
+        if collecting:
+            gc.enable()
+    return _start(wp)
+
+
+@cache
+def _start(wp):
+    """Initialise Warp, silent unless ``backends.set_verbose(True)``; returns it."""
+    loud = verbose()
+    if hasattr(wp, "LOG_INFO"):  # Warp >= 1.20: a log level instead of config.quiet
+        wp.config.log_level = wp.LOG_INFO if loud else wp.LOG_WARNING
+    else:
+        wp.config.quiet = not loud
+    if loud:
+        wp.init()
+    else:  # its native library prints this warning on every machine without a GPU
+        with _dropping_native_stderr("Could not find or load the NVIDIA CUDA driver"):
+            wp.init()
+    # Warp's import leaves ~85 k long-lived objects (its table of builtins): in the permanent
+    # generation, no later collection walks them, nor the one at the interpreter's exit
+    # (0.2 s of a process's life on the 2-core machine; the import without collections: 0.06 s)
+    gc.freeze()
     return wp
+
+
+@contextmanager
+def _dropping_native_stderr(drop: str):
+    """Capture file descriptor 2 within the block (native libraries write there), then write
+    back what it got, less the lines that contain ``drop``."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            lines = capture.read().splitlines(keepends=True)
+            os.write(2, b"".join(line for line in lines if drop.encode() not in line))
 
 
 def cuda_backend(device: str | None = None) -> WarpBackend:
