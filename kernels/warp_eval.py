@@ -69,6 +69,177 @@ def blend_weight(s: float, blend: int, sigma: float) -> float:
     return wp.exp(-d * d / (2.0 * sigma * sigma))
 
 
+#: rows a ``evaluate_tiles_<mode>`` thread computes, per mode: its accumulators stay in registers
+TILE_ROWS = {0: 8, 1: 8, 2: 4, 3: 2}
+#: ``wide`` codes of evaluate_tiles: the channel layouts it writes as 16-byte stores
+WIDE = {"scalar": 0, "one": 1, "depth_mask": 2, "all": 8}
+
+
+def tiles_kernel(mode: int):
+    """``evaluate_tiles_<mode>``: maps of any degree from dense row coefficients and column
+    tables, 4 columns x TILE_ROWS[mode] rows a thread (see the kernel's docstring)."""
+    ROWS = TILE_ROWS[mode]
+    Acc = wp.types.matrix(shape=(ROWS, 4), dtype=float)
+    Starts = wp.types.vector(length=ROWS, dtype=wp.int32)
+
+    @wp.kernel(name=f"evaluate_tiles_{mode}")
+    def evaluate_tiles(
+        rows: wp.array(dtype=float),
+        rows_xyz: wp.array(dtype=wp.vec3),
+        drows_xyz: wp.array(dtype=wp.vec3),
+        col4: wp.array(dtype=wp.vec4),
+        dcol4: wp.array(dtype=wp.vec4),
+        alpha4: wp.array(dtype=wp.vec4),
+        u4: wp.array(dtype=wp.vec4),
+        row_beta: wp.array(dtype=float),
+        crossings: wp.array(dtype=float),
+        crossing_count: wp.array(dtype=wp.int32),
+        outlines: int,
+        face0: int,
+        height: int,
+        width: int,
+        kc: int,
+        stride: int,
+        channels: int,
+        at_depth: int,
+        at_position: int,
+        at_normal: int,
+        at_mask: int,
+        wide: int,
+        out_maps: wp.array(dtype=float),
+        out_lanes: wp.array(dtype=wp.vec4),
+    ):
+        """Maps (F, H, W, channels), flat, as dense products: S[i, j] = sum_k R[i, k] U[k, j].
+
+        rows (F, H, kc) z row coefficients, or rows_xyz / drows_xyz (F, H, kc) xyz and their
+        v-derivatives (kc = patch columns x (p + 1), from blend_rows*); col4 / dcol4 (kc, G) the
+        column tables U, dU/du of 4 columns each (G = W / 4 rounded up, zero past W), alpha4
+        (G,) A'/A, u4 (G,) u of the columns, row_beta (H,) B'/B; crossings (O, H, stride) and
+        counts (O, H) of the outline(s), flat. Thread (f, t, g): rows t ROWS .. + ROWS - 1 of
+        face f, columns 4 g .. 4 g + 3: the column tables are read once for all its rows, the
+        row coefficients are the same for the whole warp (one broadcast load), every output
+        is a multiply-add chain in registers. Stores are 16 bytes (vec4 into ``out_lanes``, the
+        same memory as ``out_maps``) for the layouts of WIDE where W is a multiple of 4,
+        else one float at a time.
+        """
+        f, tile, g = wp.tid()
+        groups = u4.shape[0]
+        i0 = tile * ROWS
+        acc = Acc()
+        vx = Acc()
+        vy = Acc()
+        vz = Acc()
+        ux = Acc()
+        uy = Acc()
+        uz = Acc()
+        wx = Acc()
+        wy = Acc()
+        wz = Acc()
+        if wp.static(mode >= 1):
+            start = Starts()  # each row's coefficients (past the last row: the last row's)
+            for r in range(ROWS):
+                start[r] = (f * height + wp.min(i0 + r, height - 1)) * kc
+            for k in range(kc):
+                u = col4[k * groups + g]
+                du = wp.vec4()
+                if wp.static(mode == 3):
+                    du = dcol4[k * groups + g]
+                for r in range(ROWS):
+                    at = start[r] + k
+                    if wp.static(mode == 1):
+                        acc[r] = acc[r] + rows[at] * u
+                    if wp.static(mode >= 2):
+                        x = rows_xyz[at]
+                        vx[r] = vx[r] + x[0] * u
+                        vy[r] = vy[r] + x[1] * u
+                        vz[r] = vz[r] + x[2] * u
+                        if wp.static(mode == 3):
+                            ux[r] = ux[r] + x[0] * du
+                            uy[r] = uy[r] + x[1] * du
+                            uz[r] = uz[r] + x[2] * du
+                            y = drows_xyz[at]
+                            wx[r] = wx[r] + y[0] * u
+                            wy[r] = wy[r] + y[1] * u
+                            wz[r] = wz[r] + y[2] * u
+        ucol = u4[g]
+        alpha = wp.vec4()
+        if wp.static(mode == 3):
+            alpha = alpha4[g]
+        outline = int(0)  # noqa: UP018 (a dynamic variable)
+        if outlines > 1:
+            outline = face0 + f
+        lanes = wp.min(width - 4 * g, 4)
+        for r in range(ROWS):
+            i = i0 + r
+            if i < height:
+                fi = f * height + i
+                mask = wp.vec4()
+                if at_mask >= 0:
+                    line = outline * height + i
+                    for n in range(crossing_count[line]):
+                        cross = crossings[line * stride + n]
+                        for t in range(4):
+                            if ucol[t] < cross:
+                                mask[t] = 1.0 - mask[t]
+                depth = acc[r]
+                if wp.static(mode >= 2):
+                    depth = vz[r]
+                nx = wp.vec4()
+                ny = wp.vec4()
+                nz = wp.vec4()
+                if wp.static(mode == 3):
+                    beta = row_beta[i]
+                    for t in range(4):
+                        value = wp.vec3(vx[r, t], vy[r, t], vz[r, t])
+                        d_u = wp.vec3(ux[r, t], uy[r, t], uz[r, t]) - value * alpha[t]
+                        d_v = wp.vec3(wx[r, t], wy[r, t], wz[r, t]) - value * beta
+                        normal = wp.cross(d_u, d_v)
+                        length = wp.length(normal)
+                        if length > 0.0:
+                            normal = normal / length
+                        else:
+                            normal = wp.vec3(0.0, 0.0, 1.0)
+                        nx[t] = normal[0]
+                        ny[t] = normal[1]
+                        nz[t] = normal[2]
+                if wide == 1 and lanes == 4:
+                    if at_depth >= 0:
+                        out_lanes[fi * groups + g] = depth
+                    else:
+                        out_lanes[fi * groups + g] = mask
+                elif wide == 2 and lanes == 4:
+                    at = (fi * groups + g) * 2
+                    out_lanes[at] = wp.vec4(depth[0], mask[0], depth[1], mask[1])
+                    out_lanes[at + 1] = wp.vec4(depth[2], mask[2], depth[3], mask[3])
+                elif wide == 8 and lanes == 4:
+                    at = (fi * groups + g) * 8
+                    for t in range(4):
+                        out_lanes[at + 2 * t] = wp.vec4(depth[t], vx[r, t], vy[r, t], vz[r, t])
+                        out_lanes[at + 2 * t + 1] = wp.vec4(nx[t], ny[t], nz[t], mask[t])
+                else:
+                    for t in range(4):
+                        if t < lanes:
+                            at = (fi * width + 4 * g + t) * channels
+                            if at_depth >= 0:
+                                out_maps[at + at_depth] = depth[t]
+                            if at_position >= 0:
+                                out_maps[at + at_position] = vx[r, t]
+                                out_maps[at + at_position + 1] = vy[r, t]
+                                out_maps[at + at_position + 2] = vz[r, t]
+                            if at_normal >= 0:
+                                out_maps[at + at_normal] = nx[t]
+                                out_maps[at + at_normal + 1] = ny[t]
+                                out_maps[at + at_normal + 2] = nz[t]
+                            if at_mask >= 0:
+                                out_maps[at + at_mask] = mask[t]
+
+    return evaluate_tiles
+
+
+#: the dense-product evaluation of every mode (v4), one module for all degrees
+TILES = {mode: tiles_kernel(mode) for mode in MODES.values()}
+
+
 @functools.cache
 def eval_kernels(p: int, q: int) -> SimpleNamespace:
     """Kernels for degree (p, q), compiled once per process in one module:

@@ -104,17 +104,96 @@ def test_kernels_compile_once_per_degree(cpu):
 
 
 def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
-    faces = np.stack([real_face, real_face * 0.9, real_face * 1.2])
-    result = bb.fit(faces, bb.FitConfig(param="canonical"), backend=cpu)
-    grid = bb.GridSpec(20, 30)
-    whole = cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS))
-    monkeypatch.setattr(warp_backend, "ROWS_BUDGET", 1)  # one face per launch
-    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
-    monkeypatch.setattr(cpu, "span", 1)  # the GPU's threads: one column of 3 rows each
+    faces = np.stack([real_face, real_face * 1.1, real_face * 0.9])
+    result = bb.fit(faces, bb.FitConfig(), backend="numpy")
+    grid = bb.GridSpec(24, 20)
+    budget = warp_backend.ROWS_BUDGET
+    for evaluation in ("tiles", "grid"):
+        monkeypatch.setattr(cpu, "evaluation", evaluation)
+        monkeypatch.setattr(warp_backend, "ROWS_BUDGET", budget)
+        whole = cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS))
+        monkeypatch.setattr(warp_backend, "ROWS_BUDGET", 1)  # one face per launch
+        np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+    monkeypatch.setattr(cpu, "span", 1)  # v3 with the GPU's threads: one column of 3 rows each
     monkeypatch.setattr(cpu, "rows_per_thread", 3)
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
     monkeypatch.setattr(cpu, "span", 4)  # strided columns, several a thread
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+
+
+# (degree, patches, grid H x W, faces): the dense kernels' edges: a single face, grids that are
+# no multiple of a thread's 4 columns or its rows, 1 x 1 and 8 x 8 layouts, degrees 1 to 5
+DENSE_CASES = [
+    ((3, 3), (4, 4), (1, 1), 1),
+    ((3, 3), (4, 4), (7, 13), 3),
+    ((3, 3), (4, 4), (1000, 3), 2),
+    ((1, 1), (1, 1), (33, 20), 3),
+    ((2, 2), (8, 8), (40, 36), 2),
+    ((4, 4), (3, 3), (16, 16), 3),
+    ((5, 5), (2, 2), (9, 12), 1),
+    ((2, 4), (4, 4), (21, 28), 3),
+]
+CHANNEL_SETS = [("depth",), ("depth", "mask"), tuple(bb.CHANNELS), ("mask", "normal")]
+
+
+@pytest.mark.parametrize("evaluation", ["tiles", "grid"])
+@pytest.mark.parametrize("case", DENSE_CASES, ids=lambda c: f"p{c[0]}-k{c[1]}-g{c[2]}-f{c[3]}")
+def test_dense_kernels_match_the_reference(cpu, monkeypatch, evaluation, case, real_face):
+    degree, patches, (height, width), count = case
+    monkeypatch.setattr(cpu, "evaluation", evaluation)
+    faces = np.concatenate([synthetic_faces(count - 1, seed=count), real_face[None]])
+    result = bb.fit(faces, bb.FitConfig(degree=degree, patches=patches), backend="numpy")
+    grid = bb.GridSpec(height, width)
+    for channels in CHANNEL_SETS:
+        want = ref.evaluate(result.nets, grid, channels)
+        got = cpu.evaluate(result.nets, grid, channels)
+        if height * width == 1:  # no range to be relative to
+            np.testing.assert_allclose(got, want, rtol=EVAL_TOL, atol=1e-4)
+        else:
+            assert_maps_close(got, want, result.nets, grid, channels, EVAL_TOL)
+
+
+@pytest.mark.parametrize("evaluation", ["tiles", "grid"])
+@pytest.mark.parametrize("degree", [(1, 2), (3, 3), (2, 4)])
+def test_dense_kernels_blend_a_partition_of_unity(cpu, monkeypatch, evaluation, degree):
+    """Every patch's net at one constant point: the blend of the patches is that point."""
+    monkeypatch.setattr(cpu, "evaluation", evaluation)
+    config = bb.FitConfig(degree=degree, patches=(5, 3), blend="gaussian")
+    shape = (2, config.layout.count, degree[0] + 1, degree[1] + 1, 3)
+    point = np.array([0.25, -0.5, 0.75])
+    nets = ref.ControlNets(config, np.broadcast_to(point, shape).copy(), None, None)
+    maps = cpu.evaluate(nets, bb.GridSpec(19, 24), ("depth", "position"))
+    np.testing.assert_allclose(maps[..., 0], point[2], atol=1e-6)
+    np.testing.assert_allclose(
+        maps[..., 1:], np.broadcast_to(point, maps.shape[:-1] + (3,)), atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("evaluation", ["tiles", "grid"])
+@pytest.mark.parametrize("degree", [(1, 1), (3, 2)])
+def test_dense_kernels_reproduce_polynomials_of_the_fitted_degree(
+    cpu, monkeypatch, evaluation, degree, rng
+):
+    monkeypatch.setattr(cpu, "evaluation", evaluation)
+    p, q = degree
+    uv = rng.uniform(0, 1, (3000, 2))
+    config = bb.FitConfig(patches=(3, 2), degree=degree, ridge=1e-12, smoothness=0.0, param="given")
+    coeffs = rng.normal(size=(p + 1, q + 1, 3))
+    surface = np.einsum(
+        "ni,nj,ijd->nd", uv[:, :1] ** np.arange(p + 1), uv[:, 1:] ** np.arange(q + 1), coeffs
+    )
+    nets = cpu.fit(uv, surface[None], config)
+    grid = bb.GridSpec(17, 12)
+    u, v = grid.axes()
+    uu, vv = np.meshgrid(u, v)
+    truth = np.einsum(
+        "hwi,hwj,ijd->hwd",
+        uu[..., None] ** np.arange(p + 1),
+        vv[..., None] ** np.arange(q + 1),
+        coeffs,
+    )
+    got = cpu.evaluate(nets, grid, ("position",))[0]
+    assert np.abs(got - truth).max() <= 1e-4 * np.ptp(truth)
 
 
 def test_measure_is_the_fused_landmark_error(cpu, real_face):

@@ -156,6 +156,10 @@ class GridTables:
     v_axis: object  # (H,)
     col_dense: np.ndarray | None  # CPU: (cols (p + 1), W) float32 host, col_u by patch column
     row_dense: np.ndarray | None  # CPU: (H, rows (q + 1)) float32 host, row_v by patch row
+    col4: object  # (cols (p + 1), G) vec4: col_u by patch column, 4 columns each, G = ceil(W / 4)
+    dcol4: object  # the same of col_du
+    alpha4: object  # (G,) vec4 of col_alpha
+    u4: object  # (G,) vec4 of u_axis (2 past W: never inside an outline)
 
 
 @dataclass(frozen=True)
@@ -255,7 +259,15 @@ def by_patch_column(patch: np.ndarray, table: np.ndarray, cols: int) -> np.ndarr
 
 
 class WarpBackend:
-    """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py)."""
+    """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py).
+
+    ``evaluation`` picks the dense-grid kernels: "auto" (depth and mask by BLAS and runs on the
+    CPU, else "tiles"), "tiles" (v4: ``evaluate_tiles_*``, dense products in registers, 16-byte
+    stores) or "grid" (v3: ``evaluate_grid_*``, the previous kernels, kept for the benchmark's
+    side-by-side figures).
+    """
+
+    evaluation = "auto"
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -496,6 +508,7 @@ class WarpBackend:
         masked = outline if "mask" in channels else None
         crossings, crossing_count = self._crossings(masked, tables, height)
         outlines = [crossings.flatten(), crossing_count.flatten(), crossings.shape[0]]
+        stride = crossings.shape[2]
         # rows: value (and v-derivative) coefficients per (face, row, patch column, i)
         row_bytes = height * cols * pp * (4 if mode == 1 else 24 if mode == 3 else 12)
         chunk = min(
@@ -507,7 +520,21 @@ class WarpBackend:
         threads = ((height + rows_per_thread - 1) // rows_per_thread) * ((width + span - 1) // span)
         if tables.col_patch.shape[0] > self.kernels_eval.MAX_SLOTS * width:
             raise ValueError(f"more than {self.kernels_eval.MAX_SLOTS} patches cover a column")
+        path = self.evaluation
+        if path == "auto":
+            path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
+        if path == "tiles":
+            grid_kernel = self.kernels_eval.TILES[mode]
+            tile_rows = self.kernels_eval.TILE_ROWS[mode]
+            wide = self.kernels_eval.WIDE["scalar"]
+            if width % 4 == 0:
+                if depth == 1:
+                    wide = self.kernels_eval.WIDE["one"]
+                elif tuple(channels) == ("depth", "mask"):
+                    wide = self.kernels_eval.WIDE["depth_mask"]
+                elif tuple(channels) == tuple(CHANNELS):
+                    wide = self.kernels_eval.WIDE["all"]
         shared_inputs = [
             tables.col_patch,
             tables.col_u,
@@ -523,7 +550,7 @@ class WarpBackend:
             scratch = {"size": 0}  # (n, H, cols) row coefficients, reused by later chunks
             for f0 in range(lo, hi, chunk):
                 n = min(chunk, hi - f0)
-                if self.device.is_cpu and mode <= 1:  # depth by BLAS, mask by runs
+                if path == "blas":  # the CPU's depth by BLAS, mask by runs
                     if at["mask"] >= 0:  # first: it also stores 0 in the depth channel
                         flat = out[f0 : f0 + n].flatten()
                         lanes = wp.array(
@@ -580,6 +607,19 @@ class WarpBackend:
                         outputs=[rows, drows],
                         device=self.device,
                     )
+                if path == "tiles":
+                    self._launch_tiles(
+                        grid_kernel,
+                        (n, -(-height // tile_rows), tables.u4.shape[0]),
+                        scratch,
+                        size * pp,
+                        tables,
+                        outlines,
+                        [f0, height, width, cols * pp, stride, depth],
+                        [at["depth"], at["position"], at["normal"], at["mask"], wide],
+                        out[f0 : f0 + n].flatten(),
+                    )
+                    continue
                 wp.launch(
                     grid_kernel,
                     dim=n * threads,
@@ -605,6 +645,36 @@ class WarpBackend:
 
         self._split(grid_kernel, faces, run)
         return out
+
+    def _launch_tiles(self, kernel, dim, scratch, count, tables, outlines, sizes, slots, flat):
+        """Launch ``evaluate_tiles_*`` over dim (faces, row tiles, column groups) on the row
+        coefficients in ``scratch`` (``count`` = faces x H x kc of them), as dense views."""
+        wp = self.wp
+
+        def view(array, dtype, length):
+            if array is None:
+                return None
+            return wp.array(ptr=array.ptr, dtype=dtype, shape=length, device=self.device)
+
+        wp.launch(
+            kernel,
+            dim=dim,
+            inputs=[
+                view(scratch["rows_depth"], float, count),
+                view(scratch["rows"], wp.vec3, count),
+                view(scratch["drows"], wp.vec3, count),
+                tables.col4,
+                tables.dcol4,
+                tables.alpha4,
+                tables.u4,
+                tables.row_beta,
+                *outlines,
+                *sizes,
+                *slots,
+            ],
+            outputs=[flat, view(flat, wp.vec4, flat.shape[0] // 4)],
+            device=self.device,
+        )
 
     def measure_arrays(self, nets, config: FitConfig, uv, points):
         """Device errors (F, L), RMSE (F,), maximum (F,) of device nets at uv (F or 1, L)."""
@@ -657,6 +727,13 @@ class WarpBackend:
                 col_dense = by_patch_column(col_patch, col_u, cols).astype(np.float32)
                 rows = config.layout.rows
                 row_dense = np.ascontiguousarray(by_patch_column(row_patch, row_v, rows).T, "f4")
+            groups = -(-grid.width // 4)
+
+            def fours(a, fill=0.0):  # (..., W) -> (... G) of vec4, padded with fill
+                padded = np.full(a.shape[:-1] + (4 * groups,), fill, np.float32)
+                padded[..., : grid.width] = a
+                return put(padded.reshape(-1, 4), wp.vec4)
+
             self._tables[key] = GridTables(
                 put(col_patch.ravel(), wp.int32),
                 coeffs(col_u),
@@ -670,6 +747,10 @@ class WarpBackend:
                 put(v.astype(np.float32)),
                 col_dense,
                 row_dense,
+                fours(by_patch_column(col_patch, col_u, cols)),
+                fours(by_patch_column(col_patch, col_du, cols)),
+                fours(alpha),
+                fours(u, 2.0),
             )
         return self._tables[key]
 
