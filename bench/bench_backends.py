@@ -3,7 +3,9 @@
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
 - fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation;
-- evaluate samples/s and faces/s on H x W grids, depth only and all channels;
+- evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
+  beside its share of the write floor (bytes written / the copy rate of the same run); on GPUs
+  the previous kernels (v3, ``evaluation = "grid"``) beside the current ones, same run;
 - for Warp backends, device-resident times (inputs already on the device, outputs left there)
   beside the host round trip (NumPy in, NumPy out); the device's copy bandwidth (bytes read +
   written / time of a large device-to-device copy) as the roofline;
@@ -33,6 +35,8 @@ from bezier_batch import params, reference  # noqa: E402
 from bezier_batch.synth import synthetic_faces  # noqa: E402
 
 ALL = tuple(bb.CHANNELS)
+#: channel sets of the dense-grid figures: depth, the dispatcher's depth + mask, all
+DENSE = (("depth", ("depth",)), ("depth_mask", ("depth", "mask")), ("all", ALL))
 BASE_FACES = 1024  # distinct synthetic faces; larger batches repeat them
 HOST_FACES = 65536  # faces of a host round-trip fit
 
@@ -166,7 +170,9 @@ def bench_fit(backend, name: str, faces: int, repeats: int) -> dict:
     return results
 
 
-def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
+def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int, copy_rate: float) -> dict:
+    """Evaluate rates of DENSE channel sets; ``copy_rate`` (bytes read + written / s of the
+    device's copy) makes the write floor, faces/s = copy_rate / bytes written a face."""
     config = bb.FitConfig(param="canonical")
     uv, points, outline = prepared(faces, config)
     nets = backend.fit(uv, points, config)
@@ -174,7 +180,7 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
     results = {}
     for size in sizes:
         grid = bb.GridSpec(size)
-        for label, channels in (("depth", ("depth",)), ("all", ALL)):
+        for label, channels in DENSE:
             width = reference.channel_width(channels)
             # keep one output within ~2 GiB
             count = int(max(1, min(faces, (2 << 30) // (size * size * width * 4))))
@@ -194,6 +200,12 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
                     backend.evaluate_arrays(sub, config, grid, channels, outline_dev, out)  # noqa: B023
 
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
+                if is_gpu(backend):  # the previous kernels (v3), same run, same buffers
+                    backend.evaluation = "grid"
+                    try:
+                        row["device_faces_per_s_v3"] = count / median_time(run, backend, repeats)
+                    finally:
+                        backend.evaluation = "auto"
             elif hasattr(backend, "evaluate_device"):  # OpenCL: the maps stay on the device
 
                 def run():
@@ -202,6 +214,11 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
             best = row.get("device_faces_per_s", row["host_faces_per_s"])
             row["samples_per_s"] = best * size * size
+            # roofline: the share of the write floor (bytes written / the copy rate measured)
+            for key in ("device_faces_per_s", "device_faces_per_s_v3", "host_faces_per_s"):
+                if key in row:
+                    share = row[key] * row["bytes_per_face"] / copy_rate
+                    row[key.replace("faces_per_s", "floor_share")] = share
             results[f"{label}_{size}"] = row
     return results
 
@@ -282,7 +299,8 @@ def main(argv=None) -> int:
             entry["check"] = check(backend, real_face)
         slow = 1 if name == "numpy" else repeats  # the reference is slow and steady: time once
         entry["fit"] = bench_fit(backend, name, fit_faces, slow)
-        entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow)
+        copy_rate = entry["copy"]["bytes_per_s"]
+        entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow, copy_rate)
         report["backends"][name] = entry
         print(f"done {name}", flush=True)
     report["cpu_speedup"] = cpu_ratio(backends, 100, repeats)
@@ -298,8 +316,11 @@ def print_table(report: dict, sizes) -> None:
     def rate(x):
         return "-" if x is None else f"{x / 1e6:9.3f}M" if x >= 1e5 else f"{x:10.1f}"
 
+    def share(x):
+        return "" if x is None else f"{100 * x:5.1f}%"
+
     head = f"{'backend':<16}{'what':<22}{'host faces/s':>14}{'device faces/s':>16}"
-    print(head + f"{'G samples/s':>13}")
+    print(head + f"{'G samples/s':>13}{'of floor':>10}{'v3 device':>12}{'v3 floor':>10}")
     for name, entry in report["backends"].items():
         print(f"{name:<16}{'copy GB/s':<22}{entry['copy']['bytes_per_s'] / 1e9:>14.1f}")
         for param, row in entry["fit"].items():
@@ -308,9 +329,12 @@ def print_table(report: dict, sizes) -> None:
                 f"{rate(row.get('device_faces_per_s')):>16}"
             )
         for key, row in entry["evaluate"].items():
+            floor = row.get("device_floor_share", row.get("host_floor_share"))
             print(
                 f"{'':<16}{'eval ' + key:<22}{rate(row['host_faces_per_s']):>14}"
                 f"{rate(row.get('device_faces_per_s')):>16}{row['samples_per_s'] / 1e9:>13.2f}"
+                f"{share(floor):>10}{rate(row.get('device_faces_per_s_v3')):>12}"
+                f"{share(row.get('device_floor_share_v3')):>10}"
             )
         for key, value in entry.get("check", {}).items():
             if key.endswith("_rel") or key.endswith("_abs"):

@@ -121,6 +121,14 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
 
 
+@pytest.fixture(scope="module", params=["warp-cpu", "warp-cuda"])
+def dense(request):
+    """Both Warp devices for the dense-grid kernels (warp-cuda where a GPU is here)."""
+    if request.param == "warp-cuda" and not cuda_available():
+        pytest.skip("no CUDA GPU here")
+    return bb.get_backend(request.param)
+
+
 # (degree, patches, grid H x W, faces): the dense kernels' edges: a single face, grids that are
 # no multiple of a thread's 4 columns or its rows, 1 x 1 and 8 x 8 layouts, degrees 1 to 5
 DENSE_CASES = [
@@ -138,15 +146,15 @@ CHANNEL_SETS = [("depth",), ("depth", "mask"), tuple(bb.CHANNELS), ("mask", "nor
 
 @pytest.mark.parametrize("evaluation", ["tiles", "grid"])
 @pytest.mark.parametrize("case", DENSE_CASES, ids=lambda c: f"p{c[0]}-k{c[1]}-g{c[2]}-f{c[3]}")
-def test_dense_kernels_match_the_reference(cpu, monkeypatch, evaluation, case, real_face):
+def test_dense_kernels_match_the_reference(dense, monkeypatch, evaluation, case, real_face):
     degree, patches, (height, width), count = case
-    monkeypatch.setattr(cpu, "evaluation", evaluation)
+    monkeypatch.setattr(dense, "evaluation", evaluation)
     faces = np.concatenate([synthetic_faces(count - 1, seed=count), real_face[None]])
     result = bb.fit(faces, bb.FitConfig(degree=degree, patches=patches), backend="numpy")
     grid = bb.GridSpec(height, width)
     for channels in CHANNEL_SETS:
         want = ref.evaluate(result.nets, grid, channels)
-        got = cpu.evaluate(result.nets, grid, channels)
+        got = dense.evaluate(result.nets, grid, channels)
         if height * width == 1:  # no range to be relative to
             np.testing.assert_allclose(got, want, rtol=EVAL_TOL, atol=1e-4)
         else:
@@ -155,14 +163,14 @@ def test_dense_kernels_match_the_reference(cpu, monkeypatch, evaluation, case, r
 
 @pytest.mark.parametrize("evaluation", ["tiles", "grid"])
 @pytest.mark.parametrize("degree", [(1, 2), (3, 3), (2, 4)])
-def test_dense_kernels_blend_a_partition_of_unity(cpu, monkeypatch, evaluation, degree):
+def test_dense_kernels_blend_a_partition_of_unity(dense, monkeypatch, evaluation, degree):
     """Every patch's net at one constant point: the blend of the patches is that point."""
-    monkeypatch.setattr(cpu, "evaluation", evaluation)
+    monkeypatch.setattr(dense, "evaluation", evaluation)
     config = bb.FitConfig(degree=degree, patches=(5, 3), blend="gaussian")
     shape = (2, config.layout.count, degree[0] + 1, degree[1] + 1, 3)
     point = np.array([0.25, -0.5, 0.75])
     nets = ref.ControlNets(config, np.broadcast_to(point, shape).copy(), None, None)
-    maps = cpu.evaluate(nets, bb.GridSpec(19, 24), ("depth", "position"))
+    maps = dense.evaluate(nets, bb.GridSpec(19, 24), ("depth", "position"))
     np.testing.assert_allclose(maps[..., 0], point[2], atol=1e-6)
     np.testing.assert_allclose(
         maps[..., 1:], np.broadcast_to(point, maps.shape[:-1] + (3,)), atol=1e-6
@@ -172,9 +180,9 @@ def test_dense_kernels_blend_a_partition_of_unity(cpu, monkeypatch, evaluation, 
 @pytest.mark.parametrize("evaluation", ["tiles", "grid"])
 @pytest.mark.parametrize("degree", [(1, 1), (3, 2)])
 def test_dense_kernels_reproduce_polynomials_of_the_fitted_degree(
-    cpu, monkeypatch, evaluation, degree, rng
+    dense, monkeypatch, evaluation, degree, rng
 ):
-    monkeypatch.setattr(cpu, "evaluation", evaluation)
+    monkeypatch.setattr(dense, "evaluation", evaluation)
     p, q = degree
     uv = rng.uniform(0, 1, (3000, 2))
     config = bb.FitConfig(patches=(3, 2), degree=degree, ridge=1e-12, smoothness=0.0, param="given")
@@ -182,7 +190,7 @@ def test_dense_kernels_reproduce_polynomials_of_the_fitted_degree(
     surface = np.einsum(
         "ni,nj,ijd->nd", uv[:, :1] ** np.arange(p + 1), uv[:, 1:] ** np.arange(q + 1), coeffs
     )
-    nets = cpu.fit(uv, surface[None], config)
+    nets = dense.fit(uv, surface[None], config)
     grid = bb.GridSpec(17, 12)
     u, v = grid.axes()
     uu, vv = np.meshgrid(u, v)
@@ -192,7 +200,7 @@ def test_dense_kernels_reproduce_polynomials_of_the_fitted_degree(
         vv[..., None] ** np.arange(q + 1),
         coeffs,
     )
-    got = cpu.evaluate(nets, grid, ("position",))[0]
+    got = dense.evaluate(nets, grid, ("position",))[0]
     assert np.abs(got - truth).max() <= 1e-4 * np.ptp(truth)
 
 
