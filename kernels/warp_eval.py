@@ -10,7 +10,13 @@ element is written once, by one thread, in float32. On the CPU, depth and mask m
 two matrix products with dense tables (zero where a patch does not cover), row table (H, rows
 (q + 1)) @ net z (rows (q + 1), cols (p + 1)) @ column table (cols (p + 1), W), and
 ``mask_rows_cpu`` fills the mask's runs a row at a time. Kernels specialised per degree (p, q)
-live in one module per degree; F faces, K patches, E covering patches per column or row.
+live in one module per degree (the point kernels in another: a fit measures its landmarks and
+needs no grid kernel); F faces, K patches, E covering patches per column or row.
+
+``evaluate_tiles_<mode>`` (v4, the default) forms the same sums as dense products of the row
+coefficients and column tables grouped by patch column (zero where a patch does not cover),
+for every degree in one module; ``evaluate_grid_<mode>`` (v3) is the previous kernel, kept for
+the benchmark's side-by-side figures.
 """
 
 import functools
@@ -71,6 +77,7 @@ def blend_weight(s: float, blend: int, sigma: float) -> float:
 
 #: rows a ``evaluate_tiles_<mode>`` thread computes, per mode: its accumulators stay in registers
 TILE_ROWS = {0: 8, 1: 8, 2: 4, 3: 2}
+TILES_MODULE = "bezier_batch_warp_tiles"
 #: ``wide`` codes of evaluate_tiles: the channel layouts it writes as 16-byte stores
 WIDE = {"scalar": 0, "one": 1, "depth_mask": 2, "all": 8}
 
@@ -82,7 +89,7 @@ def tiles_kernel(mode: int):
     Acc = wp.types.matrix(shape=(ROWS, 4), dtype=float)
     Starts = wp.types.vector(length=ROWS, dtype=wp.int32)
 
-    @wp.kernel(name=f"evaluate_tiles_{mode}")
+    @wp.kernel(name=f"evaluate_tiles_{mode}", module=TILES_MODULE)
     def evaluate_tiles(
         rows: wp.array(dtype=float),
         rows_xyz: wp.array(dtype=wp.vec3),
@@ -236,8 +243,12 @@ def tiles_kernel(mode: int):
     return evaluate_tiles
 
 
-#: the dense-product evaluation of every mode (v4), one module for all degrees
-TILES = {mode: tiles_kernel(mode) for mode in MODES.values()}
+@functools.cache
+def tiles_kernels() -> dict:
+    """mode -> ``evaluate_tiles_<mode>`` (v4), one module for all degrees, made on first use
+    (a process that evaluates no grid never builds them)."""
+    wp.set_module_options({"enable_backward": False}, module=TILES_MODULE)
+    return {mode: tiles_kernel(mode) for mode in MODES.values()}
 
 
 @functools.cache
@@ -498,6 +509,23 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
 
         return evaluate_grid
 
+    kernels = {"blend_rows_depth": blend_rows_depth, "blend_rows": rows_kernel(False)}
+    kernels["mask_rows_cpu"] = mask_rows_cpu
+    kernels["blend_rows_derivative"] = rows_kernel(True)
+    kernels.update({f"evaluate_grid_{mode}": grid_kernel(mode) for mode in MODES.values()})
+    kernels.update(vars(point_kernels(p, q)))
+    kernels.update(Coeffs=Coeffs, CoeffsXYZ=CoeffsXYZ, Lanes=Lanes)
+    return SimpleNamespace(**kernels)
+
+
+@functools.cache
+def point_kernels(p: int, q: int) -> SimpleNamespace:
+    """``evaluate_points`` and ``measure_landmarks`` for degree (p, q), in a module of their own:
+    every fit measures its landmarks, and needs none of the grid kernels."""
+    P, Q = p + 1, q + 1
+    module = f"bezier_batch_warp_points_p{p}_q{q}"
+    wp.set_module_options({"enable_backward": False}, module=module)
+
     BasisU = wp.types.vector(length=P, dtype=float)
     BasisV = wp.types.vector(length=Q, dtype=float)
 
@@ -607,10 +635,4 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
         out_rmse[f] = wp.sqrt(total / float(points.shape[1]))
         out_max[f] = largest
 
-    kernels = {"blend_rows_depth": blend_rows_depth, "blend_rows": rows_kernel(False)}
-    kernels["mask_rows_cpu"] = mask_rows_cpu
-    kernels["blend_rows_derivative"] = rows_kernel(True)
-    kernels.update({f"evaluate_grid_{mode}": grid_kernel(mode) for mode in MODES.values()})
-    kernels.update(evaluate_points=evaluate_points, measure_landmarks=measure_landmarks)
-    kernels.update(Coeffs=Coeffs, CoeffsXYZ=CoeffsXYZ, Lanes=Lanes)
-    return SimpleNamespace(**kernels)
+    return SimpleNamespace(evaluate_points=evaluate_points, measure_landmarks=measure_landmarks)

@@ -362,7 +362,7 @@ class WarpBackend:
         nets_dev = self.device_nets(nets).nets
         uv_dev = self.to_device(uv.reshape((-1,) + uv.shape[-2:]), wp.vec2)
         out = wp.empty((nets.faces, uv.shape[-2]), dtype=wp.vec3, device=self.device)
-        kernel = self.kernels_eval.eval_kernels(*nets.config.degree).evaluate_points
+        kernel = self.kernels_eval.point_kernels(*nets.config.degree).evaluate_points
         blend = self._blend_inputs(nets.config)
 
         def run(lo: int, hi: int) -> None:
@@ -525,7 +525,7 @@ class WarpBackend:
             path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
         if path == "tiles":
-            grid_kernel = self.kernels_eval.TILES[mode]
+            grid_kernel = self.kernels_eval.tiles_kernels()[mode]
             tile_rows = self.kernels_eval.TILE_ROWS[mode]
             wide = self.kernels_eval.WIDE["scalar"]
             if width % 4 == 0:
@@ -684,7 +684,7 @@ class WarpBackend:
         rmse = wp.empty(faces, dtype=float, device=self.device)
         largest = wp.empty(faces, dtype=float, device=self.device)
         wp.launch(
-            self.kernels_eval.eval_kernels(*config.degree).measure_landmarks,
+            self.kernels_eval.point_kernels(*config.degree).measure_landmarks,
             dim=faces,
             inputs=[nets, uv, points, *self._blend_inputs(config)],
             outputs=[errors, rmse, largest],
