@@ -44,17 +44,17 @@ for channels in (("depth",), tuple(bb.CHANNELS)):
     out = backend.evaluate_arrays(nets, config, grid, channels, outline_dev)
     lanes = wp.array(ptr=out.ptr, dtype=wp.vec4, shape=out.size // 4, device=backend.device)
     row = {"channels": channels, "bytes": out.size * 4}
-    row["fill_s"] = median(lambda: wp.launch(fill, dim=lanes.shape[0], outputs=[lanes]))
+    row["fill_s"] = median(lambda lanes=lanes: wp.launch(fill, dim=lanes.shape[0], outputs=[lanes]))
     for path in ("tiles", "grid"):
         backend.evaluation = path
         row[path + "_s"] = median(
-            lambda: backend.evaluate_arrays(nets, config, grid, channels, outline_dev, out)
+            lambda c=channels, o=out: backend.evaluate_arrays(nets, config, grid, c, outline_dev, o)
         )
     backend.evaluation = "auto"
     if channels == ("depth",):
         rows = wp.empty(faces * 512 * 4, dtype=kernels.Coeffs, device=backend.device)
         row["rows_pass_s"] = median(
-            lambda: wp.launch(
+            lambda rows=rows: wp.launch(
                 kernels.blend_rows_depth,
                 dim=rows.shape[0],
                 inputs=[nets.nets, tables.row_patch, tables.row_v, 4],
