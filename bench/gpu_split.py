@@ -91,14 +91,14 @@ flat = out.flatten()
 
 def tiles_only():
     backend._launch_tiles(
-        backend.kernels_eval.tiles_kernels()[1],
+        backend.kernels_eval.tiles_kernels()[1, 1],
         (faces, 64, 128),
         scratch,
         faces * 512 * 16,
         tables,
         outlines,
         [0, 512, 512, 16, crossings.shape[2], 1],
-        [0, -1, -1, -1, 1],
+        [0, -1, -1, -1],
         flat,
     )
 

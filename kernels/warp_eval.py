@@ -82,14 +82,40 @@ TILES_MODULE = "bezier_batch_warp_tiles"
 WIDE = {"scalar": 0, "one": 1, "depth_mask": 2, "all": 8}
 
 
-def tiles_kernel(mode: int):
-    """``evaluate_tiles_<mode>``: maps of any degree from dense row coefficients and column
-    tables, 4 columns x TILE_ROWS[mode] rows a thread (see the kernel's docstring)."""
+#: the (mode, wide) pairs that evaluate_tiles is built for: a layout's stores are fixed at
+#: compile time (with every layout behind runtime tests, the depth kernel took 156 registers;
+#: with its own, 64)
+TILE_LAYOUTS = ((0, 1), (0, 0), (1, 1), (1, 2), (1, 0), (2, 0), (3, 8), (3, 0))
+
+
+@wp.func
+def row_mask(
+    crossings: wp.array(dtype=float),
+    crossing_count: wp.array(dtype=wp.int32),
+    line: int,
+    stride: int,
+    u: wp.vec4,
+) -> wp.vec4:
+    """The mask at columns u (4 of them) on outline row ``line``: 1 where an odd number of the
+    row's crossings (stride a row) lie right of u, as the reference's even-odd test."""
+    mask = wp.vec4()
+    for n in range(crossing_count[line]):
+        cross = crossings[line * stride + n]
+        for t in range(4):
+            if u[t] < cross:
+                mask[t] = 1.0 - mask[t]
+    return mask
+
+
+def tiles_kernel(mode: int, wide: int):
+    """``evaluate_tiles_<mode>_<wide>``: maps of any degree from dense row coefficients and
+    column tables, 4 columns x TILE_ROWS[mode] rows a thread, stored as layout ``wide`` (WIDE;
+    see the kernel's docstring)."""
     ROWS = TILE_ROWS[mode]
     Acc = wp.types.matrix(shape=(ROWS, 4), dtype=float)
     Starts = wp.types.vector(length=ROWS, dtype=wp.int32)
 
-    @wp.kernel(name=f"evaluate_tiles_{mode}", module=TILES_MODULE)
+    @wp.kernel(name=f"evaluate_tiles_{mode}_{wide}", module=TILES_MODULE)
     def evaluate_tiles(
         rows: wp.array(dtype=float),
         rows_xyz: wp.array(dtype=wp.vec3),
@@ -112,7 +138,6 @@ def tiles_kernel(mode: int):
         at_position: int,
         at_normal: int,
         at_mask: int,
-        wide: int,
         out_maps: wp.array(dtype=float),
         out_lanes: wp.array(dtype=wp.vec4),
     ):
@@ -126,8 +151,8 @@ def tiles_kernel(mode: int):
         face f, columns 4 g .. 4 g + 3: the column tables are read once for all its rows, the
         row coefficients are the same for the whole warp (one broadcast load), every output
         is a multiply-add chain in registers. Stores are 16 bytes (vec4 into ``out_lanes``, the
-        same memory as ``out_maps``) for the layouts of WIDE where W is a multiple of 4,
-        else one float at a time.
+        same memory as ``out_maps``) for the layouts of WIDE (W a multiple of 4), else one float
+        at a time ("scalar": any channels at slots at_*, any W).
         """
         f, tile, g = wp.tid()
         groups = u4.shape[0]
@@ -180,14 +205,13 @@ def tiles_kernel(mode: int):
             i = i0 + r
             if i < height:
                 fi = f * height + i
+                line = outline * height + i
                 mask = wp.vec4()
-                if at_mask >= 0:
-                    line = outline * height + i
-                    for n in range(crossing_count[line]):
-                        cross = crossings[line * stride + n]
-                        for t in range(4):
-                            if ucol[t] < cross:
-                                mask[t] = 1.0 - mask[t]
+                if wp.static(wide == 0):
+                    if at_mask >= 0:
+                        mask = row_mask(crossings, crossing_count, line, stride, ucol)
+                if wp.static(wide != 0 and (mode == 0 or wide >= 2)):
+                    mask = row_mask(crossings, crossing_count, line, stride, ucol)
                 depth = acc[r]
                 if wp.static(mode >= 2):
                     depth = vz[r]
@@ -209,21 +233,20 @@ def tiles_kernel(mode: int):
                         nx[t] = normal[0]
                         ny[t] = normal[1]
                         nz[t] = normal[2]
-                if wide == 1 and lanes == 4:
-                    if at_depth >= 0:
-                        out_lanes[fi * groups + g] = depth
-                    else:
-                        out_lanes[fi * groups + g] = mask
-                elif wide == 2 and lanes == 4:
+                if wp.static(wide == 1 and mode == 0):
+                    out_lanes[fi * groups + g] = mask
+                if wp.static(wide == 1 and mode == 1):
+                    out_lanes[fi * groups + g] = depth
+                if wp.static(wide == 2):
                     at = (fi * groups + g) * 2
                     out_lanes[at] = wp.vec4(depth[0], mask[0], depth[1], mask[1])
                     out_lanes[at + 1] = wp.vec4(depth[2], mask[2], depth[3], mask[3])
-                elif wide == 8 and lanes == 4:
+                if wp.static(wide == 8):
                     at = (fi * groups + g) * 8
                     for t in range(4):
                         out_lanes[at + 2 * t] = wp.vec4(depth[t], vx[r, t], vy[r, t], vz[r, t])
                         out_lanes[at + 2 * t + 1] = wp.vec4(nx[t], ny[t], nz[t], mask[t])
-                else:
+                if wp.static(wide == 0):
                     for t in range(4):
                         if t < lanes:
                             at = (fi * width + 4 * g + t) * channels
@@ -245,10 +268,10 @@ def tiles_kernel(mode: int):
 
 @functools.cache
 def tiles_kernels() -> dict:
-    """mode -> ``evaluate_tiles_<mode>`` (v4), one module for all degrees, made on first use
-    (a process that evaluates no grid never builds them)."""
+    """(mode, wide) -> ``evaluate_tiles_<mode>_<wide>`` (v4) for TILE_LAYOUTS, one module for
+    all degrees, made on first use (a process that evaluates no grid never builds them)."""
     wp.set_module_options({"enable_backward": False}, module=TILES_MODULE)
-    return {mode: tiles_kernel(mode) for mode in MODES.values()}
+    return {layout: tiles_kernel(*layout) for layout in TILE_LAYOUTS}
 
 
 @functools.cache

@@ -75,7 +75,7 @@ def test_kernel_hashes_need_no_code_generation(cpu):
         cpu.kernels_fit.fit_kernels(3, 3).fit_patches,
         cpu.kernels_eval.point_kernels(3, 3).evaluate_points,
         cpu.kernels_eval.eval_kernels(3, 3).evaluate_grid_3,
-        cpu.kernels_eval.tiles_kernels()[3],
+        cpu.kernels_eval.tiles_kernels()[3, 8],
         cpu.kernels_eval.cross_outline,
     ):
         assert not kernel.module.has_unresolved_static_expressions, kernel.module.name

@@ -525,8 +525,6 @@ class WarpBackend:
             path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
         if path == "tiles":
-            grid_kernel = self.kernels_eval.tiles_kernels()[mode]
-            tile_rows = self.kernels_eval.TILE_ROWS[mode]
             wide = self.kernels_eval.WIDE["scalar"]
             if width % 4 == 0:
                 if depth == 1:
@@ -535,6 +533,8 @@ class WarpBackend:
                     wide = self.kernels_eval.WIDE["depth_mask"]
                 elif tuple(channels) == tuple(CHANNELS):
                     wide = self.kernels_eval.WIDE["all"]
+            grid_kernel = self.kernels_eval.tiles_kernels()[mode, wide]
+            tile_rows = self.kernels_eval.TILE_ROWS[mode]
         shared_inputs = [
             tables.col_patch,
             tables.col_u,
@@ -616,7 +616,7 @@ class WarpBackend:
                         tables,
                         outlines,
                         [f0, height, width, cols * pp, stride, depth],
-                        [at["depth"], at["position"], at["normal"], at["mask"], wide],
+                        [at["depth"], at["position"], at["normal"], at["mask"]],
                         out[f0 : f0 + n].flatten(),
                     )
                     continue
