@@ -87,7 +87,11 @@ def _dropping_native_stderr(drop: str):
     """Capture file descriptor 2 within the block (native libraries write there), then write
     back what it got, less the lines that contain ``drop``."""
     sys.stderr.flush()
-    saved = os.dup(2)
+    try:
+        saved = os.dup(2)
+    except OSError:  # no file descriptor 2: nothing to filter
+        yield
+        return
     with tempfile.TemporaryFile() as capture:
         os.dup2(capture.fileno(), 2)
         try:
