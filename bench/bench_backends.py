@@ -4,8 +4,8 @@ Prints a short table and writes JSON (``--json``, default bench/results/<card-or
 
 - fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation;
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
-  beside its share of the write floor (bytes written / the copy rate of the same run); on GPUs
-  the previous kernels (v3, ``evaluation = "grid"``) beside the current ones, same run;
+  beside its share of the write floor (bytes written / the copy rate of the same run), and the
+  previous kernels (v3, ``evaluation = "grid"``) beside the current ones, same run;
 - for Warp backends, device-resident times (inputs already on the device, outputs left there)
   beside the host round trip (NumPy in, NumPy out); the device's copy bandwidth (bytes read +
   written / time of a large device-to-device copy) as the roofline;
@@ -200,18 +200,20 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int, copy_rat
                     backend.evaluate_arrays(sub, config, grid, channels, outline_dev, out)  # noqa: B023
 
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
-                if is_gpu(backend):  # the previous kernels (v3), same run, same buffers
-                    backend.evaluation = "grid"
-                    try:
-                        row["device_faces_per_s_v3"] = count / median_time(run, backend, repeats)
-                    finally:
-                        backend.evaluation = "auto"
             elif hasattr(backend, "evaluate_device"):  # OpenCL: the maps stay on the device
 
                 def run():
                     backend.evaluate_device(part, grid, channels)  # noqa: B023
 
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
+            cpu_warp = hasattr(backend, "wp") and not is_gpu(backend)  # its depth is BLAS in both
+            if "device_faces_per_s" in row and hasattr(backend, "evaluation") and not cpu_warp:
+                # the previous kernels (v3: evaluate_grid), same run, same buffers
+                backend.evaluation = "grid"
+                try:
+                    row["device_faces_per_s_v3"] = count / median_time(run, backend, repeats)  # noqa: B023
+                finally:
+                    backend.evaluation = "auto"
             best = row.get("device_faces_per_s", row["host_faces_per_s"])
             row["samples_per_s"] = best * size * size
             # roofline: the share of the write floor (bytes written / the copy rate measured)

@@ -376,3 +376,26 @@ def test_two_platforms_of_one_name_get_distinct_device_names():
     assert name == "opencl:Portable:2" and device is pocl_b.get_devices()[1]
     with pytest.raises(ob.BackendUnavailable, match="has 3 device"):
         ob.select_device(fake, "Portable:3")
+
+
+@pytest.mark.parametrize(
+    "degree, patches, size",
+    [
+        ((3, 3), (4, 4), (1000, 4)),
+        ((1, 1), (1, 1), (13, 8)),
+        ((2, 4), (8, 8), (1, 4)),
+        ((5, 5), (2, 3), (40, 36)),
+    ],
+)
+def test_dense_depth_matches_the_grid_kernel_and_the_reference(
+    cl_backend, monkeypatch, degree, patches, size
+):
+    """evaluate_dense (depth, W a multiple of 4) sums in evaluate_grid's order: the same bits."""
+    config = bb.FitConfig(degree=degree, patches=patches)
+    nets = bb.fit(synthetic_faces(3, seed=7), config, backend="numpy").nets
+    grid = bb.GridSpec(*size)
+    dense = cl_backend.evaluate(nets, grid, ("depth",))
+    monkeypatch.setattr(cl_backend, "evaluation", "grid")
+    np.testing.assert_array_equal(cl_backend.evaluate(nets, grid, ("depth",)), dense)
+    want = reference.evaluate(nets, grid, ("depth",))
+    assert np.abs(dense - want).max() <= EVAL_TOL * max(np.ptp(want), 1.0)

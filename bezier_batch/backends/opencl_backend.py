@@ -35,6 +35,7 @@ INSTALL_HINT = (
     "apt-get install pocl-opencl-icd, or your GPU vendor's OpenCL driver"
 )
 LOCAL_SIZE = 64  # work-items per work-group along the fastest axis (one compile per size)
+DENSE_ROWS = 8  # rows a work-item of evaluate_dense computes (as in evaluate_grid.cl)
 CHUNK_BYTES = 256 << 20  # device memory per chunk of faces; buffers are reused across chunks
 
 
@@ -205,8 +206,12 @@ class OpenCLBackend:
     the device has it, False forces the float32 path; ``chunk_bytes``: device memory per chunk.
     Backends on one device share its context and built programs; each has its own queue,
     kernel handles and buffers, so several can run in parallel threads (one instance is not
-    thread-safe).
+    thread-safe). ``evaluation``: "auto" evaluates depth-only maps (W a multiple of 4) as a
+    dense product (``evaluate_dense``), everything else with ``evaluate_grid``; "grid" uses
+    ``evaluate_grid`` for all (the previous kernel, for the benchmark).
     """
+
+    evaluation = "auto"
 
     def __init__(
         self, device: str | None = None, *, fp64: bool | None = None, chunk_bytes: int = CHUNK_BYTES
@@ -388,6 +393,16 @@ class OpenCLBackend:
         vrow, vtab = _axis_table(config, "v", v)
         defines.append(f"-DNSU={ucol.shape[0]}")
         surface = any(n in offsets for n in ("depth", "position", "normal"))
+        dense = self.evaluation != "grid" and tuple(channels) == ("depth",) and width % 4 == 0
+        if dense:  # the column tables by patch column, 4 columns a float4 (see evaluate_dense)
+            kc = cols * (config.degree[0] + 1)
+            defines.append(f"-DKC={kc}")
+            table = np.zeros((cols, config.degree[0] + 1, width), np.float32)
+            column = np.arange(width)
+            for slot in range(ucol.shape[0]):  # unused slots add zeros
+                weights = utab[slot, 0, :, :width].T
+                np.add.at(table, (ucol[slot, :width], slice(None), column), weights)
+            dense_table = self._upload("col4", table.reshape(kc, width), np.float32)
         tables = [
             self._upload("ucol", ucol, np.int32),
             self._upload("utab", utab, np.float32),
@@ -433,6 +448,14 @@ class OpenCLBackend:
                     row,
                 )
             result = self._buffer("maps", n * height * width * stacked * 4)
+            if dense:
+                groups = width // 4
+                shape = (groups, -(-height // DENSE_ROWS), n)
+                args = (height, groups, dense_table, row, result)
+                self._launch(prog, "evaluate_dense", shape, *args)
+                if out is not None:
+                    self._download(result, out[lo : lo + n])
+                continue
             self._launch(
                 prog,
                 "evaluate_grid",

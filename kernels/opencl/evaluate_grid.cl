@@ -125,3 +125,33 @@ __kernel void evaluate_grid(const int height, const int width, const int stride,
             px[c] = value[c];
     }
 }
+
+#ifdef KC
+#define DENSE_ROWS 8 /* rows a work-item of evaluate_dense computes */
+/* Depth only, as a dense product (the twin of Warp's evaluate_tiles_1_1): one work-item per
+ * (group g of 4 columns, tile t of DENSE_ROWS rows, face f). col4 (KC, groups) the column tables
+ * by patch column, 4 columns each (zero where a patch does not cover), KC = cols * NU; rows
+ * (F, H, KC) from blend_rows (NDER = DIMS = 1); out (F, H, groups) of float4: W = 4 groups. */
+__kernel void evaluate_dense(const int height, const int groups, __global const float4 *col4,
+                             __global const float *rows, __global float4 *out)
+{
+    const int g = get_global_id(0), t = get_global_id(1), f = get_global_id(2);
+    if (g >= groups)
+        return;
+    const int i0 = t * DENSE_ROWS;
+    float4 acc[DENSE_ROWS];
+    __global const float *row[DENSE_ROWS];
+    for (int r = 0; r < DENSE_ROWS; ++r) {
+        acc[r] = (float4)(0.0f);
+        row[r] = rows + ((size_t)f * height + min(i0 + r, height - 1)) * KC;
+    }
+    for (int k = 0; k < KC; ++k) {
+        const float4 u = col4[k * groups + g];
+        for (int r = 0; r < DENSE_ROWS; ++r)
+            acc[r] += row[r][k] * u;
+    }
+    for (int r = 0; r < DENSE_ROWS; ++r)
+        if (i0 + r < height)
+            out[((size_t)f * height + i0 + r) * groups + g] = acc[r];
+}
+#endif
