@@ -390,12 +390,16 @@ def test_two_platforms_of_one_name_get_distinct_device_names():
 def test_dense_depth_matches_the_grid_kernel_and_the_reference(
     cl_backend, monkeypatch, degree, patches, size
 ):
-    """evaluate_dense (depth, W a multiple of 4) sums in evaluate_grid's order: the same bits."""
+    """evaluate_dense (depth and depth + mask, W a multiple of 4) sums in evaluate_grid's order
+    and tests the outline alike: the same bits."""
     config = bb.FitConfig(degree=degree, patches=patches)
-    nets = bb.fit(synthetic_faces(3, seed=7), config, backend="numpy").nets
     grid = bb.GridSpec(*size)
-    dense = cl_backend.evaluate(nets, grid, ("depth",))
-    monkeypatch.setattr(cl_backend, "evaluation", "grid")
-    np.testing.assert_array_equal(cl_backend.evaluate(nets, grid, ("depth",)), dense)
-    want = reference.evaluate(nets, grid, ("depth",))
-    assert np.abs(dense - want).max() <= EVAL_TOL * max(np.ptp(want), 1.0)
+    result = bb.fit(synthetic_faces(3, seed=7), config, backend="numpy")
+    nets = result.nets
+    for channels in (("depth",), ("depth", "mask")):
+        monkeypatch.setattr(cl_backend, "evaluation", "auto")
+        dense = cl_backend.evaluate(nets, grid, channels)
+        monkeypatch.setattr(cl_backend, "evaluation", "grid")
+        np.testing.assert_array_equal(cl_backend.evaluate(nets, grid, channels), dense)
+        want = reference.evaluate(nets, grid, channels)
+        assert np.abs(dense[..., 0] - want[..., 0]).max() <= EVAL_TOL * max(np.ptp(want), 1.0)

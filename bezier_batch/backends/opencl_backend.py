@@ -206,8 +206,8 @@ class OpenCLBackend:
     the device has it, False forces the float32 path; ``chunk_bytes``: device memory per chunk.
     Backends on one device share its context and built programs; each has its own queue,
     kernel handles and buffers, so several can run in parallel threads (one instance is not
-    thread-safe). ``evaluation``: "auto" evaluates depth-only maps (W a multiple of 4) as a
-    dense product (``evaluate_dense``), everything else with ``evaluate_grid``; "grid" uses
+    thread-safe). ``evaluation``: "auto" evaluates depth and depth + mask maps (W a multiple of
+    4) as a dense product (``evaluate_dense``), the rest with ``evaluate_grid``; "grid" uses
     ``evaluate_grid`` for all (the previous kernel, for the benchmark).
     """
 
@@ -393,7 +393,8 @@ class OpenCLBackend:
         vrow, vtab = _axis_table(config, "v", v)
         defines.append(f"-DNSU={ucol.shape[0]}")
         surface = any(n in offsets for n in ("depth", "position", "normal"))
-        dense = self.evaluation != "grid" and tuple(channels) == ("depth",) and width % 4 == 0
+        dense = self.evaluation != "grid" and width % 4 == 0
+        dense = dense and tuple(channels) in (("depth",), ("depth", "mask"))
         if dense:  # the column tables by patch column, 4 columns a float4 (see evaluate_dense)
             kc = cols * (config.degree[0] + 1)
             defines.append(f"-DKC={kc}")
@@ -451,8 +452,8 @@ class OpenCLBackend:
             if dense:
                 groups = width // 4
                 shape = (groups, -(-height // DENSE_ROWS), n)
-                args = (height, groups, dense_table, row, result)
-                self._launch(prog, "evaluate_dense", shape, *args)
+                args = (height, groups, dense_table, row, crossings, vertices)
+                self._launch(prog, "evaluate_dense", shape, *args, int(not shared_outline), result)
                 if out is not None:
                     self._download(result, out[lo : lo + n])
                 continue

@@ -128,17 +128,20 @@ __kernel void evaluate_grid(const int height, const int width, const int stride,
 
 #ifdef KC
 #define DENSE_ROWS 8 /* rows a work-item of evaluate_dense computes */
-/* Depth only, as a dense product (the twin of Warp's evaluate_tiles_1_1): one work-item per
- * (group g of 4 columns, tile t of DENSE_ROWS rows, face f). col4 (KC, groups) the column tables
- * by patch column, 4 columns each (zero where a patch does not cover), KC = cols * NU; rows
- * (F, H, KC) from blend_rows (NDER = DIMS = 1); out (F, H, groups) of float4: W = 4 groups. */
+/* Depth, or depth and mask (NCH 2: depth at 0, mask at 1), as a dense product (the twin of
+ * Warp's evaluate_tiles_1_*): one work-item per (group g of 4 columns, tile t of DENSE_ROWS rows,
+ * face f). col4 (KC, groups) the column tables by patch column, 4 columns each (zero where a
+ * patch does not cover), KC = cols * NU; rows (F, H, KC) from blend_rows (NDER = DIMS = 1);
+ * crossings and outline_step as in evaluate_grid; out (F, H, W, NCH), W = 4 groups, written
+ * 4 pixels at a time (vstore4, or vstore8 of interleaved depth and mask). */
 __kernel void evaluate_dense(const int height, const int groups, __global const float4 *col4,
-                             __global const float *rows, __global float4 *out)
+                             __global const float *rows, __global const real *crossings,
+                             const int vertices, const int outline_step, __global float *out)
 {
     const int g = get_global_id(0), t = get_global_id(1), f = get_global_id(2);
     if (g >= groups)
         return;
-    const int i0 = t * DENSE_ROWS;
+    const int i0 = t * DENSE_ROWS, width = 4 * groups;
     float4 acc[DENSE_ROWS];
     __global const float *row[DENSE_ROWS];
     for (int r = 0; r < DENSE_ROWS; ++r) {
@@ -150,8 +153,24 @@ __kernel void evaluate_dense(const int height, const int groups, __global const 
         for (int r = 0; r < DENSE_ROWS; ++r)
             acc[r] += row[r][k] * u;
     }
-    for (int r = 0; r < DENSE_ROWS; ++r)
-        if (i0 + r < height)
-            out[((size_t)f * height + i0 + r) * groups + g] = acc[r];
+    for (int r = 0; r < DENSE_ROWS; ++r) {
+        const int i = i0 + r;
+        if (i >= height)
+            break;
+        __global float *px = out + (((size_t)f * height + i) * width + 4 * g) * NCH;
+#ifdef OFF_MASK
+        __global const real *x = crossings + ((size_t)f * outline_step * height + i) * vertices;
+        int inside[4] = {0, 0, 0, 0};
+        for (int e = 0; e < NCROSS; ++e)
+            for (int l = 0; l < 4; ++l)
+                inside[l] ^= ((real)(4 * g + l) + (real)0.5) / (real)width < x[e];
+        const float4 d = acc[r];
+        vstore8((float8)(d.x, (float)inside[0], d.y, (float)inside[1], d.z, (float)inside[2], d.w,
+                         (float)inside[3]),
+                0, px);
+#else
+        vstore4(acc[r], 0, px);
+#endif
+    }
 }
 #endif
