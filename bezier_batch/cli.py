@@ -135,6 +135,9 @@ def _gib(text: str) -> float:
     return value
 
 
+VERBOSE_HELP = "show the device libraries' messages (Warp's banner and module loads)"
+
+
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     defaults = FitConfig()
     method = parser.add_argument_group("method")
@@ -328,6 +331,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="no progress bar or warnings: failures and the summary line only",
     )
+    run_group.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -354,6 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="output directory (default ./bezier-batch-demo)",
     )
     demo.add_argument("--backend", default="numpy", help="backend to fit with (default numpy)")
+    demo.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
 
     fit = commands.add_parser(
         "fit",
@@ -472,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    backends.set_verbose(getattr(args, "verbose", False))
     try:
         if args.command == "demo":
             return _demo(args)

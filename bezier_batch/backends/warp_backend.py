@@ -14,12 +14,16 @@ vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float
 from __future__ import annotations
 
 import ctypes
+import gc
 import hashlib
 import math
 import os
+import sys
+import tempfile
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 
@@ -29,7 +33,7 @@ from .. import reference
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..reference import ControlNets
-from . import BackendUnavailable, check_maps_buffer, no_wait
+from . import BackendUnavailable, check_maps_buffer, no_wait, verbose
 
 CU_MEMHOSTREGISTER_PORTABLE = 1
 COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
@@ -42,6 +46,9 @@ BLAS_BLOCK = 1 << 19
 
 
 def _warp():
+    """Warp, initialised (once: see ``_start``)."""
+    collecting = gc.isenabled()
+    gc.disable()  # its import makes ~85 k objects, all long-lived: collections there are waste
     try:
         import warp as wp
     except ImportError as exc:
@@ -49,9 +56,53 @@ def _warp():
             f"the warp backends need NVIDIA Warp, which does not import here ({exc}): "
             "pip install warp-lang, or use backend 'numpy'"
         ) from None
-    wp.config.quiet = True
-    wp.init()
+    finally:
+        if collecting:
+            gc.enable()
+    return _start(wp)
+
+
+@cache
+def _start(wp):
+    """Initialise Warp, silent unless ``backends.set_verbose(True)``; returns it."""
+    loud = verbose()
+    if hasattr(wp, "LOG_INFO"):  # Warp >= 1.20: a log level instead of config.quiet
+        wp.config.log_level = wp.LOG_INFO if loud else wp.LOG_WARNING
+    else:
+        wp.config.quiet = not loud
+    if loud:
+        wp.init()
+    else:  # its native library prints this warning on every machine without a GPU
+        with _dropping_native_stderr("Could not find or load the NVIDIA CUDA driver"):
+            wp.init()
+    # Warp's import leaves ~85 k long-lived objects (its table of builtins): in the permanent
+    # generation, no later collection walks them, nor the one at the interpreter's exit
+    # (0.2 s of a process's life on the 2-core machine; the import without collections: 0.06 s)
+    gc.freeze()
     return wp
+
+
+@contextmanager
+def _dropping_native_stderr(drop: str):
+    """Capture file descriptor 2 within the block (native libraries write there), then write
+    back what it got, less the lines that contain ``drop``."""
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no file descriptor 2: nothing to filter
+        yield
+        return
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            lines = capture.read().splitlines(keepends=True)
+            os.write(2, b"".join(line for line in lines if drop.encode() not in line))
 
 
 def cuda_backend(device: str | None = None) -> WarpBackend:
@@ -109,6 +160,10 @@ class GridTables:
     v_axis: object  # (H,)
     col_dense: np.ndarray | None  # CPU: (cols (p + 1), W) float32 host, col_u by patch column
     row_dense: np.ndarray | None  # CPU: (H, rows (q + 1)) float32 host, row_v by patch row
+    col4: object  # (cols (p + 1), G) vec4: col_u by patch column, 4 columns each, G = ceil(W / 4)
+    dcol4: object  # the same of col_du
+    alpha4: object  # (G,) vec4 of col_alpha
+    u4: object  # (G,) vec4 of u_axis (2 past W: never inside an outline)
 
 
 @dataclass(frozen=True)
@@ -208,7 +263,15 @@ def by_patch_column(patch: np.ndarray, table: np.ndarray, cols: int) -> np.ndarr
 
 
 class WarpBackend:
-    """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py)."""
+    """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py).
+
+    ``evaluation`` picks the dense-grid kernels: "auto" (depth and mask by BLAS and runs on the
+    CPU, else "tiles"), "tiles" (v4: ``evaluate_tiles_*``, dense products in registers, 16-byte
+    stores) or "grid" (v3: ``evaluate_grid_*``, the previous kernels, kept for the benchmark's
+    side-by-side figures).
+    """
+
+    evaluation = "auto"
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -320,7 +383,7 @@ class WarpBackend:
         nets_dev = self.device_nets(nets).nets
         uv_dev = self.to_device(uv.reshape((-1,) + uv.shape[-2:]), wp.vec2)
         out = wp.empty((nets.faces, uv.shape[-2]), dtype=wp.vec3, device=self.device)
-        kernel = self.kernels_eval.eval_kernels(*nets.config.degree).evaluate_points
+        kernel = self.kernels_eval.point_kernels(*nets.config.degree).evaluate_points
         blend = self._blend_inputs(nets.config)
 
         def run(lo: int, hi: int) -> None:
@@ -466,6 +529,7 @@ class WarpBackend:
         masked = outline if "mask" in channels else None
         crossings, crossing_count = self._crossings(masked, tables, height)
         outlines = [crossings.flatten(), crossing_count.flatten(), crossings.shape[0]]
+        stride = crossings.shape[2]
         # rows: value (and v-derivative) coefficients per (face, row, patch column, i)
         row_bytes = height * cols * pp * (4 if mode == 1 else 24 if mode == 3 else 12)
         chunk = min(
@@ -477,7 +541,21 @@ class WarpBackend:
         threads = ((height + rows_per_thread - 1) // rows_per_thread) * ((width + span - 1) // span)
         if tables.col_patch.shape[0] > self.kernels_eval.MAX_SLOTS * width:
             raise ValueError(f"more than {self.kernels_eval.MAX_SLOTS} patches cover a column")
+        path = self.evaluation
+        if path == "auto":
+            path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
+        if path == "tiles":
+            wide = self.kernels_eval.WIDE["scalar"]
+            if width % 4 == 0:
+                if depth == 1:
+                    wide = self.kernels_eval.WIDE["one"]
+                elif tuple(channels) == ("depth", "mask"):
+                    wide = self.kernels_eval.WIDE["depth_mask"]
+                elif tuple(channels) == tuple(CHANNELS):
+                    wide = self.kernels_eval.WIDE["all"]
+            grid_kernel = self.kernels_eval.tiles_kernels()[mode, wide]
+            tile_rows = self.kernels_eval.TILE_ROWS[mode]
         shared_inputs = [
             tables.col_patch,
             tables.col_u,
@@ -493,7 +571,7 @@ class WarpBackend:
             scratch = {"size": 0}  # (n, H, cols) row coefficients, reused by later chunks
             for f0 in range(lo, hi, chunk):
                 n = min(chunk, hi - f0)
-                if self.device.is_cpu and mode <= 1:  # depth by BLAS, mask by runs
+                if path == "blas":  # the CPU's depth by BLAS, mask by runs
                     if at["mask"] >= 0:  # first: it also stores 0 in the depth channel
                         flat = out[f0 : f0 + n].flatten()
                         lanes = wp.array(
@@ -550,6 +628,19 @@ class WarpBackend:
                         outputs=[rows, drows],
                         device=self.device,
                     )
+                if path == "tiles":
+                    self._launch_tiles(
+                        grid_kernel,
+                        (n, -(-height // tile_rows), tables.u4.shape[0]),
+                        scratch,
+                        size * pp,
+                        tables,
+                        outlines,
+                        [f0, height, width, cols * pp, stride, depth],
+                        [at["depth"], at["position"], at["normal"], at["mask"]],
+                        out[f0 : f0 + n].flatten(),
+                    )
+                    continue
                 wp.launch(
                     grid_kernel,
                     dim=n * threads,
@@ -576,6 +667,36 @@ class WarpBackend:
         self._split(grid_kernel, faces, run)
         return out
 
+    def _launch_tiles(self, kernel, dim, scratch, count, tables, outlines, sizes, slots, flat):
+        """Launch ``evaluate_tiles_*`` over dim (faces, row tiles, column groups) on the row
+        coefficients in ``scratch`` (``count`` = faces x H x kc of them), as dense views."""
+        wp = self.wp
+
+        def view(array, dtype, length):
+            if array is None:
+                return None
+            return wp.array(ptr=array.ptr, dtype=dtype, shape=length, device=self.device)
+
+        wp.launch(
+            kernel,
+            dim=dim,
+            inputs=[
+                view(scratch["rows_depth"], float, count),
+                view(scratch["rows"], wp.vec3, count),
+                view(scratch["drows"], wp.vec3, count),
+                tables.col4,
+                tables.dcol4,
+                tables.alpha4,
+                tables.u4,
+                tables.row_beta,
+                *outlines,
+                *sizes,
+                *slots,
+            ],
+            outputs=[flat, view(flat, wp.vec4, flat.shape[0] // 4)],
+            device=self.device,
+        )
+
     def measure_arrays(self, nets, config: FitConfig, uv, points):
         """Device errors (F, L), RMSE (F,), maximum (F,) of device nets at uv (F or 1, L)."""
         wp = self.wp
@@ -584,7 +705,7 @@ class WarpBackend:
         rmse = wp.empty(faces, dtype=float, device=self.device)
         largest = wp.empty(faces, dtype=float, device=self.device)
         wp.launch(
-            self.kernels_eval.eval_kernels(*config.degree).measure_landmarks,
+            self.kernels_eval.point_kernels(*config.degree).measure_landmarks,
             dim=faces,
             inputs=[nets, uv, points, *self._blend_inputs(config)],
             outputs=[errors, rmse, largest],
@@ -627,6 +748,13 @@ class WarpBackend:
                 col_dense = by_patch_column(col_patch, col_u, cols).astype(np.float32)
                 rows = config.layout.rows
                 row_dense = np.ascontiguousarray(by_patch_column(row_patch, row_v, rows).T, "f4")
+            groups = -(-grid.width // 4)
+
+            def fours(a, fill=0.0):  # (..., W) -> (... G) of vec4, padded with fill
+                padded = np.full(a.shape[:-1] + (4 * groups,), fill, np.float32)
+                padded[..., : grid.width] = a
+                return put(padded.reshape(-1, 4), wp.vec4)
+
             self._tables[key] = GridTables(
                 put(col_patch.ravel(), wp.int32),
                 coeffs(col_u),
@@ -640,6 +768,10 @@ class WarpBackend:
                 put(v.astype(np.float32)),
                 col_dense,
                 row_dense,
+                fours(by_patch_column(col_patch, col_u, cols)),
+                fours(by_patch_column(col_patch, col_du, cols)),
+                fours(alpha),
+                fours(u, 2.0),
             )
         return self._tables[key]
 
