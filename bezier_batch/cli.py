@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import sys
 from importlib.metadata import PackageNotFoundError, version
@@ -21,6 +22,7 @@ from .dispatch import (
     faces_from_files,
     run,
 )
+from .engines import ENGINES
 from .extract import ExtractionUnavailable, FaceMesh, expand_images, extract
 from .io import exr, mesh
 from .io import landmarks as landmark_io
@@ -282,8 +284,30 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "cores), or as threads of this process (no start-up cost, best on a few cores); "
         "default auto: processes on machines of more than 4 cores",
     )
+    run_group.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="local",
+        help="local: this process and its writers (default); ray: a Ray cluster (Ray Data), one "
+        "actor per GPU, or per CPU for CPU backends, each fitting and writing blocks of --chunk "
+        'faces (pip install "bezier-batch[ray]"; docs/cluster.md)',
+    )
+    run_group.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --engine ray: auto (the cluster this node belongs to, `ray start`) or "
+        "ray://HOST:10001; default: start a local Ray instance sized to this machine",
+    )
+    run_group.add_argument(
+        "--actors",
+        type=_at_least_one,
+        help="with --engine ray: how many actors (default one per GPU of the cluster for "
+        "warp-cuda, else one per CPU); --writers and --memory-budget are then per actor",
+    )
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
-    run_group.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    run_group.add_argument(
+        "--quiet", "-q", action="store_true", help="no progress bar (and no Ray logs)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -437,7 +461,15 @@ def _fit(args: argparse.Namespace) -> int:
         mesh_format=args.mesh_format,
         mesh_grid=GridSpec(*args.mesh_grid),
     )
-    summary = run(
+    if args.engine == "local" and (args.ray_address or args.actors):
+        raise ConfigError("--ray-address and --actors need --engine ray")
+    if args.engine == "ray":
+        from .engines import ray_engine
+
+        engine = functools.partial(ray_engine.run, address=args.ray_address, actors=args.actors)
+    else:
+        engine = run
+    summary = engine(
         faces_from_files(
             args.inputs, args.images, output=args.output, max_input_bytes=args.max_input_bytes
         ),

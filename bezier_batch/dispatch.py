@@ -548,23 +548,9 @@ class _Pipeline:
             for face in faces:
                 if self.stop.is_set():
                     break
-                if face.id in seen:
-                    first, later = seen[face.id] or "an earlier input", face.source or "a later one"
-                    reason = (
-                        f"duplicate face id {face.id!r}: {first} and {later} both have it (the "
-                        "first is fitted): rename one file or give distinct ids"
-                    )
-                    self.out.put(
-                        {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
-                    )
-                    continue
-                seen[face.id] = face.source
-                sums = fingerprint(face.landmarks) if face.landmarks is not None else None
-                face = dataclasses.replace(face, stem=self.stems(face.id), fingerprint=sums)
-                if face.id in self.done and self.done[face.id] in (None, sums):
-                    self.out.put({"id": face.id, "status": "skipped"})
-                elif face.problem:
-                    self.out.put({"id": face.id, "status": "failed", "reason": face.problem})
+                face = admit(face, seen, self.stems, self.done)
+                if isinstance(face, dict):
+                    self.out.put(face)
                 else:
                     pending.append(face)
                     if len(pending) == self.per_chunk:
@@ -578,14 +564,9 @@ class _Pipeline:
 
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""
-        landmarks, ids = [f.landmarks for f in pending], [f.id for f in pending]
-        problems = face_problems(landmarks, ids, self.config.param)
-        batch = []
-        for face, problem in zip(pending, problems, strict=True):
-            if problem:
-                self.out.put({"id": face.id, "status": "failed", "reason": problem})
-            else:
-                batch.append(face)
+        batch, failed = check_chunk(pending, self.config.param)
+        for row in failed:
+            self.out.put(row)
         if batch:
             self.chunks.put(batch)
 
@@ -611,21 +592,11 @@ class _Pipeline:
     def _launch(self, engine: Backend, staging: _Staging, batch: list[Face]) -> _Chunk | None:
         """Fit a chunk and start evaluating its maps; None when it failed (then each face has
         been redone alone, so only the faces that fail alone get a ``failed`` row)."""
-        chunk = _Chunk(batch)
         try:
-            chunk.result = fit_checked(
-                np.array([f.landmarks for f in batch]),  # raises for mixed shapes, as np.stack
-                [f.id for f in batch],
-                self.config,
-                engine,
-            )
-            for kind, (grid, channels) in self.options.requests().items():
-                chunk.maps[kind] = staging.evaluate(chunk, grid, channels)
+            return launch_chunk(engine, staging, batch, self.config, self.options)
         except BACKEND_ERRORS as exc:
-            chunk.release()
             self._redo_alone(engine, staging, batch, exc)
             return None
-        return chunk
 
     def _hand_off(self, engine: Backend, staging: _Staging, chunk: _Chunk) -> None:
         """Wait for a chunk's maps and send its faces to the writers, a few faces a job."""
@@ -635,10 +606,8 @@ class _Pipeline:
             chunk.release()
             self._redo_alone(engine, staging, chunk.faces, exc)
             return
-        result, faces = chunk.result, chunk.faces
-        attributes = exr_attributes(result)
-        starts = range(0, len(faces), self.faces_per_job)
-        lease = _Lease(len(starts), chunk.release)
+        jobs = write_jobs(chunk, maps, self.options, self.faces_per_job)
+        lease = _Lease(len(jobs), chunk.release)
 
         def on_done(written: Written) -> None:
             self.out.put(written)
@@ -648,24 +617,7 @@ class _Pipeline:
                 self._halt()
             lease.done()
 
-        for start in starts:
-            end = min(start + self.faces_per_job, len(faces))
-            part = faces[start:end]
-            photos = [Photo(f.photo, f.landmarks) if f.photo is not None else None for f in part]
-            job = WriteJob(
-                first=start,
-                ids=[face.id for face in part],
-                stems=[face.stem for face in part],
-                metrics={
-                    **result.metric_columns(start, end),
-                    FINGERPRINT: [face.fingerprint for face in part],
-                },
-                maps=maps,
-                nets=result.nets.nets[start:end] if self.options.needs_nets else None,
-                points=result.points[start:end] if self.options.needs_nets else None,
-                attributes=attributes,
-                photos=photos if any(p is not None for p in photos) else None,
-            )
+        for job in jobs:
             self.writers.submit(job, on_done)
 
     def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
@@ -676,6 +628,92 @@ class _Pipeline:
         for face in batch:
             if (chunk := self._launch(engine, staging, [face])) is not None:
                 self._hand_off(engine, staging, chunk)
+
+
+def admit(
+    face: Face, seen: dict[str, str], stems: FileStems, done: dict[str, str | None]
+) -> Face | dict:
+    """A read face named for the run (its stem and fingerprint), or its row: ``failed`` for a
+    duplicate id or an unreadable face, ``skipped`` when ``done`` (id -> fingerprint of the
+    finished faces) has it with the same landmarks. ``seen`` (id -> where it was read) and
+    ``stems`` carry over from face to face, in input order."""
+    if face.id in seen:
+        first, later = seen[face.id] or "an earlier input", face.source or "a later one"
+        reason = (
+            f"duplicate face id {face.id!r}: {first} and {later} both have it (the "
+            "first is fitted): rename one file or give distinct ids"
+        )
+        return {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
+    seen[face.id] = face.source
+    sums = fingerprint(face.landmarks) if face.landmarks is not None else None
+    face = dataclasses.replace(face, stem=stems(face.id), fingerprint=sums)
+    if face.id in done and done[face.id] in (None, sums):
+        return {"id": face.id, "status": "skipped"}
+    if face.problem:
+        return {"id": face.id, "status": "failed", "reason": face.problem}
+    return face
+
+
+def check_chunk(faces: list[Face], param: str) -> tuple[list[Face], list[dict]]:
+    """A chunk's faces checked together: (the fittable ones, failed rows of the others)."""
+    problems = face_problems([f.landmarks for f in faces], [f.id for f in faces], param)
+    fittable = [face for face, problem in zip(faces, problems, strict=True) if not problem]
+    failed = [
+        {"id": face.id, "status": "failed", "reason": problem}
+        for face, problem in zip(faces, problems, strict=True)
+        if problem
+    ]
+    return fittable, failed
+
+
+def launch_chunk(
+    engine: Backend, staging: _Staging, batch: list[Face], config: FitConfig, options: OutputOptions
+) -> _Chunk:
+    """Fit a chunk and start evaluating its maps into ``staging``'s buffers; raises one of
+    BACKEND_ERRORS when the backend fails (its buffers then given back)."""
+    chunk = _Chunk(batch)
+    try:
+        chunk.result = fit_checked(
+            np.array([f.landmarks for f in batch]),  # raises for mixed shapes, as np.stack
+            [f.id for f in batch],
+            config,
+            engine,
+        )
+        for kind, (grid, channels) in options.requests().items():
+            chunk.maps[kind] = staging.evaluate(chunk, grid, channels)
+    except BACKEND_ERRORS:
+        chunk.release()
+        raise
+    return chunk
+
+
+def write_jobs(chunk: _Chunk, maps: dict, options: OutputOptions, per_job: int) -> list[WriteJob]:
+    """A fitted chunk's write jobs of ``per_job`` faces; ``maps``: its arrived maps (output
+    kind -> (buffer, channels))."""
+    result, faces = chunk.result, chunk.faces
+    attributes = exr_attributes(result)
+    jobs = []
+    for start in range(0, len(faces), per_job):
+        end = min(start + per_job, len(faces))
+        part = faces[start:end]
+        photos = [Photo(f.photo, f.landmarks) if f.photo is not None else None for f in part]
+        jobs.append(
+            WriteJob(
+                first=start,
+                ids=[face.id for face in part],
+                stems=[face.stem for face in part],
+                metrics={
+                    **result.metric_columns(start, end),
+                    FINGERPRINT: [face.fingerprint for face in part],
+                },
+                maps=maps,
+                nets=result.nets.nets[start:end] if options.needs_nets else None,
+                points=result.points[start:end] if options.needs_nets else None,
+                attributes=attributes,
+                photos=photos if any(p is not None for p in photos) else None,
+            )
+        )
+    return jobs
 
 
 BACKEND_ERRORS = (ValueError, ArithmeticError, RuntimeError)  # a chunk that raises is redone

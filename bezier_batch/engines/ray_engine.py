@@ -1,0 +1,454 @@
+"""The batch pipeline on a Ray cluster (Ray Data): ``run`` takes ``dispatch.run``'s arguments
+and writes the same files, manifest and config.json.
+
+    driver     faces -> dispatch.admit (ids, stems, fingerprints, done faces skipped) -> blocks
+    Ray Data   a Dataset of the blocks (``chunk`` faces each) -> map_batches(BlockFitter)
+    actors     one per GPU (or one per CPU): check, fit, evaluate, write files atomically -> rows
+    driver     rows -> manifest.jsonl, one row per face (a retried block's second rows dropped)
+
+The driver decides everything that depends on the whole run (ids, file stems, what is done), as
+the local engine's reader does, so both engines name and skip faces alike and a run may resume
+with either. An actor holds its backend (compiled kernels) and a writer pool from ``__init__``
+on. A worker that dies mid-block is restarted and its block retried (its files are rewritten
+atomically, the same bytes); a face that fails deterministically gets a ``failed`` row inside
+the actor, so no block is retried for it. Needs ``pip install "bezier-batch[ray]"``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import logging
+import os
+import queue
+import threading
+import time
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from .. import dispatch
+from ..backends import get_backend
+from ..config import ConfigError, FitConfig
+from ..dispatch import (
+    BACKEND_ERRORS,
+    DEFAULT_MEMORY_BUDGET,
+    FINGERPRINT,
+    DiskFullError,
+    Face,
+    FileStems,
+    Progress,
+    RunInterrupted,
+    Summary,
+    admit,
+    check_chunk,
+    faces_per_chunk,
+    faces_per_job,
+    launch_chunk,
+    write_jobs,
+)
+from ..io import atomic, manifest
+from ..io.outputs import OutputOptions, write_contact_sheet, write_face
+from ..writers import Writer, Written, make_writers, pool_kind
+
+INSTALL = 'pip install "bezier-batch[ray]"'
+#: reruns of a block whose worker died (killed, out of memory, a crash) before the run stops
+BLOCK_RETRIES = 3
+
+
+class RayUnavailable(ConfigError):
+    """Ray is not installed here."""
+
+
+def import_ray():
+    """The ``ray`` module, or RayUnavailable saying how to install it."""
+    try:
+        import ray
+        import ray.data  # noqa: F401 (the extra: ray[data])
+    except ImportError as exc:
+        raise RayUnavailable(
+            f"--engine ray needs Ray Data ({exc.name or exc} is missing): {INSTALL}"
+        ) from None
+    return ray
+
+
+@dispatch._locked
+def run(
+    faces: Iterable[Face],
+    directory: str | Path,
+    config: FitConfig | None = None,
+    options: OutputOptions | None = None,
+    *,
+    backend: str = "numpy",
+    devices: str | Sequence[str] | None = None,
+    chunk: int = 256,
+    memory_budget: int = DEFAULT_MEMORY_BUDGET,
+    writers: int | None = None,
+    pool: str = "auto",
+    overwrite: bool = False,
+    progress: bool | Callable[[Summary], None] | None = None,
+    total: int | None = None,
+    writer: Writer = write_face,
+    address: str | None = None,
+    actors: int | None = None,
+) -> Summary:
+    """``dispatch.run`` on Ray: the same files, manifest rows and Summary; raises as it does.
+
+    ``address``: None starts a local Ray instance sized to this machine (and stops it at the
+    end); ``auto`` or ``ray://HOST:PORT`` joins a running cluster; a Ray already initialised in
+    this process is used as it is. ``actors``: how many (default: one per GPU of the cluster
+    for a ``warp-cuda`` backend, or ``auto`` where the cluster has GPUs; else one per CPU).
+    ``writers``: writers per actor (default: its CPUs); ``memory_budget``: per actor.
+    ``devices`` is the local engine's: Ray places the actors, so it must stay None. ``total``
+    is not needed: the driver counts the faces before fitting.
+    """
+    ray = import_ray()
+    if devices is not None:
+        raise ConfigError(
+            "--devices picks the local engine's workers; with --engine ray the cluster's GPUs "
+            "are used, one actor each (--actors N to use fewer)"
+        )
+    if not isinstance(backend, str):
+        raise ConfigError("--engine ray takes a backend name (each actor makes its own)")
+    if actors is not None and actors < 1:
+        raise ConfigError(f"--actors must be >= 1, got {actors}")
+    pool_kind(pool)  # checks the name
+    started = time.perf_counter()
+    config = config or FitConfig()
+    options = options or OutputOptions()
+    directory = Path(directory)
+    atomic.remove_partials(directory)
+    label = f"{backend} (ray)"
+    finished = dispatch._prepare_directory(
+        directory, config, options, [SimpleNamespace(name=label)], overwrite
+    )
+    per_chunk = faces_per_chunk(options, chunk, memory_budget, 1)
+    summary = Summary(directory, backends=[label])
+    driver = _Driver(directory, options, summary)
+    with manifest.Manifest(directory) as rows:
+        blocks = driver.read(faces, rows, finished, config.param, per_chunk)
+        bar = Progress(progress, summary.total + sum(len(b) for b in blocks))
+        bar.update(summary)
+        if blocks and driver.output_error is None:
+            with _connected(ray, address, quiet=progress is False):
+                plan = _plan(ray, backend, actors, writers, pool)
+                summary.backends = [f"{plan.backend} in {plan.actors} Ray actors"]
+                summary.writers = f"{plan.writers}-per-actor {plan.pool}"
+                fitter = dict(
+                    directory=str(directory.resolve()),
+                    config=config,
+                    options=options,
+                    backend=plan.backend,
+                    writer=writer,
+                    writers=plan.writers,
+                    pool=plan.pool,
+                    per_chunk=per_chunk,
+                )
+                driver.fit(ray, blocks, fitter, plan, rows, bar)
+        bar.close(summary)
+    if "preview" in options.outputs and driver.output_error is None:
+        try:
+            write_contact_sheet(directory, manifest.latest(directory).values())
+        except OSError as exc:
+            driver.output_error = dispatch.output_error(exc, directory / "contact_sheet.png")
+    summary.seconds = time.perf_counter() - started
+    if driver.output_error is not None:
+        raise driver.output_error
+    if driver.interrupted:
+        raise RunInterrupted(summary)
+    return summary
+
+
+class _Driver:
+    """The driver's side of a run: reads and names the faces, records the actors' rows."""
+
+    def __init__(self, directory: Path, options: OutputOptions, summary: Summary):
+        self.directory, self.options, self.summary = directory, options, summary
+        self.output_error: dispatch.OutputError | None = None
+        self.interrupted = False
+        self.recorded: set[str] = set()
+
+    def read(self, faces, rows, finished, param, per_chunk) -> list[list[Face]]:
+        """Name every face as the local engine does; records the rows of faces that need no
+        fitting (skipped, unreadable, duplicates) and returns the others in blocks."""
+        seen: dict[str, str] = {}
+        stems = FileStems(self.options, finished)
+        done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
+        blocks, pending = [], []
+        for face in faces:
+            item = admit(face, seen, stems, done)
+            if isinstance(item, Face):
+                pending.append(item)
+                if len(pending) == per_chunk:
+                    blocks.append(pending)
+                    pending = []
+            elif not self._record_row(item, rows):
+                return []
+        if pending:
+            blocks.append(pending)
+        return blocks
+
+    def fit(self, ray, blocks, fitter: dict, plan: SimpleNamespace, rows, bar: Progress) -> None:
+        """Fit the blocks on the actors; record each face's first row as it comes. Faces of
+        blocks that ended without rows (the run stopped) stay without rows: a rerun does them."""
+        from ray.data import ActorPoolStrategy
+
+        dataset = ray.data.from_arrow([_table(block) for block in blocks])
+        with warnings.catch_warnings():  # Ray 2.61 deprecates these for named ones it lacks yet
+            warnings.filterwarnings("ignore", "`ray_remote_args` is deprecated")
+            fitted = dataset.map_batches(
+                BlockFitter,
+                fn_constructor_kwargs=fitter,
+                batch_size=max(len(b) for b in blocks),
+                batch_format="pyarrow",
+                compute=ActorPoolStrategy(
+                    size=min(plan.actors, len(blocks)),
+                    max_concurrent_calls_per_actor=plan.calls_per_actor,
+                ),
+                num_cpus=plan.cpus,
+                num_gpus=plan.gpus,
+                max_restarts=-1,  # a dead actor is replaced,
+                max_task_retries=BLOCK_RETRIES,  # and its block retried, this many times
+            )
+        try:
+            for batch in fitted.iter_batches(batch_size=None, batch_format="pyarrow"):
+                if not self._record_block(batch, rows):
+                    break
+                bar.update(self.summary)
+        except KeyboardInterrupt:
+            self.interrupted = True
+
+    def _record_block(self, batch, rows) -> bool:
+        """Record a block's new rows (ids seen before are a retried block's: dropped);
+        False when the run must stop (the disk is full, the manifest cannot be written)."""
+        written = Written([])
+        for line in batch.column("line").to_pylist():
+            if not line:  # a block that wrote nothing: the disk filled
+                continue
+            row = json.loads(line)
+            if row["id"] in self.recorded:
+                continue
+            self.recorded.add(row["id"])
+            written.lines.append(line)
+            if row["status"] == "ok":
+                written.shares.append(row["rmse_rel"])
+            else:
+                written.failed.append(row)
+        try:
+            rows.add_lines(written.lines)
+        except OSError as exc:
+            self.output_error = dispatch.output_error(exc, rows.path)
+            return False
+        self.summary.add_written(written)
+        full = next((m for m in batch.column("disk_full").to_pylist() if m), None)
+        if full is not None:
+            self.output_error = DiskFullError(errno.ENOSPC, full)
+            return False
+        return True
+
+    def _record_row(self, row: dict, rows) -> bool:
+        if row["status"] == "skipped":
+            self.summary.skipped += 1
+            return True
+        try:
+            rows.add(row)
+        except OSError as exc:
+            self.output_error = dispatch.output_error(exc, rows.path)
+            return False
+        self.summary.add_row(row)
+        return True
+
+
+def _table(faces: list[Face]):
+    """A block of faces as an Arrow table (landmarks as float64 bytes, (L, 3) each)."""
+    import pyarrow as pa
+
+    return pa.table(
+        {
+            "id": [f.id for f in faces],
+            "stem": [f.stem for f in faces],
+            "fingerprint": [f.fingerprint for f in faces],
+            "source": [f.source for f in faces],
+            "photo": [str(f.photo) if f.photo is not None else None for f in faces],
+            "landmarks": [np.ascontiguousarray(f.landmarks, np.float64).tobytes() for f in faces],
+        }
+    )
+
+
+def _faces(table) -> list[Face]:
+    columns = table.to_pydict()
+    return [
+        Face(
+            face_id,
+            np.frombuffer(data, np.float64).reshape(-1, 3),
+            photo=Path(photo) if photo is not None else None,
+            stem=stem,
+            source=source,
+            fingerprint=sums,
+        )
+        for face_id, stem, sums, source, photo, data in zip(
+            columns["id"],
+            columns["stem"],
+            columns["fingerprint"],
+            columns["source"],
+            columns["photo"],
+            columns["landmarks"],
+            strict=True,
+        )
+    ]
+
+
+class BlockFitter:
+    """A Ray Data actor: its backend and writer pool, made once; called with a block of faces
+    (an Arrow table of ``_table``), it checks, fits, evaluates and writes them (atomic files)
+    and returns their manifest lines (``line``) and, when the disk filled, ``disk_full``."""
+
+    def __init__(self, directory, config, options, backend, writer, writers, pool, per_chunk):
+        self.directory, self.config, self.options = Path(directory), config, options
+        self.engine = get_backend(backend)
+        self.writers = make_writers(pool, writers, self.directory, options, writer)
+        self.per_chunk, self.per_job = per_chunk, faces_per_job(per_chunk, writers)
+        self.stop = threading.Event()
+        self.local = threading.local()  # a staging per calling thread (calls may overlap)
+        self.stagings: list[dispatch._Staging] = []
+
+    def __call__(self, block) -> dict[str, list[str]]:
+        fittable, failed = check_chunk(_faces(block), self.config.param)
+        lines = [manifest.line(row) for row in failed]
+        arrived: queue.Queue = queue.Queue()
+        jobs = self._fit(fittable, arrived, lines)
+        written = [arrived.get() for _ in range(jobs)]
+        lines += [line for w in written for line in w.lines]
+        full = next((w.disk_full for w in written if w.disk_full is not None), "")
+        if full:
+            self.writers.halt()
+        return {"line": lines or [""], "disk_full": [full] * (len(lines) or 1)}
+
+    def _fit(self, faces: list[Face], arrived: queue.Queue, lines: list[str]) -> int:
+        """Fit and evaluate a chunk and hand it to the writers (a chunk that fails is redone a
+        face at a time); returns how many write jobs will put their Written into ``arrived``."""
+        if not faces:
+            return 0
+        staging = self._staging()
+        try:
+            chunk = launch_chunk(self.engine, staging, faces, self.config, self.options)
+        except BACKEND_ERRORS as exc:
+            return self._redo_alone(faces, exc, arrived, lines)
+        try:
+            maps = {kind: wait() for kind, wait in chunk.maps.items()}
+        except BACKEND_ERRORS as exc:
+            chunk.release()
+            return self._redo_alone(faces, exc, arrived, lines)
+        jobs = write_jobs(chunk, maps, self.options, self.per_job)
+        lease = dispatch._Lease(len(jobs), chunk.release)
+
+        def on_done(written: Written) -> None:
+            arrived.put(written)
+            lease.done()
+
+        for job in jobs:
+            self.writers.submit(job, on_done)
+        return len(jobs)
+
+    def _redo_alone(self, faces, exc, arrived, lines) -> int:
+        if len(faces) == 1:
+            reason = f"backend {self.engine.name} failed: {exc}"
+            lines.append(manifest.line({"id": faces[0].id, "status": "failed", "reason": reason}))
+            return 0
+        return sum(self._fit([face], arrived, lines) for face in faces)
+
+    def _staging(self) -> dispatch._Staging:
+        if not hasattr(self.local, "staging"):
+            shared = self.writers.shared_memory
+            self.local.staging = dispatch._Staging(self.engine, self.per_chunk, self.stop, shared)
+            self.stagings.append(self.local.staging)
+        return self.local.staging
+
+    def __del__(self) -> None:
+        self.writers.close()
+        for staging in self.stagings:
+            staging.close()
+
+
+def _plan(ray, backend: str, actors: int | None, writers: int | None, pool: str):
+    """How many actors, on what: one per GPU for a CUDA backend (each sees its GPU as
+    ``cuda:0``) with the node's CPUs shared among them as writers, else one per CPU."""
+    resources = ray.cluster_resources()
+    gpus, cpus = int(resources.get("GPU", 0)), max(1, int(resources.get("CPU", 1)))
+    on_gpu = backend.startswith("warp-cuda") or (backend == "auto" and gpus > 0)
+    if on_gpu and gpus == 0:
+        raise ConfigError(
+            f"--backend {backend} needs GPUs, but the Ray cluster has none: start its nodes "
+            "with GPUs (ray start --num-gpus N), or pick a CPU backend (numpy, warp-cpu)"
+        )
+    if on_gpu:
+        count = actors or gpus
+        per_actor = max(1, cpus // gpus)
+        return SimpleNamespace(
+            backend="warp-cuda" if backend.startswith("warp-cuda") else backend,
+            actors=count,
+            gpus=1,
+            cpus=per_actor,
+            writers=writers or per_actor,
+            pool=pool,
+            calls_per_actor=2,  # one block computes while the other is written
+        )
+    return SimpleNamespace(
+        backend=backend,
+        actors=actors or cpus,
+        gpus=None,
+        cpus=1,
+        writers=writers or 1,
+        pool="thread" if pool == "auto" else pool,
+        calls_per_actor=1,
+    )
+
+
+@contextlib.contextmanager
+def _connected(ray, address: str | None, quiet: bool) -> Iterator[None]:
+    """Ray for the run: the one of this process if initialised, else a local instance
+    (``address`` None, stopped at the end) or the cluster at ``address``. Ray Data's progress
+    bars are off (the run has its own); ``quiet`` silences Ray's logs too."""
+    from ray.data import DataContext
+
+    started = not ray.is_initialized()
+    if started:
+        level = logging.ERROR if quiet else logging.WARNING
+        saved_level = os.environ.get("RAY_BACKEND_LOG_LEVEL")
+        if quiet:  # Ray's C++ side (this process's core worker, raylet, workers) says less
+            os.environ["RAY_BACKEND_LOG_LEVEL"] = "fatal"
+        try:
+            ray.init(
+                address="local" if address is None else address,
+                log_to_driver=not quiet,
+                logging_level=level,
+                include_dashboard=False,
+            )
+        finally:
+            if saved_level is None:
+                os.environ.pop("RAY_BACKEND_LOG_LEVEL", None)
+            else:
+                os.environ["RAY_BACKEND_LOG_LEVEL"] = saved_level
+    context = DataContext.get_current()
+    saved = {
+        "enable_progress_bars": context.enable_progress_bars,
+        "print_on_execution_start": context.print_on_execution_start,
+    }
+    context.enable_progress_bars = False
+    context.print_on_execution_start = not quiet
+    data_log = logging.getLogger("ray.data")
+    data_level = data_log.level
+    if quiet:
+        data_log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(context, name, value)
+        data_log.setLevel(data_level)
+        if started:
+            ray.shutdown()

@@ -1,0 +1,214 @@
+"""The Ray engine (Ray Data) beside the local engine: the same outputs, a worker killed
+mid-run, a driver killed mid-run, bad faces. One local Ray instance of 2 CPUs for the module."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from bezier_batch import dispatch
+from bezier_batch.config import GridSpec
+from bezier_batch.io.outputs import OutputOptions, write_face
+from bezier_batch.synth import synthetic_faces
+
+try:
+    import ray
+    import ray.data  # noqa: F401
+except ImportError as exc:
+    if os.environ.get("BEZIER_BATCH_REQUIRE_BACKENDS") == "1":
+        raise
+    pytest.skip(
+        f'Ray Data is not installed ({exc}): pip install "bezier-batch[ray]"',
+        allow_module_level=True,
+    )
+
+from bezier_batch.engines import ray_engine  # noqa: E402
+
+OPTIONS = OutputOptions(outputs=("exr",), grid=GridSpec(32))
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # writers defined here
+    yield
+    ray.shutdown()
+
+
+def rows_of(directory: Path) -> list[dict]:
+    return [json.loads(line) for line in (directory / "manifest.jsonl").read_text().splitlines()]
+
+
+def by_id(directory: Path) -> dict[str, dict]:
+    rows = rows_of(directory)
+    found = {row["id"]: row for row in rows}
+    assert len(found) == len(rows), "a face has more than one row"
+    return found
+
+
+def faces_with_bad_ones(count: int) -> tuple[np.ndarray, set[str]]:
+    faces = synthetic_faces(count, seed=5)
+    faces[3, 7, 1] = np.nan
+    faces[11, :, 0] = 0.5  # degenerate: every landmark on one line
+    return faces, {"3", "11"}
+
+
+def pixels(path: Path) -> dict[str, np.ndarray]:
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        return {name: channel.pixels.copy() for name, channel in exr.channels().items()}
+
+
+def test_same_outputs_as_the_local_engine(tmp_path):
+    faces, bad = faces_with_bad_ones(30)
+    local, distributed = tmp_path / "local", tmp_path / "ray"
+    dispatch.run(dispatch.faces_from_array(faces), local, options=OPTIONS, chunk=8, progress=False)
+    summary = ray_engine.run(
+        dispatch.faces_from_array(faces), distributed, options=OPTIONS, chunk=8, progress=False
+    )
+    assert (summary.ok, summary.failed) == (28, 2)
+    expected, got = by_id(local), by_id(distributed)
+    assert got.keys() == expected.keys() == {str(i) for i in range(30)}
+    for face_id, row in expected.items():
+        for field in ("status", "reason", "rmse", "max_error", "files", "landmarks_blake2b"):
+            assert got[face_id].get(field) == row.get(field), (face_id, field)
+        assert (row["status"] == "failed") == (face_id in bad)
+        for name in row["files"]:
+            a, b = pixels(local / name), pixels(distributed / name)
+            assert a.keys() == b.keys() and all(np.array_equal(a[c], b[c]) for c in a)
+
+
+def exit_once(marker: Path, directory: Path, face, options) -> list[str]:
+    """A writer whose first call in the run ends its process (the Ray worker) at once."""
+    try:
+        marker.touch(exist_ok=False)
+    except FileExistsError:
+        return write_face(directory, face, options)
+    os._exit(1)
+
+
+def test_a_worker_killed_mid_block_is_retried_and_every_face_has_one_row(tmp_path):
+    faces, bad = faces_with_bad_ones(40)
+    marker, out = tmp_path / "killed", tmp_path / "out"
+    summary = ray_engine.run(
+        dispatch.faces_from_array(faces),
+        out,
+        options=OPTIONS,
+        chunk=8,
+        progress=False,
+        writer=functools.partial(exit_once, marker),
+    )
+    assert marker.exists()  # a worker died
+    assert (summary.ok, summary.failed) == (38, 2)
+    rows = by_id(out)
+    assert rows.keys() == {str(i) for i in range(40)}
+    ok = {i for i, row in rows.items() if row["status"] == "ok"}
+    assert ok == rows.keys() - bad
+    assert {p.name for p in out.glob("*.exr")} == {f"{i}.exr" for i in ok}
+
+
+DRIVER = """
+import sys, time
+from bezier_batch import dispatch
+from bezier_batch.config import GridSpec
+from bezier_batch.engines import ray_engine
+from bezier_batch.io.outputs import OutputOptions, write_face
+from bezier_batch.synth import synthetic_faces
+
+def slow(directory, face, options):
+    time.sleep(0.03)
+    return write_face(directory, face, options)
+
+ray_engine.run(
+    dispatch.faces_from_array(synthetic_faces(160, seed=5)), sys.argv[1], chunk=8,
+    options=OutputOptions(outputs=("exr",), grid=GridSpec(32)), progress=False, writer=slow,
+    actors=1,
+)
+"""
+
+
+def test_a_run_whose_driver_was_killed_resumes(tmp_path):
+    out, script = tmp_path / "out", tmp_path / "driver.py"
+    script.write_text(textwrap.dedent(DRIVER))
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
+    driver = subprocess.Popen(  # its own process group: its Ray instance, to clean up after
+        [sys.executable, str(script), str(out)], env=env, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and driver.poll() is None:
+            path = out / "manifest.jsonl"
+            if path.exists() and len(path.read_bytes().splitlines()) >= 16:
+                break
+            time.sleep(0.05)
+        assert driver.poll() is None, "the run ended before it could be killed"
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait()
+    finally:
+        with_group = driver.pid
+        try:
+            os.killpg(with_group, signal.SIGKILL)  # the killed driver's Ray processes
+        except ProcessLookupError:
+            pass
+    before = len(rows_of(out))
+    assert 16 <= before < 160
+    summary = ray_engine.run(
+        dispatch.faces_from_array(synthetic_faces(160, seed=5)),
+        out,
+        options=OPTIONS,
+        chunk=8,
+        progress=False,
+    )
+    assert summary.skipped >= 16 and summary.ok + summary.skipped == 160
+    rows = by_id(out)
+    assert rows.keys() == {str(i) for i in range(160)}
+    assert all(row["status"] == "ok" for row in rows.values())
+    assert {p.name for p in out.glob("*.exr")} == {f"{i}.exr" for i in range(160)}
+    assert not list(out.glob(".*partial"))
+
+
+def test_bad_inputs_become_failed_rows_as_in_the_local_engine(tmp_path):
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    faces, bad = faces_with_bad_ones(20)
+    np.save(inputs / "faces.npy", faces)
+    np.savez(inputs / "twice.npz", landmarks=faces[:2], ids=np.array(["faces#0", "x"]))
+    (inputs / "broken.npy").write_bytes(b"not an array")
+    (inputs / "few.csv").write_text("a," + ",".join(["0.5"] * 30) + "\n")
+    summaries = {}
+    for engine, run in (("local", dispatch.run), ("ray", ray_engine.run)):
+        summaries[engine] = run(
+            dispatch.faces_from_files([inputs]),
+            tmp_path / engine,
+            options=OPTIONS,
+            chunk=8,
+            progress=False,
+        )
+    expected, got = by_id(tmp_path / "local"), by_id(tmp_path / "ray")
+    assert got.keys() == expected.keys()
+    assert {k: (r["status"], r["reason"]) for k, r in got.items()} == {
+        k: (r["status"], r["reason"]) for k, r in expected.items()
+    }
+    failed = {k for k, r in got.items() if r["status"] == "failed"}
+    assert {"broken", "a", "faces#0 (duplicate)"} | {f"faces#{i}" for i in bad} <= failed
+    assert summaries["ray"].failed == summaries["local"].failed == len(failed)
+
+
+def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(ray_engine.RayUnavailable, match=r'pip install "bezier-batch\[ray\]"'):
+        ray_engine.run(dispatch.faces_from_array(synthetic_faces(1)), tmp_path, progress=False)
