@@ -127,13 +127,13 @@ from bezier_batch.io.outputs import OutputOptions, write_face
 from bezier_batch.synth import synthetic_faces
 
 def slow(directory, face, options):
-    time.sleep(0.03)
+    time.sleep(0.02)
     return write_face(directory, face, options)
 
 ray_engine.run(
     dispatch.faces_from_array(synthetic_faces(160, seed=5)), sys.argv[1], chunk=8,
     options=OutputOptions(outputs=("exr",), grid=GridSpec(32)), progress=False, writer=slow,
-    actors=1,
+    actors=1, address=sys.argv[2],
 )
 """
 
@@ -145,25 +145,17 @@ def test_a_run_whose_driver_was_killed_resumes(tmp_path):
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
     }
-    driver = subprocess.Popen(  # its own process group: its Ray instance, to clean up after
-        [sys.executable, str(script), str(out)], env=env, start_new_session=True
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and driver.poll() is None:
-            path = out / "manifest.jsonl"
-            if path.exists() and len(path.read_bytes().splitlines()) >= 16:
-                break
-            time.sleep(0.05)
-        assert driver.poll() is None, "the run ended before it could be killed"
-        os.kill(driver.pid, signal.SIGKILL)
-        driver.wait()
-    finally:
-        with_group = driver.pid
-        try:
-            os.killpg(with_group, signal.SIGKILL)  # the killed driver's Ray processes
-        except ProcessLookupError:
-            pass
+    address = ray.get_runtime_context().gcs_address  # the driver joins this module's Ray
+    driver = subprocess.Popen([sys.executable, str(script), str(out), address], env=env)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and driver.poll() is None:
+        path = out / "manifest.jsonl"
+        if path.exists() and len(path.read_bytes().splitlines()) >= 16:
+            break
+        time.sleep(0.05)
+    assert driver.poll() is None, "the run ended before it could be killed"
+    os.kill(driver.pid, signal.SIGKILL)  # Ray then ends the job's actors
+    driver.wait()
     before = len(rows_of(out))
     assert 16 <= before < 160
     summary = ray_engine.run(
