@@ -313,6 +313,7 @@ class BlockFitter:
         self.writers = make_writers(pool, writers, self.directory, options, writer)
         self.per_chunk, self.per_job = per_chunk, faces_per_job(per_chunk, writers)
         self.stop = threading.Event()
+        self.computing = threading.Lock()
         self.local = threading.local()  # a staging per calling thread (calls may overlap)
         self.stagings: list[dispatch._Staging] = []
 
@@ -335,13 +336,14 @@ class BlockFitter:
             return 0
         staging = self._staging()
         try:
-            chunk = launch_chunk(self.engine, staging, faces, self.config, self.options)
+            with self.computing:  # one chunk at a time on the backend; writes overlap
+                chunk = launch_chunk(self.engine, staging, faces, self.config, self.options)
+                try:
+                    maps = {kind: wait() for kind, wait in chunk.maps.items()}
+                except BACKEND_ERRORS:
+                    chunk.release()
+                    raise
         except BACKEND_ERRORS as exc:
-            return self._redo_alone(faces, exc, arrived, lines)
-        try:
-            maps = {kind: wait() for kind, wait in chunk.maps.items()}
-        except BACKEND_ERRORS as exc:
-            chunk.release()
             return self._redo_alone(faces, exc, arrived, lines)
         jobs = write_jobs(chunk, maps, self.options, self.per_job)
         lease = dispatch._Lease(len(jobs), chunk.release)
