@@ -51,6 +51,7 @@ from .io.exr import VECTORS
 from .io.landmarks import DEFAULT_MAX_BYTES, LandmarkFileError, expand, image_paths, read
 from .io.outputs import OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
+from .io.report import write_report
 from .params import face_problems
 from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
@@ -371,7 +372,8 @@ def run(
 ) -> Summary:
     """Fit, evaluate and write every face into ``directory``; returns the run's Summary.
 
-    Writes ``config.json`` (the effective configuration) and ``manifest.jsonl``. ``writers``
+    Writes ``config.json`` (the effective configuration), ``manifest.jsonl`` and, at the end,
+    ``report.html`` (``io.report``). ``writers``
     processes (``pool="process"``) or threads (``"thread"``) encode files (default: the CPU
     count; ``"auto"``: processes above ``writers.THREADS_UP_TO_CORES`` cores, else threads).
     ``writer`` is the per-face output function (benchmarks and tests swap it; with processes
@@ -408,9 +410,14 @@ def run(
     bar.close(summary)
     if "preview" in options.outputs and pipeline.output_error is None:
         try:
-            write_contact_sheet(directory, manifest.latest(directory).values())
+            write_contact_sheet(directory, manifest.stream(directory))
         except OSError as exc:
             pipeline.output_error = output_error(exc, directory / "contact_sheet.png")
+    if pipeline.output_error is None:
+        try:
+            write_report(directory)
+        except OSError as exc:
+            pipeline.output_error = output_error(exc, directory / "report.html")
     summary.seconds = time.perf_counter() - started
     if pipeline.output_error is not None:
         raise pipeline.output_error
@@ -855,6 +862,7 @@ def _prepare_directory(
         "outputs": options.to_dict(),
         "grid_convention": "row i, column j: u = (j + 0.5) / W, v = 1 - (i + 0.5) / H",
         "frame": "x right, y up, z toward the camera; centred on the landmarks' centroid",
+        "started": round(time.time(), 3),  # unix time; rows of earlier runs have an earlier "t"
     }
     finished = {} if overwrite else _finished_rows(directory)
     previous = directory / "config.json"

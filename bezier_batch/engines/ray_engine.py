@@ -53,6 +53,7 @@ from ..dispatch import (
 )
 from ..io import atomic, manifest
 from ..io.outputs import OutputOptions, write_contact_sheet, write_face
+from ..io.report import write_report
 from ..writers import Writer, Written, make_writers, pool_kind
 
 INSTALL = 'pip install "bezier-batch[ray]"'
@@ -152,9 +153,14 @@ def run(
         bar.close(summary)
     if "preview" in options.outputs and driver.output_error is None:
         try:
-            write_contact_sheet(directory, manifest.latest(directory).values())
+            write_contact_sheet(directory, manifest.stream(directory))
         except OSError as exc:
             driver.output_error = dispatch.output_error(exc, directory / "contact_sheet.png")
+    if driver.output_error is None:
+        try:
+            write_report(directory)
+        except OSError as exc:
+            driver.output_error = dispatch.output_error(exc, directory / "report.html")
     summary.seconds = time.perf_counter() - started
     if driver.output_error is not None:
         raise driver.output_error
