@@ -204,3 +204,14 @@ def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ray_engine.RayUnavailable, match=r'pip install "bezier-batch\[ray\]"'):
         ray_engine.run(dispatch.faces_from_array(synthetic_faces(1)), tmp_path, progress=False)
+
+
+def test_the_cli_runs_the_ray_engine(tmp_path, capsys):
+    from bezier_batch.cli import main
+
+    np.save(tmp_path / "faces.npy", synthetic_faces(12, seed=1))
+    common = [str(tmp_path / "faces.npy"), "-o", str(tmp_path / "out"), "--grid", "32", "-q"]
+    assert main(["fit", *common, "--engine", "ray", "--chunk", "4"]) == 0
+    assert "12 face(s)" in capsys.readouterr().out and len(rows_of(tmp_path / "out")) == 12
+    assert main(["fit", *common, "--actors", "2"]) == 2
+    assert "--actors need --engine ray" in capsys.readouterr().err

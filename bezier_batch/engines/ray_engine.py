@@ -65,6 +65,10 @@ class RayUnavailable(ConfigError):
     """Ray is not installed here."""
 
 
+class WorkerDied(RuntimeError):
+    """A block's worker died on every try (a crash, not a Python error): the run stops."""
+
+
 def import_ray():
     """The ``ray`` module, or RayUnavailable saying how to install it."""
     try:
@@ -227,6 +231,12 @@ class _Driver:
                 bar.update(self.summary)
         except KeyboardInterrupt:
             self.interrupted = True
+        except ray.exceptions.RayActorError as exc:
+            raise WorkerDied(
+                f"a block's Ray worker died {BLOCK_RETRIES + 1} times ({exc}); the rows so far "
+                "are kept and a rerun resumes: if a face crashes its backend, fit that block "
+                "with --engine local to see which"
+            ) from exc
 
     def _record_block(self, batch, rows) -> bool:
         """Record a block's new rows (ids seen before are a retried block's: dropped);
@@ -270,9 +280,12 @@ class _Driver:
 
 
 def _table(faces: list[Face]):
-    """A block of faces as an Arrow table (landmarks as float64 bytes, (L, 3) each)."""
+    """A block of faces as an Arrow table; ``landmarks``: each face's (L, 3) float64 values as
+    a list (one buffer for the block)."""
     import pyarrow as pa
 
+    arrays = [np.ascontiguousarray(f.landmarks, np.float64).ravel() for f in faces]
+    offsets = np.cumsum([0, *(a.size for a in arrays)], dtype=np.int64)
     return pa.table(
         {
             "id": [f.id for f in faces],
@@ -280,29 +293,32 @@ def _table(faces: list[Face]):
             "fingerprint": [f.fingerprint for f in faces],
             "source": [f.source for f in faces],
             "photo": [str(f.photo) if f.photo is not None else None for f in faces],
-            "landmarks": [np.ascontiguousarray(f.landmarks, np.float64).tobytes() for f in faces],
+            "landmarks": pa.LargeListArray.from_arrays(offsets, np.concatenate(arrays)),
         }
     )
 
 
 def _faces(table) -> list[Face]:
-    columns = table.to_pydict()
+    landmarks = table.column("landmarks").combine_chunks()
+    values, offsets = landmarks.values.to_numpy(), landmarks.offsets.to_numpy()
+    columns = table.select(["id", "stem", "fingerprint", "source", "photo"]).to_pydict()
     return [
         Face(
             face_id,
-            np.frombuffer(data, np.float64).reshape(-1, 3),
+            values[start:end].reshape(-1, 3),
             photo=Path(photo) if photo is not None else None,
             stem=stem,
             source=source,
             fingerprint=sums,
         )
-        for face_id, stem, sums, source, photo, data in zip(
+        for face_id, stem, sums, source, photo, start, end in zip(
             columns["id"],
             columns["stem"],
             columns["fingerprint"],
             columns["source"],
             columns["photo"],
-            columns["landmarks"],
+            offsets[:-1],
+            offsets[1:],
             strict=True,
         )
     ]
