@@ -141,7 +141,9 @@ def run(
         if blocks and driver.output_error is None:
             with _connected(ray, address, quiet=progress is False):
                 plan = _plan(ray, backend, actors, writers, pool)
-                summary.backends = [f"{plan.backend} in {plan.actors} Ray actors"]
+                plan.actors = min(plan.actors, len(blocks))  # more would idle
+                many = "s" if plan.actors > 1 else ""
+                summary.backends = [f"{plan.backend} in {plan.actors} Ray actor{many}"]
                 summary.writers = f"{plan.writers}-per-actor {plan.pool}"
                 fitter = dict(
                     directory=str(directory.resolve()),
@@ -216,7 +218,7 @@ class _Driver:
                 batch_size=max(len(b) for b in blocks),
                 batch_format="pyarrow",
                 compute=ActorPoolStrategy(
-                    size=min(plan.actors, len(blocks)),
+                    size=plan.actors,
                     max_concurrent_calls_per_actor=plan.calls_per_actor,
                 ),
                 num_cpus=plan.cpus,
@@ -463,16 +465,25 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[None]:
         "print_on_execution_start": context.print_on_execution_start,
     }
     context.enable_progress_bars = False
-    context.print_on_execution_start = not quiet
-    data_log = logging.getLogger("ray.data")
+    context.print_on_execution_start = False
+    data_log, bars_log = logging.getLogger("ray.data"), logging.getLogger(_BARS_LOGGER)
     data_level = data_log.level
-    if quiet:
-        data_log.setLevel(logging.ERROR)
+    data_log.setLevel(logging.ERROR if quiet else logging.WARNING)
+    bars_log.addFilter(_no_bars_notice)
     try:
         yield
     finally:
         for name, value in saved.items():
             setattr(context, name, value)
         data_log.setLevel(data_level)
+        bars_log.removeFilter(_no_bars_notice)
         if started:
             ray.shutdown()
+
+
+_BARS_LOGGER = "ray.data._internal.progress"
+
+
+def _no_bars_notice(record: logging.LogRecord) -> bool:
+    """Drops Ray Data's notice that its progress bars are off (the run shows its own)."""
+    return not record.getMessage().startswith("Progress bars disabled")
