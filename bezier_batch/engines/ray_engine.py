@@ -133,9 +133,9 @@ def run(
     )
     per_chunk = faces_per_chunk(options, chunk, memory_budget, 1)
     summary = Summary(directory, backends=[label])
-    driver = _Driver(directory, options, summary)
+    driver = _Driver(options, summary)
     with manifest.Manifest(directory) as rows:
-        blocks = driver.read(faces, rows, finished, config.param, per_chunk)
+        blocks = driver.read(faces, rows, finished, per_chunk)
         bar = Progress(progress, summary.total + sum(len(b) for b in blocks))
         bar.update(summary)
         if blocks and driver.output_error is None:
@@ -178,13 +178,13 @@ def run(
 class _Driver:
     """The driver's side of a run: reads and names the faces, records the actors' rows."""
 
-    def __init__(self, directory: Path, options: OutputOptions, summary: Summary):
-        self.directory, self.options, self.summary = directory, options, summary
+    def __init__(self, options: OutputOptions, summary: Summary):
+        self.options, self.summary = options, summary
         self.output_error: dispatch.OutputError | None = None
         self.interrupted = False
         self.recorded: set[str] = set()
 
-    def read(self, faces, rows, finished, param, per_chunk) -> list[list[Face]]:
+    def read(self, faces, rows, finished, per_chunk) -> list[list[Face]]:
         """Name every face as the local engine does; records the rows of faces that need no
         fitting (skipped, unreadable, duplicates) and returns the others in blocks."""
         seen: dict[str, str] = {}
@@ -347,6 +347,8 @@ class BlockFitter:
         arrived: queue.Queue = queue.Queue()
         jobs = self._fit(fittable, arrived, lines)
         written = [arrived.get() for _ in range(jobs)]
+        if self.writers.failure is not None:  # a writer process died: stop, as locally
+            raise self.writers.failure
         lines += [line for w in written for line in w.lines]
         full = next((w.disk_full for w in written if w.disk_full is not None), "")
         if full:
