@@ -555,9 +555,13 @@ class _Pipeline:
             for face in faces:
                 if self.stop.is_set():
                     break
-                face = admit(face, seen, self.stems, self.done)
-                if isinstance(face, dict):
+                face = name_face(face, seen, self.stems)
+                if isinstance(face, dict):  # a duplicate id
                     self.out.put(face)
+                elif is_done(face, self.done):
+                    self.out.put({"id": face.id, "status": "skipped"})
+                elif face.problem:
+                    self.out.put({"id": face.id, "status": "failed", "reason": face.problem})
                 else:
                     pending.append(face)
                     if len(pending) == self.per_chunk:
@@ -572,8 +576,8 @@ class _Pipeline:
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""
         batch, failed = check_chunk(pending, self.config.param)
-        for row in failed:
-            self.out.put(row)
+        for face, problem in failed:
+            self.out.put({"id": face.id, "status": "failed", "reason": problem})
         if batch:
             self.chunks.put(batch)
 
@@ -637,13 +641,10 @@ class _Pipeline:
                 self._hand_off(engine, staging, chunk)
 
 
-def admit(
-    face: Face, seen: dict[str, str], stems: FileStems, done: dict[str, str | None]
-) -> Face | dict:
-    """A read face named for the run (its stem and fingerprint), or its row: ``failed`` for a
-    duplicate id or an unreadable face, ``skipped`` when ``done`` (id -> fingerprint of the
-    finished faces) has it with the same landmarks. ``seen`` (id -> where it was read) and
-    ``stems`` carry over from face to face, in input order."""
+def name_face(face: Face, seen: dict[str, str], stems: FileStems) -> Face | dict:
+    """A read face named for the run (its file stem and landmark fingerprint), or the failed
+    row of a duplicate id. ``seen`` (id -> where it was read) and ``stems`` carry over from face
+    to face, in input order."""
     if face.id in seen:
         first, later = seen[face.id] or "an earlier input", face.source or "a later one"
         reason = (
@@ -653,24 +654,20 @@ def admit(
         return {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
     seen[face.id] = face.source
     sums = fingerprint(face.landmarks) if face.landmarks is not None else None
-    face = dataclasses.replace(face, stem=stems(face.id), fingerprint=sums)
-    if face.id in done and done[face.id] in (None, sums):
-        return {"id": face.id, "status": "skipped"}
-    if face.problem:
-        return {"id": face.id, "status": "failed", "reason": face.problem}
-    return face
+    return dataclasses.replace(face, stem=stems(face.id), fingerprint=sums)
 
 
-def check_chunk(faces: list[Face], param: str) -> tuple[list[Face], list[dict]]:
-    """A chunk's faces checked together: (the fittable ones, failed rows of the others)."""
+def is_done(face: Face, done: dict[str, str | None]) -> bool:
+    """Whether a named face is finished: ``done`` (id -> fingerprint of the finished faces)
+    has it with the same landmarks (or a row from before fingerprints)."""
+    return face.id in done and done[face.id] in (None, face.fingerprint)
+
+
+def check_chunk(faces: list[Face], param: str) -> tuple[list[Face], list[tuple[Face, str]]]:
+    """A chunk's faces checked together: (the fittable ones, (face, why) for the others)."""
     problems = face_problems([f.landmarks for f in faces], [f.id for f in faces], param)
-    fittable = [face for face, problem in zip(faces, problems, strict=True) if not problem]
-    failed = [
-        {"id": face.id, "status": "failed", "reason": problem}
-        for face, problem in zip(faces, problems, strict=True)
-        if problem
-    ]
-    return fittable, failed
+    pairs = list(zip(faces, problems, strict=True))
+    return [f for f, problem in pairs if not problem], [(f, p) for f, p in pairs if p]
 
 
 def launch_chunk(

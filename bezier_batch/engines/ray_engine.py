@@ -44,11 +44,12 @@ from ..dispatch import (
     Progress,
     RunInterrupted,
     Summary,
-    admit,
     check_chunk,
     faces_per_chunk,
     faces_per_job,
+    is_done,
     launch_chunk,
+    name_face,
     write_jobs,
 )
 from ..io import atomic, manifest
@@ -192,13 +193,20 @@ class _Driver:
         done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
         blocks, pending = [], []
         for face in faces:
-            item = admit(face, seen, stems, done)
-            if isinstance(item, Face):
-                pending.append(item)
+            face = name_face(face, seen, stems)
+            if isinstance(face, dict):  # a duplicate id
+                row = face
+            elif is_done(face, done):
+                row = {"id": face.id, "status": "skipped"}
+            elif face.problem:
+                row = {"id": face.id, "status": "failed", "reason": face.problem}
+            else:
+                pending.append(face)
                 if len(pending) == per_chunk:
                     blocks.append(pending)
                     pending = []
-            elif not self._record_row(item, rows):
+                continue
+            if not self._record_row(row, rows):
                 return []
         if pending:
             blocks.append(pending)
@@ -343,7 +351,9 @@ class BlockFitter:
 
     def __call__(self, block) -> dict[str, list[str]]:
         fittable, failed = check_chunk(_faces(block), self.config.param)
-        lines = [manifest.line(row) for row in failed]
+        lines = [
+            manifest.line({"id": f.id, "status": "failed", "reason": why}) for f, why in failed
+        ]
         arrived: queue.Queue = queue.Queue()
         jobs = self._fit(fittable, arrived, lines)
         written = [arrived.get() for _ in range(jobs)]
