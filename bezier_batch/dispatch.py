@@ -6,6 +6,8 @@ Data flows one way, through bounded queues so memory stays flat however many fac
     one worker per device  chunk -> backend.fit -> evaluate into a host buffer -> write jobs
     writers                job (a few faces) -> io.outputs.write_face (atomic files) -> rows
     calling thread         row -> manifest.jsonl (appended, flushed per face) -> progress
+    store (--outputs zarr) chunk -> shard buffers (io.store.ShardSink) -> a shard whole on a
+                           writer thread -> its rows, then its record in shards.jsonl
 
 Each worker keeps one chunk in flight: it launches chunk i + 1 before it hands chunk i to the
 writers, so on a GPU (``evaluate_async``) chunk i's maps copy to the host while chunk i + 1
@@ -43,16 +45,17 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .api import FitResult, fit_checked
+from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend, no_wait
 from .config import CHANNELS, ConfigError, FitConfig, GridSpec
 from .io import atomic, folder, manifest
 from .io.exr import VECTORS
 from .io.landmarks import DEFAULT_MAX_BYTES, LandmarkFileError, expand, image_paths, read
-from .io.outputs import OutputOptions, write_contact_sheet, write_face
+from .io.outputs import STORE, OutputOptions, write_contact_sheet, write_face
 from .io.preview import Photo
 from .io.report import write_report
-from .params import face_problems
+from .io.store import RECORDS, STORE_NAME, ShardSink, StoreWriter
+from .params import face_problems, outline_indices
 from .reference import channel_width
 from .writers import HostBuffer, WriteJob, Writer, Written, make_writers, pool_kind
 
@@ -100,6 +103,7 @@ class Face:
     stem: str = ""  # its outputs' file-name stem, given by the pipeline's reader
     source: str = ""  # where it was read: "file" or "file, face k" (for messages)
     fingerprint: str | None = None  # of its landmarks (``fingerprint``), given by the reader
+    index: int = -1  # its place in the store (input order), given by the reader with a store
 
 
 @dataclass
@@ -397,10 +401,16 @@ def run(
     )
     directory = Path(directory)
     atomic.remove_partials(directory)
-    finished = _prepare_directory(directory, config, options, engines, overwrite)
+    store = None
+    if STORE in options.outputs:
+        store_options = options.store_options(len(outline_indices()))
+        store = StoreWriter(directory / STORE_NAME, config, store_options, overwrite)
+    keep = store.keep if store is not None else None
+    finished = _prepare_directory(directory, config, options, engines, overwrite, keep)
     per_chunk = faces_per_chunk(options, chunk, memory_budget, len(engines))
     pipeline = _Pipeline(directory, config, options, engines, per_chunk, writer, finished)
     count = writers or os.cpu_count() or 1
+    pipeline.store = store
     summary = Summary(directory, backends=[e.name for e in engines], writers=f"{count} {pool}")
     bar = Progress(progress, total)
     with manifest.Manifest(directory) as rows, _ctrl_c_stops(pipeline):
@@ -408,6 +418,14 @@ def run(
             pipeline.record(item, rows, summary)
             bar.update(summary)
     bar.close(summary)
+    if store is not None and pipeline.read_all and pipeline.output_error is None:
+        try:
+            store.finish(pipeline.sink.total)
+            if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
+                kept = store.keep(manifest.latest(directory)).values()
+                atomic.write_bytes(rows.path, "".join(map(manifest.line, kept)).encode())
+        except OSError as exc:
+            pipeline.output_error = output_error(exc, store.path)
     if "preview" in options.outputs and pipeline.output_error is None:
         try:
             write_contact_sheet(directory, manifest.stream(directory))
@@ -472,12 +490,18 @@ class _Pipeline:
         self.faces_per_job = per_chunk
         self.chunks: queue.Queue = queue.Queue(maxsize=len(engines) + 1)
         self.out: queue.Queue = queue.Queue()
+        self.store: StoreWriter | None = None
+        self.sink: ShardSink | None = None
+        self.read_all = False  # the reader reached the input's end
 
     def rows(self, faces: Iterable[Face], pool: str, writers: int) -> Iterator[dict | Written]:
         """Run the pipeline with ``writers`` writers of ``pool``; yields the rows of faces that
         no writer gets (failed or skipped) and each writer job's ``Written`` as it ends."""
         self.writers = make_writers(pool, writers, self.directory, self.options, self.writer)
         self.faces_per_job = faces_per_job(self.per_chunk, writers)
+        if self.store is not None:
+            rows = not self.options.files
+            self.sink = ShardSink(self.store, writers, rows, self._shard_done, self.stop.is_set)
         stages = [threading.Thread(target=self._guard, args=(self._read, None, faces))]
         stages += [
             threading.Thread(target=self._guard, args=(self._compute, self.chunks, engine))
@@ -489,6 +513,9 @@ class _Pipeline:
                 thread.join()
             self.writers.close()
             self.failure = self.failure or self.writers.failure
+            if self.sink is not None:
+                self.sink.close()
+                self.failure = self.failure or self.sink.failure
             for staging in self.stagings:
                 staging.close()
             self.out.put(None)
@@ -516,6 +543,8 @@ class _Pipeline:
             return
         if isinstance(item, Written):
             summary.add_written(item)
+            if item.commit is not None:  # a store shard: recorded once its rows are written
+                item.commit()
         elif item["status"] == "skipped":
             summary.skipped += 1
         else:
@@ -558,26 +587,85 @@ class _Pipeline:
                 face = name_face(face, seen, self.stems)
                 if isinstance(face, dict):  # a duplicate id
                     self.out.put(face)
-                elif is_done(face, self.done):
-                    self.out.put({"id": face.id, "status": "skipped"})
-                elif face.problem:
-                    self.out.put({"id": face.id, "status": "failed", "reason": face.problem})
-                else:
-                    pending.append(face)
-                    if len(pending) == self.per_chunk:
-                        self._send(pending)
-                        pending = []
+                    continue
+                for admitted in [face] if self.sink is None else self._admit(face):
+                    pending = self._take(admitted, pending)
+            else:
+                self.read_all = self.sink is not None
+                for face in self._admit(None) if self.sink is not None else []:
+                    pending = self._take(face, pending)
             if pending and not self.stop.is_set():
                 self._send(pending)
         finally:
             for _ in self.engines:
                 self.chunks.put(None)
 
+    def _finished(self, face: Face) -> bool:
+        """Whether ``face`` is done: a finished row of the same landmarks."""
+        return is_done(face, self.done)
+
+    def _take(self, face: Face, pending: list[Face]) -> list[Face]:
+        """Skip a finished face, record a bad one, or add it to ``pending`` (sent when full)."""
+        if self._finished(face):
+            self.out.put({"id": face.id, "status": "skipped"})
+        elif face.problem:
+            self._failed(face, face.problem)
+        else:
+            pending.append(face)
+            if len(pending) == self.per_chunk:
+                self._send(pending)
+                return []
+        return pending
+
+    def _admit(self, face: Face | None) -> list[Face]:
+        """The store's view of the next face (None: the input is over): faces of recorded shards
+        that match the input are held until their shard is complete, then skipped (their
+        failures recorded again), or redone for the per-face files they lack."""
+        if face is not None:
+            admitted = self.sink.admit(face, face.id, face.fingerprint)
+        else:
+            admitted = self.sink.end()
+        faces = []
+        for seat in admitted:
+            face = dataclasses.replace(seat.item, index=seat.index)
+            if not seat.stored:
+                self.done.pop(face.id, None)  # its shard is written anew
+                faces.append(face)
+            elif seat.reason is not None:
+                self.out.put({"id": face.id, "status": "failed", "reason": seat.reason})
+            elif not self.options.files or self._finished(face):
+                self.out.put({"id": face.id, "status": "skipped"})
+            else:
+                faces.append(face)
+        return faces
+
+    def _failed(self, face: Face, reason: str) -> None:
+        """A face that cannot be written: its failed row (and its place in the store)."""
+        self.out.put({"id": face.id, "status": "failed", "reason": reason})
+        if self.sink is not None and face.index >= 0:
+            self.sink.failed(face.index, reason)
+
+    def _shard_done(self, lines, shares, disk_full, commit) -> None:
+        """A store shard is written (or the disk is full): its rows, then its record."""
+
+        def record() -> None:
+            try:
+                commit()
+            except OSError as exc:
+                path = self.directory / RECORDS
+                self.output_error = self.output_error or output_error(exc, path)
+                self._halt()
+
+        self.out.put(Written(lines, shares, commit=record if commit is not None else None))
+        if disk_full is not None:
+            self.output_error = self.output_error or DiskFullError(errno.ENOSPC, disk_full)
+            self._halt()
+
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""
         batch, failed = check_chunk(pending, self.config.param)
         for face, problem in failed:
-            self.out.put({"id": face.id, "status": "failed", "reason": problem})
+            self._failed(face, problem)
         if batch:
             self.chunks.put(batch)
 
@@ -617,8 +705,11 @@ class _Pipeline:
             chunk.release()
             self._redo_alone(engine, staging, chunk.faces, exc)
             return
-        jobs = write_jobs(chunk, maps, self.options, self.faces_per_job)
-        lease = _Lease(len(jobs), chunk.release)
+        store_alone = self.sink is not None and not self.options.files
+        jobs = [] if store_alone else write_jobs(chunk, maps, self.options, self.faces_per_job)
+        lease = _Lease(len(jobs) + (self.sink is not None), chunk.release)
+        if self.sink is not None:
+            self._store(chunk.result, chunk.faces, maps, lease.done)
 
         def on_done(written: Written) -> None:
             self.out.put(written)
@@ -631,10 +722,30 @@ class _Pipeline:
         for job in jobs:
             self.writers.submit(job, on_done)
 
+    def _store(self, result: FitResult, faces: list[Face], maps: dict, release) -> None:
+        """Hand a chunk's nets, metrics and maps to the store's shards (``release`` once they
+        are copied and encoded)."""
+        n = len(faces)
+        kind = STORE if STORE in maps else "exr"
+        buffer, channels = maps.get(kind, (None, ()))
+        views = split_channels(buffer.array[:n], channels) if buffer is not None else {}
+        values = {
+            "nets": result.nets.nets.reshape(n, result.nets.nets.shape[1], -1, 3),
+            "outline": np.broadcast_to(result.nets.outline, (n, *result.nets.outline.shape[1:])),
+            "centroid": result.centroid,
+            "scale": result.scale,
+            "rmse": result.rmse,
+            "max_error": result.max_error,
+            "rmse_rel": result.rmse / result.extent,
+            **{name: views[name] for name in self.options.channels},
+        }
+        indices, ids = np.array([f.index for f in faces]), [f.id for f in faces]
+        metrics = {**result.metric_columns(), FINGERPRINT: [f.fingerprint for f in faces]}
+        self.sink.put(indices, ids, values, metrics, release)
+
     def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
         if len(batch) == 1:
-            reason = f"backend {engine.name} failed: {exc}"
-            self.out.put({"id": batch[0].id, "status": "failed", "reason": reason})
+            self._failed(batch[0], f"backend {engine.name} failed: {exc}")
             return
         for face in batch:
             if (chunk := self._launch(engine, staging, [face])) is not None:
@@ -837,13 +948,19 @@ def exr_attributes(result: FitResult) -> dict:
 
 
 def _prepare_directory(
-    directory: Path, config: FitConfig, options: OutputOptions, engines: list, overwrite: bool
+    directory: Path,
+    config: FitConfig,
+    options: OutputOptions,
+    engines: list,
+    overwrite: bool,
+    keep: Callable[[dict], dict] | None = None,
 ) -> set[str]:
     """Write config.json and compact the manifest; returns the finished rows (id -> row).
 
-    Keeps one row per finished face (``ok`` with its files present) and drops every other row:
-    those faces are redone. With ``overwrite`` the manifest starts empty; without, another
-    tool's config.json or manifest.jsonl is refused (folder.FolderError).
+    Keeps one row per finished face (``ok`` with its files present, and kept by ``keep``: the
+    store's recorded shards) and drops every other row: those faces are redone. With
+    ``overwrite`` the manifest starts empty; without, another tool's config.json or
+    manifest.jsonl is refused (folder.FolderError).
     """
     foreign = [] if overwrite else folder.foreign_files(directory)
     if foreign:
@@ -862,6 +979,7 @@ def _prepare_directory(
         "started": round(time.time(), 3),  # unix time; rows of earlier runs have an earlier "t"
     }
     finished = {} if overwrite else _finished_rows(directory)
+    finished = keep(finished) if keep is not None else finished
     previous = directory / "config.json"
     if finished and previous.exists():
         old = json.loads(previous.read_text())

@@ -18,7 +18,7 @@ import OpenEXR
 import pytest
 
 from bezier_batch import dispatch
-from bezier_batch.config import GridSpec
+from bezier_batch.config import ConfigError, GridSpec
 from bezier_batch.io.outputs import OutputOptions, write_face
 from bezier_batch.synth import synthetic_faces
 
@@ -121,7 +121,7 @@ def test_a_worker_killed_mid_block_is_retried_and_every_face_has_one_row(tmp_pat
 DRIVER = """
 import sys, time
 from bezier_batch import dispatch
-from bezier_batch.config import GridSpec
+from bezier_batch.config import ConfigError, GridSpec
 from bezier_batch.engines import ray_engine
 from bezier_batch.io.outputs import OutputOptions, write_face
 from bezier_batch.synth import synthetic_faces
@@ -215,3 +215,13 @@ def test_the_cli_runs_the_ray_engine(tmp_path, capsys):
     assert "12 face(s)" in capsys.readouterr().out and len(rows_of(tmp_path / "out")) == 12
     assert main(["fit", *common, "--actors", "2"]) == 2
     assert "--actors need --engine ray" in capsys.readouterr().err
+
+
+def test_the_store_is_refused_with_a_way_out(tmp_path):
+    with pytest.raises(ConfigError, match="drop --engine ray"):
+        ray_engine.run(
+            dispatch.faces_from_array(synthetic_faces(1)),
+            tmp_path,
+            options=OutputOptions(outputs=("exr", "zarr")),
+            progress=False,
+        )

@@ -53,7 +53,7 @@ from ..dispatch import (
     write_jobs,
 )
 from ..io import atomic, manifest
-from ..io.outputs import OutputOptions, write_contact_sheet, write_face
+from ..io.outputs import OUTPUTS, STORE, OutputOptions, write_contact_sheet, write_face
 from ..io.report import write_report
 from ..writers import Writer, Written, make_writers, pool_kind
 
@@ -126,6 +126,12 @@ def run(
     started = time.perf_counter()
     config = config or FitConfig()
     options = options or OutputOptions()
+    if STORE in options.outputs:
+        raise ConfigError(
+            f"--engine ray writes per-face files ({', '.join(OUTPUTS)}); the dataset store "
+            f"(--outputs {STORE}) is written by the local engine: drop --engine ray, or "
+            f"{STORE} from --outputs"
+        )
     directory = Path(directory)
     atomic.remove_partials(directory)
     label = f"{backend} (ray)"
