@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import sys
@@ -26,6 +27,7 @@ from .dispatch import (
     run,
     safe_name,
 )
+from .engines import ENGINES
 from .extract import ExtractionUnavailable, FaceMesh, expand_images, extract
 from .io import exr, mesh
 from .io import landmarks as landmark_io
@@ -324,12 +326,32 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "cores), or as threads of this process (no start-up cost, best on a few cores); "
         "default auto: processes on machines of more than 4 cores",
     )
+    run_group.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="local",
+        help="local: this process and its writers (default); ray: a Ray cluster (Ray Data), one "
+        "actor per GPU, or per CPU for CPU backends, each fitting and writing blocks of --chunk "
+        'faces (pip install "bezier-batch[ray]"; docs/cluster.md)',
+    )
+    run_group.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --engine ray: auto (the cluster this node belongs to, `ray start`) or "
+        "ray://HOST:10001; default: start a local Ray instance sized to this machine",
+    )
+    run_group.add_argument(
+        "--actors",
+        type=_at_least_one,
+        help="with --engine ray: how many actors (default one per GPU of the cluster for "
+        "warp-cuda, else one per CPU); --writers and --memory-budget are then per actor",
+    )
     run_group.add_argument("--overwrite", action="store_true", help="redo faces already done")
     run_group.add_argument(
         "--quiet",
         "-q",
         action="store_true",
-        help="no progress bar or warnings: failures and the summary line only",
+        help="no progress bar, warnings or Ray logs: failures and the summary line only",
     )
     run_group.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
 
@@ -541,7 +563,15 @@ def _fit(args: argparse.Namespace) -> int:
         store_codec=args.store_codec,
         shard_faces=args.shard_faces,
     )
-    summary = run(
+    if args.engine == "local" and (args.ray_address or args.actors):
+        raise ConfigError("--ray-address and --actors need --engine ray")
+    if args.engine == "ray":
+        from .engines import ray_engine
+
+        engine = functools.partial(ray_engine.run, address=args.ray_address, actors=args.actors)
+    else:
+        engine = run
+    summary = engine(
         faces_from_files(
             args.inputs, args.images, output=args.output, max_input_bytes=args.max_input_bytes
         ),

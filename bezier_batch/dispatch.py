@@ -584,19 +584,10 @@ class _Pipeline:
             for face in faces:
                 if self.stop.is_set():
                     break
-                if face.id in seen:
-                    first, later = seen[face.id] or "an earlier input", face.source or "a later one"
-                    reason = (
-                        f"duplicate face id {face.id!r}: {first} and {later} both have it (the "
-                        "first is fitted): rename one file or give distinct ids"
-                    )
-                    self.out.put(
-                        {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
-                    )
+                face = name_face(face, seen, self.stems)
+                if isinstance(face, dict):  # a duplicate id
+                    self.out.put(face)
                     continue
-                seen[face.id] = face.source
-                sums = fingerprint(face.landmarks) if face.landmarks is not None else None
-                face = dataclasses.replace(face, stem=self.stems(face.id), fingerprint=sums)
                 for admitted in [face] if self.sink is None else self._admit(face):
                     pending = self._take(admitted, pending)
             else:
@@ -611,7 +602,7 @@ class _Pipeline:
 
     def _finished(self, face: Face) -> bool:
         """Whether ``face`` is done: a finished row of the same landmarks."""
-        return face.id in self.done and self.done[face.id] in (None, face.fingerprint)
+        return is_done(face, self.done)
 
     def _take(self, face: Face, pending: list[Face]) -> list[Face]:
         """Skip a finished face, record a bad one, or add it to ``pending`` (sent when full)."""
@@ -672,14 +663,9 @@ class _Pipeline:
 
     def _send(self, pending: list[Face]) -> None:
         """Check a chunk's faces (together): the fittable ones go to the workers."""
-        landmarks, ids = [f.landmarks for f in pending], [f.id for f in pending]
-        problems = face_problems(landmarks, ids, self.config.param)
-        batch = []
-        for face, problem in zip(pending, problems, strict=True):
-            if problem:
-                self._failed(face, problem)
-            else:
-                batch.append(face)
+        batch, failed = check_chunk(pending, self.config.param)
+        for face, problem in failed:
+            self._failed(face, problem)
         if batch:
             self.chunks.put(batch)
 
@@ -705,21 +691,11 @@ class _Pipeline:
     def _launch(self, engine: Backend, staging: _Staging, batch: list[Face]) -> _Chunk | None:
         """Fit a chunk and start evaluating its maps; None when it failed (then each face has
         been redone alone, so only the faces that fail alone get a ``failed`` row)."""
-        chunk = _Chunk(batch)
         try:
-            chunk.result = fit_checked(
-                np.array([f.landmarks for f in batch]),  # raises for mixed shapes, as np.stack
-                [f.id for f in batch],
-                self.config,
-                engine,
-            )
-            for kind, (grid, channels) in self.options.requests().items():
-                chunk.maps[kind] = staging.evaluate(chunk, grid, channels)
+            return launch_chunk(engine, staging, batch, self.config, self.options)
         except BACKEND_ERRORS as exc:
-            chunk.release()
             self._redo_alone(engine, staging, batch, exc)
             return None
-        return chunk
 
     def _hand_off(self, engine: Backend, staging: _Staging, chunk: _Chunk) -> None:
         """Wait for a chunk's maps and send its faces to the writers, a few faces a job."""
@@ -729,13 +705,11 @@ class _Pipeline:
             chunk.release()
             self._redo_alone(engine, staging, chunk.faces, exc)
             return
-        result, faces = chunk.result, chunk.faces
         store_alone = self.sink is not None and not self.options.files
-        starts = range(0, len(faces) if not store_alone else 0, self.faces_per_job)
-        lease = _Lease(len(starts) + (self.sink is not None), chunk.release)
+        jobs = [] if store_alone else write_jobs(chunk, maps, self.options, self.faces_per_job)
+        lease = _Lease(len(jobs) + (self.sink is not None), chunk.release)
         if self.sink is not None:
-            self._store(result, faces, maps, lease.done)
-        attributes = exr_attributes(result)
+            self._store(chunk.result, chunk.faces, maps, lease.done)
 
         def on_done(written: Written) -> None:
             self.out.put(written)
@@ -745,24 +719,7 @@ class _Pipeline:
                 self._halt()
             lease.done()
 
-        for start in starts:
-            end = min(start + self.faces_per_job, len(faces))
-            part = faces[start:end]
-            photos = [Photo(f.photo, f.landmarks) if f.photo is not None else None for f in part]
-            job = WriteJob(
-                first=start,
-                ids=[face.id for face in part],
-                stems=[face.stem for face in part],
-                metrics={
-                    **result.metric_columns(start, end),
-                    FINGERPRINT: [face.fingerprint for face in part],
-                },
-                maps=maps,
-                nets=result.nets.nets[start:end] if self.options.needs_nets else None,
-                points=result.points[start:end] if self.options.needs_nets else None,
-                attributes=attributes,
-                photos=photos if any(p is not None for p in photos) else None,
-            )
+        for job in jobs:
             self.writers.submit(job, on_done)
 
     def _store(self, result: FitResult, faces: list[Face], maps: dict, release) -> None:
@@ -793,6 +750,85 @@ class _Pipeline:
         for face in batch:
             if (chunk := self._launch(engine, staging, [face])) is not None:
                 self._hand_off(engine, staging, chunk)
+
+
+def name_face(face: Face, seen: dict[str, str], stems: FileStems) -> Face | dict:
+    """A read face named for the run (its file stem and landmark fingerprint), or the failed
+    row of a duplicate id. ``seen`` (id -> where it was read) and ``stems`` carry over from face
+    to face, in input order."""
+    if face.id in seen:
+        first, later = seen[face.id] or "an earlier input", face.source or "a later one"
+        reason = (
+            f"duplicate face id {face.id!r}: {first} and {later} both have it (the "
+            "first is fitted): rename one file or give distinct ids"
+        )
+        return {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
+    seen[face.id] = face.source
+    sums = fingerprint(face.landmarks) if face.landmarks is not None else None
+    return dataclasses.replace(face, stem=stems(face.id), fingerprint=sums)
+
+
+def is_done(face: Face, done: dict[str, str | None]) -> bool:
+    """Whether a named face is finished: ``done`` (id -> fingerprint of the finished faces)
+    has it with the same landmarks (or a row from before fingerprints)."""
+    return face.id in done and done[face.id] in (None, face.fingerprint)
+
+
+def check_chunk(faces: list[Face], param: str) -> tuple[list[Face], list[tuple[Face, str]]]:
+    """A chunk's faces checked together: (the fittable ones, (face, why) for the others)."""
+    problems = face_problems([f.landmarks for f in faces], [f.id for f in faces], param)
+    pairs = list(zip(faces, problems, strict=True))
+    return [f for f, problem in pairs if not problem], [(f, p) for f, p in pairs if p]
+
+
+def launch_chunk(
+    engine: Backend, staging: _Staging, batch: list[Face], config: FitConfig, options: OutputOptions
+) -> _Chunk:
+    """Fit a chunk and start evaluating its maps into ``staging``'s buffers; raises one of
+    BACKEND_ERRORS when the backend fails (its buffers then given back)."""
+    chunk = _Chunk(batch)
+    try:
+        chunk.result = fit_checked(
+            np.array([f.landmarks for f in batch]),  # raises for mixed shapes, as np.stack
+            [f.id for f in batch],
+            config,
+            engine,
+        )
+        for kind, (grid, channels) in options.requests().items():
+            chunk.maps[kind] = staging.evaluate(chunk, grid, channels)
+    except BACKEND_ERRORS:
+        chunk.release()
+        raise
+    return chunk
+
+
+def write_jobs(chunk: _Chunk, maps: dict, options: OutputOptions, per_job: int) -> list[WriteJob]:
+    """A fitted chunk's write jobs of ``per_job`` faces; ``maps``: its arrived maps (output
+    kind -> (buffer, channels))."""
+    result, faces = chunk.result, chunk.faces
+    attributes = exr_attributes(result)
+    jobs = []
+    for start in range(0, len(faces), per_job):
+        end = min(start + per_job, len(faces))
+        part = faces[start:end]
+        photos = [Photo(f.photo, f.landmarks) if f.photo is not None else None for f in part]
+        jobs.append(
+            WriteJob(
+                first=start,
+                ids=[face.id for face in part],
+                stems=[face.stem for face in part],
+                metrics={
+                    **result.metric_columns(start, end),
+                    FINGERPRINT: [face.fingerprint for face in part],
+                },
+                maps=maps,
+                nets=result.nets.nets[start:end] if options.needs_nets else None,
+                points=result.points[start:end] if options.needs_nets else None,
+                attributes=attributes,
+                photos=photos if any(p is not None for p in photos) else None,
+            )
+        )
+    return jobs
 
 
 BACKEND_ERRORS = (ValueError, ArithmeticError, RuntimeError)  # a chunk that raises is redone
