@@ -8,7 +8,7 @@ from functools import cached_property
 
 import numpy as np
 
-from . import params
+from . import params, surface
 from .backends import Backend, get_backend
 from .config import CHANNELS, FitConfig, GridSpec, parse_channels
 from .params import FaceError
@@ -23,7 +23,11 @@ class FitResult:
     (F, L, 2) or (L, 2); ``centroid`` (F, 3) and ``scale`` (F,) undo the preparation:
     landmarks_flipped = points * scale + centroid. ``errors`` (F, L) distance at each landmark;
     ``rmse``, ``max_error`` (F,) in prepared units; ``extent`` (F,) largest side of the face's
-    x-y bounding box, so ``rmse / extent`` compares faces of any size.
+    x-y bounding box, so ``rmse / extent`` compares faces of any size. With a canonical base
+    (``config.base``) the nets hold the displacement from the aligned canonical face
+    (``nets.alignment``, metric ``alignment``: the 4x4 similarity canonical cm -> prepared
+    frame, row-major); ``evaluate``, ``evaluate_points`` and the errors are of the full surface
+    (``bezier_batch.surface``), and the ``depth`` channel is the displacement's z.
     """
 
     ids: list[str]
@@ -58,7 +62,7 @@ class FitResult:
         """Dense maps: channel -> (F, H, W) for depth and mask, (F, H, W, 3) for the others."""
         grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
         channels = parse_channels(channels)
-        stacked = self.backend.evaluate(self.nets, grid, channels)
+        stacked = surface.evaluate(self.backend, self.nets, grid, channels)
         return split_channels(stacked, channels)
 
     def evaluate_points(self, uv: np.ndarray) -> np.ndarray:
@@ -66,7 +70,7 @@ class FitResult:
         uv = np.asarray(uv, np.float64)
         if uv.shape[-1] != 2 or not (np.isfinite(uv).all() and uv.min() >= 0 and uv.max() <= 1):
             raise ValueError("uv must be an (N, 2) or (F, N, 2) array of finite values in [0, 1]")
-        return self.backend.evaluate_points(self.nets, uv)
+        return surface.evaluate_points(self.backend, self.nets, uv)
 
     def metrics(self, face: int) -> dict:
         """JSON-ready metrics of one face, with the normalisation that its units follow."""
@@ -88,6 +92,8 @@ class FitResult:
             "min_patch_landmarks": self.nets.counts.min(axis=1),
             "max_patch_cond": self.nets.cond.max(axis=1),
         }
+        if self.nets.alignment is not None:
+            columns["alignment"] = self.nets.alignment.reshape(len(self), 16)
         columns = {name: np.asarray(values).tolist() for name, values in columns.items()}
         return {**columns, "normalise": [self.config.normalise] * len(self)}
 
@@ -158,8 +164,10 @@ def fit_checked(
     uv = params.parameterise(points, config, uv)
     if weights is not None:
         weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
-    nets = replace(engine.fit(uv, points, config, weights), outline=params.outline(uv))
-    squared = engine.evaluate_points(nets, uv) - points
+    targets, alignment = surface.align(points, config, weights)
+    nets = engine.fit(uv, targets, config, weights)
+    nets = replace(nets, outline=params.outline(uv), alignment=alignment)
+    squared = surface.evaluate_points(engine, nets, uv) - points
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
     errors = np.sqrt(squared[..., 0] + squared[..., 1] + squared[..., 2])
     return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors)

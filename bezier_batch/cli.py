@@ -127,6 +127,22 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "displacement map from MediaPipe's canonical UVs",
     )
     method.add_argument(
+        "--base",
+        choices=("canonical", "none"),
+        default=None,
+        help="canonical: fit the displacement from MediaPipe's canonical face, similarity-aligned "
+        "to each face (default with --param canonical; the map is then that displacement, the "
+        "alignment goes into the manifest); none: fit the landmarks themselves (default with "
+        "--param bbox)",
+    )
+    method.add_argument(
+        "--fit",
+        choices=("patch", "coupled"),
+        default=defaults.fit,
+        help="patch: each patch fitted alone (default, the paper); coupled: all patches of a "
+        "face in one least-squares system whose penalty makes overlapping patches agree",
+    )
+    method.add_argument(
         "--normalise",
         choices=NORMALISES,
         default=defaults.normalise,
@@ -374,6 +390,8 @@ def _fit(args: argparse.Namespace) -> int:
         smoothness=args.smoothness,
         param=args.param,
         normalise=args.normalise,
+        base=args.base or "auto",
+        fit=args.fit,
     )
     outputs = (
         ()

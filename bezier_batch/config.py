@@ -16,10 +16,14 @@ import numpy as np
 Blend = Literal["smooth", "gaussian"]
 Param = Literal["bbox", "canonical", "given"]
 Normalise = Literal["none", "bbox", "interocular"]
+Base = Literal["canonical", "none"]
+Fit = Literal["patch", "coupled"]
 
 BLENDS = ("smooth", "gaussian")
 PARAMS = ("bbox", "canonical", "given")
 NORMALISES = ("none", "bbox", "interocular")
+BASES = ("canonical", "none")
+FITS = ("patch", "coupled")
 MAX_DEGREE = 8
 
 #: channel name -> number of components, in the order maps are stacked.
@@ -94,6 +98,12 @@ class FitConfig:
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
       x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
+    - ``base``: ``canonical`` fits the displacement from MediaPipe's canonical face, similarity-
+      aligned to each face (``bezier_batch.surface``; ``param="canonical"`` only, its default),
+      or ``none`` (the landmarks themselves; the default of the other parameterisations).
+    - ``fit``: ``patch`` (each patch fitted alone, the paper) or ``coupled`` (all patches of a
+      face in one least-squares system of the blended surface, with a penalty that makes
+      neighbouring patches agree where their windows overlap; ``bezier_batch.coupled``).
     """
 
     patches: tuple[int, int] = (4, 4)
@@ -105,6 +115,8 @@ class FitConfig:
     smoothness: float = 1e-4
     param: Param = "bbox"
     normalise: Normalise = "none"
+    base: Base | Literal["auto"] = "auto"
+    fit: Fit = "patch"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))
@@ -113,11 +125,25 @@ class FitConfig:
         PatchLayout(*self.patches, self.overlap)  # validates patches and overlap
         if not all(1 <= d <= MAX_DEGREE for d in self.degree):
             raise ConfigError(f"degree must be 1..{MAX_DEGREE} per direction, got {self.degree}")
-        for name, allowed in (("blend", BLENDS), ("param", PARAMS), ("normalise", NORMALISES)):
+        if self.base == "auto":
+            object.__setattr__(self, "base", "canonical" if self.param == "canonical" else "none")
+        choices = (
+            ("blend", BLENDS),
+            ("param", PARAMS),
+            ("normalise", NORMALISES),
+            ("base", BASES),
+            ("fit", FITS),
+        )
+        for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ConfigError(
                     f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
                 )
+        if self.base == "canonical" and self.param != "canonical":
+            raise ConfigError(
+                f"base='canonical' needs param='canonical' (got param={self.param!r}): the base is "
+                "the canonical face in its own UV; use base='none'"
+            )
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ConfigError(f"sigma must be > 0, got {self.sigma}")
         for name in ("ridge", "smoothness"):
@@ -133,8 +159,10 @@ class FitConfig:
 
     @classmethod
     def paper(cls, **overrides) -> FitConfig:
-        """The paper's construction as written: Gaussian blend, no smoothness, a tiny ridge."""
-        return cls(**{"blend": "gaussian", "smoothness": 0.0, "ridge": 1e-9, **overrides})
+        """The paper's construction as written: Gaussian blend, no smoothness, a tiny ridge, no
+        base, each patch fitted alone."""
+        paper = {"blend": "gaussian", "smoothness": 0.0, "ridge": 1e-9, "base": "none"}
+        return cls(**{**paper, "fit": "patch", **overrides})
 
     @property
     def layout(self) -> PatchLayout:

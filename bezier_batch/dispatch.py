@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import surface
 from ._version import __version__
 from .api import FitResult, fit_checked
 from .backends import Backend, get_backend, no_wait
@@ -561,13 +562,17 @@ class _Staging:
         """Start evaluating ``chunk``'s maps; returns the callable that waits for them and
         returns (the buffer whose first rows hold them, (F, H, W, C), channels)."""
         result = chunk.result
+        host = surface.needs_host(result.nets, channels)  # composed with the base on the host
         if not (self.asynchronous or self.shared):
-            maps = _Fresh(self.engine.evaluate(result.nets, grid, channels))
+            maps = _Fresh(surface.evaluate(self.engine, result.nets, grid, channels))
             return lambda: (maps, channels)
         buffer = self._take((grid.height, grid.width, channel_width(channels)))
         chunk.releases.append(functools.partial(self.free[buffer.array.shape[1:]].put, buffer))
         out = buffer.array[: len(result)]
-        if self.asynchronous:
+        if host:
+            out[...] = surface.evaluate(self.engine, result.nets, grid, channels)
+            wait = no_wait
+        elif self.asynchronous:
             wait = self.engine.evaluate_async(result.nets, grid, channels, out)
         else:
             out[...] = self.engine.evaluate(result.nets, grid, channels)
@@ -615,6 +620,15 @@ def exr_attributes(result: FitResult) -> dict:
         "software": f"bezier-batch {__version__}",
         "map": "depth" if result.config.param == "bbox" else "uv displacement",
         "units": "prepared landmark units (normalised image units / scale)",
+        **(
+            {
+                "frame": "displacement in the aligned frame: position = R (s base + "
+                "displacement) + t, metrics.alignment = [[s R, t], [0, 1]] (canonical cm -> "
+                "prepared frame, row-major)"
+            }
+            if result.nets.alignment is not None
+            else {}
+        ),
     }
 
 

@@ -35,7 +35,9 @@ class ControlNets:
 
     ``nets`` (F, K, p+1, q+1, 3); ``counts`` (F, K) landmarks inside each window; ``cond``
     (F, K) 2-norm condition number of each regularised normal matrix; ``outline`` (F or 1, B, 2)
-    the face region's polygon in (u, v), for the mask channel.
+    the face region's polygon in (u, v), for the mask channel; ``alignment`` (F, 4, 4) the
+    similarity from the canonical face onto each face when ``config.base == "canonical"``: the
+    nets then hold the displacement and ``bezier_batch.surface`` composes the surface.
     """
 
     config: FitConfig
@@ -43,6 +45,7 @@ class ControlNets:
     counts: np.ndarray
     cond: np.ndarray
     outline: np.ndarray | None = field(default=None)
+    alignment: np.ndarray | None = field(default=None)
 
     @property
     def faces(self) -> int:

@@ -1,0 +1,220 @@
+"""The full surface: MediaPipe's canonical face as a base, aligned to each face, plus the fitted
+displacement (``FitConfig.base = "canonical"``, the default of ``param="canonical"``).
+
+Frame. Each face gets a weighted similarity ``alignment`` M (4, 4) (Umeyama, weights = the
+fit's landmark weights) that maps the canonical model (cm, x right, y up, z toward the viewer)
+onto the prepared landmarks: X ~ s R C + t. The nets fit the displacement in the *aligned
+frame*: the face's own units (prepared landmark units, like every other map), turned into the
+canonical orientation and centred on t:
+
+    D_m = R^T (X_m - t) - s C_m                    (the fit's targets)
+    S(u) = R (s B(u) + D(u)) + t                    (the surface, prepared frame)
+
+with B(u) the canonical mesh's piecewise-linear interpolation in its UV triangles. So ``depth``
+is the displacement along the canonical face's depth axis (pose-free: the same pixel and the
+same direction on every face), ``position`` and ``normal`` are the full surface in the prepared
+frame, and nets + config + alignment reproduce every channel exactly. The fit is linear and acts
+on each coordinate alike, so fitting in the aligned frame gives the same surface as fitting
+X - (s R C + t) in the prepared frame.
+
+B outside the mesh (past the face oval) is continued along rays from the oval's centre: constant
+along each ray, so B stays continuous on all of [0, 1]^2. Base derivatives (for normals) are
+central differences of B at a fixed step ``STEP``: exact inside a triangle, the average of both
+sides within ``STEP`` of an edge, the same at any grid resolution.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from . import reference
+from .config import FitConfig, GridSpec
+from .params import canonical_face, outline_indices
+from .reference import ControlNets
+
+STEP = 1e-4  # uv step of the base's central differences
+
+
+def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None):
+    """Weighted similarity M (F, 4, 4) with target ~ M source: s R source + t.
+
+    source (L, 3); target (F, L, 3); weights (L,) or (F, L), default 1. Minimises
+    sum_m w_m |target_m - (s R source_m + t)|^2 (Umeyama 1991, reflections excluded).
+    """
+    faces = target.shape[0]
+    w = np.ones(target.shape[:2]) if weights is None else np.broadcast_to(weights, target.shape[:2])
+    w = w / w.sum(axis=1, keepdims=True)
+    mu_s = w @ source  # (F, 3)
+    mu_t = np.einsum("fl,fld->fd", w, target)
+    src = source[None] - mu_s[:, None]
+    dst = target - mu_t[:, None]
+    cov = np.einsum("fl,fli,flj->fij", w, dst, src)
+    u, d, vt = np.linalg.svd(cov)
+    sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
+    fix = np.ones((faces, 3))
+    fix[:, 2] = np.where(sign == 0, 1.0, sign)
+    rotation = (u * fix[:, None, :]) @ vt
+    variance = np.einsum("fl,fld,fld->f", w, src, src)
+    scale = (d * fix).sum(axis=1) / variance
+    out = np.zeros((faces, 4, 4))
+    out[:, :3, :3] = scale[:, None, None] * rotation
+    out[:, :3, 3] = mu_t - scale[:, None] * np.einsum("fij,fj->fi", rotation, mu_s)
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def decompose(alignment: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F, 4, 4) similarities -> scale (F,), rotation (F, 3, 3), translation (F, 3)."""
+    linear = alignment[:, :3, :3]
+    scale = np.cbrt(np.linalg.det(linear))
+    return scale, linear / scale[:, None, None], alignment[:, :3, 3]
+
+
+def canonical_points(count: int) -> np.ndarray:
+    """The canonical model's first ``count`` vertices (count, 3), cm."""
+    return canonical_face().xyz[:count]
+
+
+def displacement_targets(points: np.ndarray, alignment: np.ndarray) -> np.ndarray:
+    """D = R^T (X - t) - s C (F, L, 3): the fit's targets in the aligned frame."""
+    scale, rotation, shift = decompose(alignment)
+    local = np.einsum("fld,fdi->fli", points - shift[:, None], rotation)  # R^T (X - t)
+    return local - scale[:, None, None] * canonical_points(points.shape[1])
+
+
+def compose(alignment: np.ndarray, base: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+    """S = R (s B + D) + t (F, N, 3) from base (N, 3) and displacement (F, N, 3)."""
+    scale, rotation, shift = decompose(alignment)
+    aligned = scale[:, None, None] * base + displacement
+    return np.einsum("fij,fnj->fni", rotation, aligned) + shift[:, None]
+
+
+@lru_cache(maxsize=1)
+def _mesh():
+    """The canonical UV mesh's triangle finder, vertices (468, 3) and the oval's ray table."""
+    from matplotlib.tri import Triangulation
+
+    face = canonical_face()
+    finder = Triangulation(face.uv[:, 0], face.uv[:, 1], face.triangles).get_trifinder()
+    oval = outline_indices()
+    centre = face.uv[oval].mean(axis=0)
+    angle = np.arctan2(*(face.uv[oval] - centre).T[::-1])
+    turns = np.sign(np.diff(np.unwrap(np.append(angle, angle[0]))))
+    if not (np.all(turns > 0) or np.all(turns < 0)):
+        raise AssertionError("the canonical face oval is not star-shaped about its centre")
+    order = np.argsort(angle)
+    return finder, face, oval[order], centre, angle[order]
+
+
+def base_points(uv: np.ndarray) -> np.ndarray:
+    """B(u) (..., 3): the canonical mesh at (..., 2) uv, linear in each UV triangle, continued
+    past the face oval along rays from its centre."""
+    finder, face, oval, centre, angles = _mesh()
+    flat = np.asarray(uv, np.float64).reshape(-1, 2)
+    out = np.empty((flat.shape[0], 3))
+    tri = finder(flat[:, 0], flat[:, 1])
+    inside = tri >= 0
+    corners = face.triangles[tri[inside]]  # (N, 3)
+    a, b, c = (face.uv[corners[:, i]] for i in range(3))
+    p = flat[inside]
+    det = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    lb = ((p - a)[:, 0] * (c - a)[:, 1] - (p - a)[:, 1] * (c - a)[:, 0]) / det
+    lc = ((b - a)[:, 0] * (p - a)[:, 1] - (b - a)[:, 1] * (p - a)[:, 0]) / det
+    xyz = face.xyz[corners]
+    out[inside] = (1 - lb - lc)[:, None] * xyz[:, 0] + lb[:, None] * xyz[:, 1]
+    out[inside] += lc[:, None] * xyz[:, 2]
+    if not inside.all():
+        ray = flat[~inside] - centre
+        theta = np.arctan2(ray[:, 1], ray[:, 0])
+        first = (np.searchsorted(angles, theta) - 1) % len(oval)  # edge first -> first + 1
+        p0, p1 = face.uv[oval[first]], face.uv[oval[(first + 1) % len(oval)]]
+        # the ray centre + r * ray meets p0 + f (p1 - p0): solve for f
+        e, g = p1 - p0, p0 - centre
+        cross = ray[:, 0] * e[:, 1] - ray[:, 1] * e[:, 0]
+        f = np.clip((g[:, 0] * ray[:, 1] - g[:, 1] * ray[:, 0]) / cross, 0.0, 1.0)
+        x0, x1 = face.xyz[oval[first]], face.xyz[oval[(first + 1) % len(oval)]]
+        out[~inside] = x0 + f[:, None] * (x1 - x0)
+    return out.reshape(np.shape(uv)[:-1] + (3,))
+
+
+def base_derivatives(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B_u, B_v), each (..., 3): central differences of ``base_points`` at step ``STEP``."""
+    du, dv = np.array([STEP, 0.0]), np.array([0.0, STEP])
+    b_u = (base_points(uv + du) - base_points(uv - du)) / (2 * STEP)
+    b_v = (base_points(uv + dv) - base_points(uv - dv)) / (2 * STEP)
+    return b_u, b_v
+
+
+def grid_points(grid: GridSpec) -> np.ndarray:
+    """(H, W, 2) uv of the grid's pixel centres."""
+    u, v = grid.axes()
+    return np.stack(np.broadcast_arrays(u[None, :], v[:, None]), axis=-1)
+
+
+@lru_cache(maxsize=8)
+def base_grid(grid: GridSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, B_u, B_v) on the grid, each (H, W, 3), read-only; computed once per grid."""
+    uv = grid_points(grid)
+    arrays = (base_points(uv), *base_derivatives(uv))
+    for array in arrays:
+        array.setflags(write=False)
+    return arrays
+
+
+def align(points: np.ndarray, config: FitConfig, weights: np.ndarray | None):
+    """(targets (F, L, 3), alignment (F, 4, 4) or None): what the backend fits, per base."""
+    if config.base == "none":
+        return points, None
+    alignment = umeyama(canonical_points(points.shape[1]), points, weights)
+    return displacement_targets(points, alignment), alignment
+
+
+def evaluate_points(engine, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
+    """The full surface (F, N, 3) at (N, 2) or (F, N, 2) uv: the backend's displacement plus
+    the aligned base (the backend's surface alone when there is no base)."""
+    displacement = engine.evaluate_points(nets, uv)
+    if nets.alignment is None:
+        return displacement
+    return compose(nets.alignment, base_points(uv), displacement)
+
+
+def needs_host(nets: ControlNets, channels: tuple[str, ...]) -> bool:
+    """Whether ``channels`` need ``evaluate`` (host composition) rather than the backend's maps
+    as they are: position and normal of a surface with a base (depth and mask need nothing)."""
+    return nets.alignment is not None and bool({"position", "normal"} & set(channels))
+
+
+def evaluate(engine, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
+    """Maps (F, H, W, C) of the full surface, channels stacked as ``reference.evaluate``.
+
+    The backend evaluates the displacement; with a base, position adds the aligned base, and
+    normal comes from the derivatives of displacement (NumPy reference, host) and base.
+    """
+    if not needs_host(nets, channels):
+        return engine.evaluate(nets, grid, channels)
+    scale, rotation, _ = decompose(nets.alignment)
+    device = tuple(c for c in channels if c != "normal")
+    maps = dict(zip(device, _split(engine.evaluate(nets, grid, device), device), strict=True))
+    base, base_u, base_v = base_grid(grid)
+    if "position" in maps:
+        maps["position"] = compose(
+            nets.alignment, base.reshape(-1, 3), maps["position"].reshape(nets.faces, -1, 3)
+        ).reshape(maps["position"].shape)
+    if "normal" in channels:
+        uv = grid_points(grid).reshape(-1, 2)
+        _, (d_u, d_v) = reference.evaluate_points(nets, uv, derivatives=True)
+        s = scale[:, None, None]
+        tangent_u = s * base_u.reshape(-1, 3) + d_u
+        tangent_v = s * base_v.reshape(-1, 3) + d_v
+        normal = np.einsum("fij,fnj->fni", rotation, reference.unit_normals(tangent_u, tangent_v))
+        maps["normal"] = normal.reshape(nets.faces, *grid.shape, 3)
+    dtype = np.result_type(*(maps[c].dtype for c in device)) if device else np.float64
+    return np.concatenate([maps[c].astype(dtype, copy=False) for c in channels], axis=-1)
+
+
+def _split(stacked: np.ndarray, channels: tuple[str, ...]) -> list[np.ndarray]:
+    """(F, H, W, C) -> one (F, H, W, width) array per channel."""
+    widths = np.cumsum([reference.channel_width((c,)) for c in channels])[:-1]
+    return np.split(stacked, widths, axis=-1)

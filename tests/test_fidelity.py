@@ -1,0 +1,130 @@
+"""Beyond the paper: the canonical base and its alignment (bezier_batch.surface), the coupled
+fit, automatic smoothing, uncertainty; each new mode on every backend against the reference."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import bezier_batch as bb
+from bezier_batch import params, surface
+from bezier_batch.synth import _rotations
+
+CANONICAL = bb.FitConfig(param="canonical")
+
+
+def similarity(angles, scale: float, shift) -> np.ndarray:
+    """(4, 4) similarity: scale * rotation(angles), then shift."""
+    out = np.eye(4)
+    out[:3, :3] = scale * _rotations(np.asarray(angles, float)[None])[0]
+    out[:3, 3] = shift
+    return out
+
+
+def test_canonical_face_has_zero_displacement():
+    result = bb.fit(bb.sample_faces()["canonical"], CANONICAL)
+    assert result.config.base == "canonical"
+    assert np.abs(result.nets.nets).max() < 1e-12
+    assert result.rmse[0] < 1e-12 * result.extent[0]
+    maps = result.evaluate(32, "depth")
+    assert np.abs(maps["depth"]).max() < 1e-12
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    angles=st.tuples(*[st.floats(-0.4, 0.4)] * 3),
+    scale=st.floats(0.02, 0.2),
+    shift=st.tuples(*[st.floats(-0.1, 0.1)] * 3),
+)
+def test_similarity_of_the_canonical_face_is_recovered(angles, scale, shift):
+    """Points = M C (in the prepared frame): the alignment is M and the displacement is 0."""
+    transform = similarity(angles, scale, shift)
+    xyz = params.canonical_face().xyz
+    points = (xyz @ transform[:3, :3].T + transform[:3, 3])[None]
+    found = surface.umeyama(xyz, points)
+    np.testing.assert_allclose(found[0], transform, atol=1e-12)
+    targets = surface.displacement_targets(points, found)
+    assert np.abs(targets).max() < 1e-12 * scale * 20
+
+
+def test_similarity_transformed_face_through_fit():
+    """Landmarks in image coordinates that are a similarity of the canonical face: fit recovers
+    the transform (up to the preparation's flip and centring) and a zero displacement."""
+    transform = similarity((0.1, -0.2, 0.15), 0.03, (0.0, 0.0, 0.0))
+    xyz = params.canonical_face().xyz
+    prepared = xyz @ transform[:3, :3].T
+    landmarks = prepared * np.array([1.0, -1.0, -1.0]) + np.array([0.5, 0.5, 0.0])
+    result = bb.fit(landmarks, CANONICAL)
+    expected = transform.copy()
+    expected[:3, 3] = -(xyz.mean(axis=0) @ transform[:3, :3].T)  # centred on the centroid
+    np.testing.assert_allclose(result.nets.alignment[0], expected, atol=1e-12)
+    assert np.abs(result.nets.nets).max() < 1e-12
+    assert result.rmse[0] < 1e-12
+    np.testing.assert_allclose(result.metrics(0)["alignment"], expected.ravel(), atol=1e-12)
+
+
+def test_alignment_ignores_held_out_landmarks(real_face):
+    """Weight 0 landmarks never inform the alignment: moving them changes nothing."""
+    weights = np.ones(468)
+    weights[100:200] = 0.0
+    moved = real_face.copy()
+    moved[100:200] += 0.05
+    a = bb.fit(real_face, CANONICAL, weights=weights)
+    b = bb.fit(moved, CANONICAL, weights=weights)
+    # the centroid moves with the landmarks; the alignment is the same in image coordinates
+    shift = b.centroid - a.centroid
+    np.testing.assert_allclose(a.nets.alignment[0, :3, :3], b.nets.alignment[0, :3, :3])
+    np.testing.assert_allclose(
+        a.nets.alignment[0, :3, 3] - shift[0], b.nets.alignment[0, :3, 3], atol=1e-12
+    )
+    np.testing.assert_allclose(a.nets.nets, b.nets.nets, atol=1e-12)
+
+
+def test_base_interpolates_the_mesh_and_is_continuous():
+    face = params.canonical_face()
+    np.testing.assert_allclose(surface.base_points(face.uv), face.xyz, atol=1e-9)
+    # a fine line across the whole domain, through the mesh and out past the oval: no jumps
+    t = np.linspace(0.0, 1.0, 20001)
+    line = np.stack([t, 0.3 + 0.4 * t], axis=-1)
+    steps = np.linalg.norm(np.diff(surface.base_points(line), axis=0), axis=-1)
+    assert steps.max() < 200 * np.median(steps[steps > 0]) and steps.max() < 0.05
+
+
+def test_full_surface_channels_are_the_composition(real_face):
+    """position = R (s B + D) + t and depth = D_z, reproduced from nets + alignment alone."""
+    result = bb.fit(real_face, CANONICAL)
+    grid = bb.GridSpec(24, 20)
+    maps = result.evaluate(grid, "depth,position,normal,mask")
+    uv = surface.grid_points(grid).reshape(-1, 2)
+    displacement = bb.reference.evaluate_points(result.nets, uv)
+    expected = surface.compose(result.nets.alignment, surface.base_points(uv), displacement)
+    np.testing.assert_allclose(maps["position"].reshape(1, -1, 3), expected, atol=1e-12)
+    np.testing.assert_allclose(maps["depth"].reshape(1, -1), displacement[..., 2], atol=1e-12)
+    np.testing.assert_allclose(result.evaluate_points(uv), expected, atol=1e-12)
+    # normals: unit, pointing out of the face
+    normal = maps["normal"][0]
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=-1), 1.0, atol=1e-12)
+    assert np.median(normal[maps["mask"][0] > 0, 2]) > 0.5  # the face looks at the viewer
+
+
+def assert_close_maps(got: dict, want: dict, tolerance: float) -> None:
+    for name, array in want.items():
+        scale = max(np.abs(array).max(), 1e-12)
+        assert np.abs(got[name] - array).max() <= tolerance * scale, name
+
+
+def faces_like(real_face, rng, count: int = 3) -> np.ndarray:
+    """``count`` faces: the astronaut, jittered by 1e-3 (image units)."""
+    return real_face + rng.normal(0.0, 1e-3, (count, *real_face.shape))
+
+
+def test_base_mode_matches_the_reference(backend, real_face, rng):
+    faces = faces_like(real_face, rng)
+    weights = (rng.random((3, 468)) > 0.2).astype(float)
+    want = bb.fit(faces, CANONICAL, weights=weights)
+    got = bb.fit(faces, CANONICAL, weights=weights, backend=backend)
+    np.testing.assert_allclose(got.nets.alignment, want.nets.alignment)
+    np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
+    channels = "depth,position,normal,mask"
+    assert_close_maps(got.evaluate(40, channels), want.evaluate(40, channels), 2e-4)
