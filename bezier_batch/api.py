@@ -8,7 +8,7 @@ from functools import cached_property
 
 import numpy as np
 
-from . import params, surface
+from . import params, surface, systems
 from .backends import Backend, get_backend
 from .config import CHANNELS, FitConfig, GridSpec, parse_channels
 from .params import FaceError
@@ -39,6 +39,7 @@ class FitResult:
     centroid: np.ndarray
     scale: np.ndarray
     errors: np.ndarray
+    weights: np.ndarray | None = None
 
     @cached_property
     def rmse(self) -> np.ndarray:
@@ -59,10 +60,11 @@ class FitResult:
     def evaluate(
         self, grid: GridSpec | int = 256, channels: str | Sequence[str] = ("depth", "mask")
     ) -> dict[str, np.ndarray]:
-        """Dense maps: channel -> (F, H, W) for depth and mask, (F, H, W, 3) for the others."""
+        """Dense maps: channel -> (F, H, W) for depth, mask and uncertainty, (F, H, W, 3) for
+        position and normal."""
         grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
         channels = parse_channels(channels)
-        stacked = surface.evaluate(self.backend, self.nets, grid, channels)
+        stacked = surface.evaluate(self.backend, self.nets, grid, channels, self.uncertainty_points)
         return split_channels(stacked, channels)
 
     def evaluate_points(self, uv: np.ndarray) -> np.ndarray:
@@ -71,6 +73,35 @@ class FitResult:
         if uv.shape[-1] != 2 or not (np.isfinite(uv).all() and uv.min() >= 0 and uv.max() <= 1):
             raise ValueError("uv must be an (N, 2) or (F, N, 2) array of finite values in [0, 1]")
         return surface.evaluate_points(self.backend, self.nets, uv)
+
+    @cached_property
+    def smoothness(self) -> np.ndarray:
+        """(F,) the smoothness each face was fitted with (chosen by GCV for ``auto``)."""
+        if self.nets.smoothness is not None:
+            return self.nets.smoothness
+        return np.full(len(self), float(self.config.smoothness))
+
+    def uncertainty_points(self, uv: np.ndarray, predictive: bool = False) -> np.ndarray:
+        """(F, N) standard deviation of the depth channel at (N, 2) or (F, N, 2) uv, in its
+        units: sigma * sqrt(phi(u)^T A^-1 phi(u)), with A the fit's regularised normal matrix
+        and sigma^2 the depth residuals' variance (``bezier_batch.systems.uncertainty``).
+        ``predictive``: of a new landmark there, sigma * sqrt(1 + phi^T A^-1 phi)."""
+        uv = np.asarray(uv, np.float64)
+        weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
+        return systems.uncertainty(
+            self.uv, weights, self.config, self.smoothness, self._depth_rss, uv, predictive
+        )
+
+    @cached_property
+    def _depth_rss(self) -> np.ndarray:
+        """(F,) weighted sum of squared depth residuals (the displacement's z with a base)."""
+        residual = surface.evaluate_points(self.backend, self.nets, self.uv) - self.points
+        if self.nets.alignment is not None:  # into the aligned frame: R^T r
+            residual = np.einsum(
+                "fld,fdi->fli", residual, surface.decompose(self.nets.alignment)[1]
+            )
+        weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
+        return (residual[..., 2] ** 2 * weights).sum(axis=-1)
 
     def metrics(self, face: int) -> dict:
         """JSON-ready metrics of one face, with the normalisation that its units follow."""
@@ -94,6 +125,8 @@ class FitResult:
         }
         if self.nets.alignment is not None:
             columns["alignment"] = self.nets.alignment.reshape(len(self), 16)
+        if self.nets.smoothness is not None:
+            columns["smoothness"] = self.nets.smoothness
         columns = {name: np.asarray(values).tolist() for name, values in columns.items()}
         return {**columns, "normalise": [self.config.normalise] * len(self)}
 
@@ -165,12 +198,40 @@ def fit_checked(
     if weights is not None:
         weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
     targets, alignment = surface.align(points, config, weights)
-    nets = engine.fit(uv, targets, config, weights)
+    nets = fit_nets(engine, uv, targets, config, weights)
     nets = replace(nets, outline=params.outline(uv), alignment=alignment)
     squared = surface.evaluate_points(engine, nets, uv) - points
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
     errors = np.sqrt(squared[..., 0] + squared[..., 1] + squared[..., 2])
-    return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors)
+    return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors, weights)
+
+
+def fit_nets(
+    engine: Backend,
+    uv: np.ndarray,
+    points: np.ndarray,
+    config: FitConfig,
+    weights: np.ndarray | None,
+) -> ControlNets:
+    """``engine.fit``; with ``smoothness="auto"``, each face's smoothness is chosen by GCV
+    (``systems.choose_smoothness``, float64 on the host) and the engine fits the faces of each
+    chosen value together; ``nets.smoothness`` records the choice."""
+    if config.smoothness != "auto":
+        return engine.fit(uv, points, config, weights)
+    chosen = systems.choose_smoothness(uv, points, config, weights)
+    parts, order = [], []
+    for value in np.unique(chosen):
+        faces = np.flatnonzero(chosen == value)
+        part_uv = uv if uv.ndim == 2 else uv[faces]
+        part_w = weights if weights is None or weights.ndim == 1 else weights[faces]
+        parts.append(engine.fit(part_uv, points[faces], replace(config, smoothness=value), part_w))
+        order.append(faces)
+    inverse = np.argsort(np.concatenate(order))
+    nets, counts, cond = (
+        np.concatenate([getattr(part, name) for part in parts])[inverse]
+        for name in ("nets", "counts", "cond")
+    )
+    return ControlNets(config, nets, counts, cond, smoothness=chosen)
 
 
 def holdout_rmse(

@@ -83,6 +83,18 @@ def _pair(text: str, what: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+def _smoothness(text: str) -> float | str:
+    """'auto' or a number."""
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--smoothness must be a number or auto, got {text!r}"
+        ) from None
+
+
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     defaults = FitConfig()
     method = parser.add_argument_group("method")
@@ -157,10 +169,12 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     )
     method.add_argument(
         "--smoothness",
-        type=float,
+        type=_smoothness,
         default=defaults.smoothness,
-        metavar="X",
-        help=f"second-difference penalty on the control net (default {defaults.smoothness:g})",
+        metavar="X|auto",
+        help="second-difference penalty on the control net (default "
+        f"{defaults.smoothness:g}); auto: chosen per face by generalised cross-validation over "
+        "1e-6..1e-2 (the choice goes into the manifest as 'smoothness')",
     )
     out = parser.add_argument_group("outputs")
     out.add_argument(

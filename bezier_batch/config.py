@@ -27,7 +27,10 @@ FITS = ("patch", "coupled")
 MAX_DEGREE = 8
 
 #: channel name -> number of components, in the order maps are stacked.
-CHANNELS: dict[str, int] = {"depth": 1, "position": 3, "normal": 3, "mask": 1}
+CHANNELS: dict[str, int] = {"depth": 1, "position": 3, "normal": 3, "mask": 1, "uncertainty": 1}
+#: channels computed on the host from the fit (``bezier_batch.surface.evaluate``), not by
+#: backends: ``uncertainty``, the depth channel's standard deviation.
+HOST_CHANNELS = ("uncertainty",)
 
 
 class ConfigError(ValueError):
@@ -94,7 +97,8 @@ class FitConfig:
     - ``ridge``, ``smoothness``: regularisers of each patch's least squares, both multiplied by
       the expected number of landmarks in a window (L times the window's area), so one value
       works for any landmark density. ``ridge`` pulls control points toward the face's centroid,
-      ``smoothness`` penalises second differences of the control net along u and along v.
+      ``smoothness`` penalises second differences of the control net along u and along v;
+      ``"auto"`` picks it per face by generalised cross-validation (``bezier_batch.systems``).
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
       x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
@@ -112,7 +116,7 @@ class FitConfig:
     blend: Blend = "smooth"
     sigma: float = 0.25
     ridge: float = 1e-6
-    smoothness: float = 1e-4
+    smoothness: float | Literal["auto"] = 1e-4
     param: Param = "bbox"
     normalise: Normalise = "none"
     base: Base | Literal["auto"] = "auto"
@@ -148,6 +152,10 @@ class FitConfig:
             raise ConfigError(f"sigma must be > 0, got {self.sigma}")
         for name in ("ridge", "smoothness"):
             value = getattr(self, name)
+            if name == "smoothness" and value == "auto":
+                continue
+            if isinstance(value, str):
+                raise ConfigError(f"{name} must be a number{' or auto' * (name == 'smoothness')}")
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {value}")
             object.__setattr__(self, name, float(value))

@@ -564,13 +564,19 @@ class _Staging:
         result = chunk.result
         host = surface.needs_host(result.nets, channels)  # composed with the base on the host
         if not (self.asynchronous or self.shared):
-            maps = _Fresh(surface.evaluate(self.engine, result.nets, grid, channels))
+            maps = _Fresh(
+                surface.evaluate(
+                    self.engine, result.nets, grid, channels, result.uncertainty_points
+                )
+            )
             return lambda: (maps, channels)
         buffer = self._take((grid.height, grid.width, channel_width(channels)))
         chunk.releases.append(functools.partial(self.free[buffer.array.shape[1:]].put, buffer))
         out = buffer.array[: len(result)]
         if host:
-            out[...] = surface.evaluate(self.engine, result.nets, grid, channels)
+            out[...] = surface.evaluate(
+                self.engine, result.nets, grid, channels, result.uncertainty_points
+            )
             wait = no_wait
         elif self.asynchronous:
             wait = self.engine.evaluate_async(result.nets, grid, channels, out)

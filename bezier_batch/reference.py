@@ -37,7 +37,8 @@ class ControlNets:
     (F, K) 2-norm condition number of each regularised normal matrix; ``outline`` (F or 1, B, 2)
     the face region's polygon in (u, v), for the mask channel; ``alignment`` (F, 4, 4) the
     similarity from the canonical face onto each face when ``config.base == "canonical"``: the
-    nets then hold the displacement and ``bezier_batch.surface`` composes the surface.
+    nets then hold the displacement and ``bezier_batch.surface`` composes the surface;
+    ``smoothness`` (F,) each face's smoothness when ``config.smoothness == "auto"``.
     """
 
     config: FitConfig
@@ -46,6 +47,7 @@ class ControlNets:
     cond: np.ndarray
     outline: np.ndarray | None = field(default=None)
     alignment: np.ndarray | None = field(default=None)
+    smoothness: np.ndarray | None = field(default=None)
 
     @property
     def faces(self) -> int:
@@ -140,6 +142,8 @@ def fit(
     uv: (F, L, 2) per face or (L, 2) shared by all faces; points: (F, L, 3) prepared landmarks;
     weights: (F, L) or (L,) landmark weights (1 = use, 0 = leave out), default all 1.
     """
+    if config.fit != "patch":
+        raise ValueError("reference.fit is the per-patch fit: bezier_batch.systems.fit couples")
     faces, count = points.shape[:2]
     if weights is None:
         weights = np.ones(uv.shape[:-1])
@@ -235,6 +239,8 @@ def evaluate(nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np
     p, q = config.degree
     windows = config.layout.windows()
     u, v = grid.axes()
+    if "uncertainty" in channels:
+        raise ValueError("backends do not evaluate uncertainty: use FitResult.evaluate")
     need_derivatives = "normal" in channels
     need_surface = need_derivatives or "depth" in channels or "position" in channels
     # depth alone needs z only; position and normals need all three coordinates.

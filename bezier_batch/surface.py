@@ -25,12 +25,13 @@ sides within ``STEP`` of an edge, the same at any grid resolution.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
 
 from . import reference
-from .config import FitConfig, GridSpec
+from .config import HOST_CHANNELS, FitConfig, GridSpec
 from .params import canonical_face, outline_indices
 from .reference import ControlNets
 
@@ -181,22 +182,41 @@ def evaluate_points(engine, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
 
 
 def needs_host(nets: ControlNets, channels: tuple[str, ...]) -> bool:
-    """Whether ``channels`` need ``evaluate`` (host composition) rather than the backend's maps
-    as they are: position and normal of a surface with a base (depth and mask need nothing)."""
-    return nets.alignment is not None and bool({"position", "normal"} & set(channels))
+    """Whether ``channels`` need ``evaluate`` (host work) rather than the backend's maps as they
+    are: uncertainty, and position and normal of a surface with a base (depth and mask of a
+    surface with a base are the backend's: the displacement's z and the outline)."""
+    composed = nets.alignment is not None and bool({"position", "normal"} & set(channels))
+    return composed or "uncertainty" in channels
 
 
-def evaluate(engine, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
+def evaluate(
+    engine,
+    nets: ControlNets,
+    grid: GridSpec,
+    channels: tuple[str, ...],
+    uncertainty: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> np.ndarray:
     """Maps (F, H, W, C) of the full surface, channels stacked as ``reference.evaluate``.
 
     The backend evaluates the displacement; with a base, position adds the aligned base, and
     normal comes from the derivatives of displacement (NumPy reference, host) and base.
+    ``uncertainty``: (N, 2) uv -> (F, N) (``FitResult.uncertainty_points``), for that channel.
     """
     if not needs_host(nets, channels):
         return engine.evaluate(nets, grid, channels)
-    scale, rotation, _ = decompose(nets.alignment)
-    device = tuple(c for c in channels if c != "normal")
+    composed = nets.alignment is not None
+    device = tuple(
+        c for c in channels if c not in HOST_CHANNELS and (c != "normal" or not composed)
+    )
     maps = dict(zip(device, _split(engine.evaluate(nets, grid, device), device), strict=True))
+    if "uncertainty" in channels:
+        if uncertainty is None:
+            raise ValueError("the uncertainty channel needs the fit: use FitResult.evaluate")
+        sigma = uncertainty(grid_points(grid).reshape(-1, 2))
+        maps["uncertainty"] = sigma.reshape(nets.faces, *grid.shape, 1)
+    if not composed:
+        return _stack(maps, channels)
+    scale, rotation, _ = decompose(nets.alignment)
     base, base_u, base_v = base_grid(grid)
     if "position" in maps:
         maps["position"] = compose(
@@ -210,7 +230,15 @@ def evaluate(engine, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...
         tangent_v = s * base_v.reshape(-1, 3) + d_v
         normal = np.einsum("fij,fnj->fni", rotation, reference.unit_normals(tangent_u, tangent_v))
         maps["normal"] = normal.reshape(nets.faces, *grid.shape, 3)
-    dtype = np.result_type(*(maps[c].dtype for c in device)) if device else np.float64
+    return _stack(maps, channels)
+
+
+def _stack(maps: dict[str, np.ndarray], channels: tuple[str, ...]) -> np.ndarray:
+    """channel -> (F, H, W, width) maps -> (F, H, W, C) in ``channels``' order, in the
+    dtype of the backend's maps (float64 when the backend evaluated none)."""
+    dtype = np.result_type(*(maps[c].dtype for c in channels if c not in HOST_CHANNELS), np.float32)
+    if all(c in HOST_CHANNELS for c in channels):
+        dtype = np.float64
     return np.concatenate([maps[c].astype(dtype, copy=False) for c in channels], axis=-1)
 
 

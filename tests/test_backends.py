@@ -17,12 +17,13 @@ import pytest
 import bezier_batch as bb
 from bezier_batch import params
 from bezier_batch import reference as ref
+from bezier_batch.config import HOST_CHANNELS
 from bezier_batch.synth import synthetic_faces
 
 EVAL_TOL = 1e-5
 FIT_TOL = 1e-4
 NORMAL_TOL = 1e-4
-ALL = tuple(bb.CHANNELS)
+ALL = tuple(c for c in bb.CHANNELS if c not in HOST_CHANNELS)  # what backends evaluate
 
 # (param, degree, patches, blend): degrees 1..5 and patch grids 1..6 in both directions
 CASES = [

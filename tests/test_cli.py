@@ -123,7 +123,7 @@ def test_fit_options_reach_the_outputs(tmp_path, real_face):
     )
     assert code == 0
     channels, attributes = exr.read(out / "face.exr")
-    assert set(channels) == {"Z", "A", "P.X", "P.Y", "P.Z", "N.X", "N.Y", "N.Z"}
+    assert set(channels) == {"Z", "A", "P.X", "P.Y", "P.Z", "N.X", "N.Y", "N.Z", "uncertainty.Y"}
     assert channels["Z"].shape == (64, 48) and channels["Z"].dtype == np.float32
     assert attributes["config"]["patches"] == [3, 5] and attributes["config"]["degree"] == [2, 4]
     assert attributes["map"] == "uv displacement"

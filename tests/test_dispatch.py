@@ -153,7 +153,7 @@ def test_worker_names():
 
 def test_chunks_follow_the_memory_budget():
     options = OutputOptions(outputs=("exr",), grid=bb.GridSpec(512), channels="all")
-    per_face = 512 * 512 * 8 * 8
+    per_face = 512 * 512 * 9 * 8  # 9 channel components (with uncertainty), float64
     assert dispatch.faces_per_chunk(options, 256, 10 * per_face * 3, workers=1) == 10
     assert dispatch.faces_per_chunk(options, 256, 10 * per_face * 3, workers=2) == 5
     assert dispatch.faces_per_chunk(options, 4, 1 << 40, workers=1) == 4

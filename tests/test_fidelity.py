@@ -4,11 +4,12 @@ fit, automatic smoothing, uncertainty; each new mode on every backend against th
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import bezier_batch as bb
-from bezier_batch import params, surface
+from bezier_batch import params, surface, systems
 from bezier_batch.synth import _rotations
 
 CANONICAL = bb.FitConfig(param="canonical")
@@ -128,3 +129,126 @@ def test_base_mode_matches_the_reference(backend, real_face, rng):
     np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
     channels = "depth,position,normal,mask"
     assert_close_maps(got.evaluate(40, channels), want.evaluate(40, channels), 2e-4)
+
+
+def test_paper_mode_is_the_paper():
+    config = bb.FitConfig.paper(param="canonical")
+    assert (config.base, config.fit, config.smoothness, config.blend) == (
+        "none",
+        "patch",
+        0.0,
+        "gaussian",
+    )
+    with pytest.raises(bb.ConfigError, match="base='canonical' needs param='canonical'"):
+        bb.FitConfig(base="canonical")
+    with pytest.raises(bb.ConfigError, match="smoothness"):
+        bb.FitConfig(smoothness="often")
+
+
+def test_one_system_per_face_is_the_reference_fit_when_not_coupled(real_face):
+    """systems' block-diagonal system of fit='patch' is exactly the reference's patches."""
+    for param in ("bbox", "canonical"):
+        config = bb.FitConfig(param=param, base="none")
+        points, _, _ = params.prepare(real_face[None], "none")
+        uv = params.parameterise(points, config)
+        want = bb.reference.fit(uv, points, config)
+        got = systems.fit(uv, points, config)
+        np.testing.assert_allclose(got.nets, want.nets, atol=1e-12)
+
+
+def polynomial_case(rng, count: int, degree: tuple[int, int]):
+    """(uv (count, 2), points (count, 3), f) with f a random polynomial of degree (p, q)."""
+    p, q = degree
+    coefficients = rng.normal(size=(p + 1, q + 1, 3))
+
+    def f(uv):
+        powers_u = uv[..., 0, None] ** np.arange(p + 1)
+        powers_v = uv[..., 1, None] ** np.arange(q + 1)
+        return np.einsum("...i,...j,ijd->...d", powers_u, powers_v, coefficients)
+
+    uv = rng.random((count, 2))
+    return uv, f(uv), f
+
+
+def test_coupled_fit_reproduces_polynomials_across_patch_boundaries(backend, rng):
+    """150 landmarks for 5x5 bicubic patches: most windows hold fewer landmarks than control
+    points, so patches fitted alone cannot find the polynomial; the coupled fit, whose penalty
+    vanishes on a polynomial, reproduces it everywhere, across every patch boundary (up to the
+    ridge's pull, hence a tiny ridge)."""
+    uv, points, f = polynomial_case(rng, 150, (3, 3))
+    config = bb.FitConfig(patches=5, smoothness=0.0, ridge=1e-13, param="given", fit="coupled")
+    nets = backend.fit(uv, points[None], config)
+    t = np.linspace(0.0, 1.0, 41)
+    query = np.stack(np.meshgrid(t, t), axis=-1).reshape(-1, 2)  # 0.2-spaced patch borders
+    want = f(query)
+    scale = np.abs(want).max()
+    got = backend.evaluate_points(nets, query)[0]
+    assert np.abs(got - want).max() < 1e-4 * scale
+    alone = bb.reference.fit(uv, points[None], bb.FitConfig(**{**config.__dict__, "fit": "patch"}))
+    assert np.abs(bb.reference.evaluate_points(alone, query)[0] - want).max() > 1e-2 * scale
+
+
+def test_gcv_smooths_noisier_faces_more():
+    clean = bb.synthetic_faces(6, seed=5, noise=1e-4)
+    noisy = clean + np.random.default_rng(1).normal(0.0, 4e-3, clean.shape)
+    for config in (
+        bb.FitConfig(param="canonical", smoothness="auto"),
+        bb.FitConfig(param="canonical", smoothness="auto", fit="coupled"),
+    ):
+        low = bb.fit(clean, config).smoothness
+        high = bb.fit(noisy, config).smoothness
+        assert set(low) | set(high) <= set(systems.LAMBDAS)
+        assert np.all(high >= low) and np.mean(np.log(high)) > np.mean(np.log(low)) + 1.0
+
+
+def test_chosen_smoothness_is_recorded_and_reproduces_the_fit(real_face):
+    config = bb.FitConfig(param="canonical", smoothness="auto", fit="coupled")
+    result = bb.fit(real_face, config)
+    chosen = result.smoothness[0]
+    assert result.metrics(0)["smoothness"] == chosen
+    fixed = bb.fit(real_face, bb.FitConfig(param="canonical", smoothness=chosen, fit="coupled"))
+    np.testing.assert_allclose(result.nets.nets, fixed.nets.nets, atol=1e-12)
+
+
+def test_uncertainty_grows_in_a_hole(real_face):
+    """The 82 landmarks within 0.1 (uv) of the face's centre left out: the surface's standard
+    deviation there doubles, and exceeds the rest of the face's."""
+    uv = params.canonical_face().uv
+    hole = np.linalg.norm(uv - np.array([0.5, 0.5]), axis=1) < 0.1
+    for fit in ("patch", "coupled"):
+        config = bb.FitConfig(param="canonical", fit=fit)
+        full = bb.fit(real_face, config).uncertainty_points(uv)[0]
+        holed = bb.fit(real_face, config, weights=(~hole).astype(float)).uncertainty_points(uv)[0]
+        assert np.median(holed[hole]) > 2 * np.median(full[hole])
+        assert np.median(holed[hole]) > 1.4 * np.median(holed[~hole])
+        assert np.all(holed > 0)
+
+
+def test_uncertainty_map_is_the_points_on_the_grid(real_face):
+    result = bb.fit(real_face, bb.FitConfig(param="canonical", smoothness="auto"))
+    grid = bb.GridSpec(12, 10)
+    maps = result.evaluate(grid, "uncertainty,depth")
+    expected = result.uncertainty_points(surface.grid_points(grid).reshape(-1, 2))
+    np.testing.assert_allclose(maps["uncertainty"].reshape(1, -1), expected)
+    with pytest.raises(ValueError, match="uncertainty"):
+        bb.reference.evaluate(result.nets, grid, ("uncertainty",))
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        bb.FitConfig(param="canonical", fit="coupled", smoothness="auto"),
+        bb.FitConfig(fit="coupled", smoothness="auto"),
+        bb.FitConfig(smoothness="auto", patches=(3, 5), degree=(2, 4)),
+    ],
+    ids=["canonical-coupled-auto", "bbox-coupled-auto", "bbox-patch-auto"],
+)
+def test_new_modes_match_the_reference(backend, real_face, rng, config):
+    faces = faces_like(real_face, rng, 2)
+    weights = (rng.random((2, 468)) > 0.1).astype(float)
+    want = bb.fit(faces, config, weights=weights)
+    got = bb.fit(faces, config, weights=weights, backend=backend)
+    np.testing.assert_array_equal(got.smoothness, want.smoothness)
+    np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
+    channels = "depth,position,normal,mask,uncertainty"
+    assert_close_maps(got.evaluate(24, channels), want.evaluate(24, channels), 2e-4)

@@ -19,11 +19,12 @@ import pytest
 import bezier_batch as bb
 from bezier_batch import reference
 from bezier_batch.backends import opencl_backend as ob
+from bezier_batch.config import HOST_CHANNELS
 from bezier_batch.synth import synthetic_faces
 
 EVAL_TOL = 1e-5
 FIT_TOL = 1e-4
-ALL = tuple(bb.CHANNELS)
+ALL = tuple(c for c in bb.CHANNELS if c not in HOST_CHANNELS)  # what backends evaluate
 
 
 def unavailable(exc: Exception):

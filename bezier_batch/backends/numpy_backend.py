@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import reference
+from .. import reference, systems
 from ..config import FitConfig, GridSpec
 from ..reference import ControlNets
 from . import BackendUnavailable
@@ -26,6 +26,8 @@ class NumpyBackend:
         config: FitConfig,
         weights: np.ndarray | None = None,
     ) -> ControlNets:
+        if config.fit == "coupled":
+            return systems.fit(uv, points, config, weights)
         return reference.fit(uv, points, config, weights)
 
     def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import reference
+from .. import reference, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import kernel_dir
 from ..reference import ControlNets
@@ -271,6 +271,8 @@ class OpenCLBackend:
         weights: np.ndarray | None = None,
     ) -> ControlNets:
         """Control nets (F, K, p+1, q+1, 3) of (F, L, 3) points at (F, L, 2) or (L, 2) uv."""
+        if config.fit == "coupled":  # one float64 system per face, solved on the host
+            return systems.fit(uv, points, config, weights)
         uv, points = np.asarray(uv, np.float64), np.asarray(points, np.float64)
         weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
         faces, k = points.shape[0], config.layout.count

@@ -25,7 +25,7 @@ from functools import cache
 
 import numpy as np
 
-from .. import reference
+from .. import reference, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..reference import ControlNets
@@ -236,6 +236,8 @@ class WarpBackend:
         config: FitConfig,
         weights: np.ndarray | None = None,
     ) -> ControlNets:
+        if config.fit == "coupled":  # one float64 system per face, solved on the host
+            return systems.fit(uv, points, config, weights)
         faces, count = points.shape[:2]
         if weights is None:
             weights = np.ones(uv.shape[:-1])

@@ -4,9 +4,11 @@ Layouts (docs/outputs.md says which tool reads which):
 
 - ``texture`` (default): the map in ``Y`` and the mask in ``A``; Blender loads it as a greyscale
   float texture (a displacement map); position and normal maps go to separate RGB(A) files
-  ``<stem>_position.exr`` and ``<stem>_normal.exr``.
+  ``<stem>_position.exr`` and ``<stem>_normal.exr``, the uncertainty (the depth's standard
+  deviation) to ``<stem>_uncertainty.exr`` (``Y``, ``A``).
 - ``compositing``: one single-part file with depth in ``Z`` (what Nuke and OpenImageIO's
-  conventions look for), the mask in ``A`` and layered ``P.X P.Y P.Z``, ``N.X N.Y N.Z``.
+  conventions look for), the mask in ``A`` and layered ``P.X P.Y P.Z``, ``N.X N.Y N.Z``,
+  ``uncertainty.Y``.
 - ``multilayer``: one multi-part file, one part per map named after it (``depth``, ``mask``,
   ``normal``, ``position``) with channels ``depth.Z``, ``mask.A``, ``normal.X`` ...; Blender
   loads it as a multilayer image with one pass per map, OpenImageIO as one subimage per map.
@@ -55,18 +57,21 @@ CHANNEL_NAMES = {
         "mask": ("A",),
         "position": ("R", "G", "B"),
         "normal": ("R", "G", "B"),
+        "uncertainty": ("Y",),
     },
     "compositing": {
         "depth": ("Z",),
         "mask": ("A",),
         "position": ("P.X", "P.Y", "P.Z"),
         "normal": ("N.X", "N.Y", "N.Z"),
+        "uncertainty": ("uncertainty.Y",),
     },
     "multilayer": {
         "depth": ("depth.Z",),
         "mask": ("mask.A",),
         "position": ("position.X", "position.Y", "position.Z"),
         "normal": ("normal.X", "normal.Y", "normal.Z"),
+        "uncertainty": ("uncertainty.Y",),
     },
 }
 
@@ -82,7 +87,7 @@ def layout_files(stem: str, channels: tuple[str, ...], layout: str) -> dict[str,
     scalars = tuple(c for c in channels if c in ("depth", "mask"))
     if "depth" in scalars or not any(c in channels for c in VECTORS):
         files[f"{stem}.exr"] = scalars
-    for name in VECTORS:
+    for name in (*VECTORS, "uncertainty"):
         if name in channels:
             files[f"{stem}_{name}.exr"] = (name,) + (("mask",) if "mask" in channels else ())
     return files

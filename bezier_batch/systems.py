@@ -1,0 +1,281 @@
+"""A face's fit as one least-squares system (NumPy float64, host): the coupled fit, smoothing
+chosen by generalised cross-validation, and the surface's predictive uncertainty.
+
+Unknowns: all control points of a face, P (K C, 3), c = k C + i (q + 1) + j. With the blended
+basis phi(u) (K C,) (patch k's tensor basis times its normalised blend weight, so that
+S(u) = phi(u)^T P) and the data basis psi:
+
+- ``fit="patch"`` (the reference's per-patch fit): psi_k(u) = b_k(u) inside patch k's window,
+  and only the diagonal (patch) blocks of psi^T W psi are kept: K separate systems.
+- ``fit="coupled"``: psi = phi, so the blended surface itself is fitted to the landmarks, and a
+  coupling penalty COUPLING * integral over each pair of overlapping windows (inside [0, 1]^2) of
+  |S_k - S_j|^2 makes neighbouring patches agree: sparse patches borrow strength from their
+  neighbours. One SPD system per face whose sparsity pattern (patch k couples with the patches
+  whose windows meet its own) is fixed by the layout.
+
+Both minimise sum_m w_m |psi_m^T P - X_m|^2 + n P^T R(lambda) P, with n = sum_m w_m and
+R(lambda) = blockdiag(area_k (ridge I + lambda D2^T D2)) (+ COUPLING R_C), which is the
+reference's per-patch penalty n_k = n area_k (ridge |P_k|^2 + lambda |D2 P_k|^2). The system
+matrix A = psi^T W psi + n R gives the hat matrix's trace tr(A^-1 psi^T W phi) for GCV and the
+posterior variance phi(u)^T A^-1 phi(u) for the uncertainty.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+
+import numpy as np
+
+from . import reference
+from .config import FitConfig, PatchLayout
+from .reference import ControlNets
+
+COUPLING = 0.01  # weight of the overlap-agreement penalty (tuned on held-out error, bench/)
+LAMBDAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)  # the smoothness grid of ``smoothness="auto"``
+FACE_CHUNK = 16  # faces per vectorised step: bounds memory at (chunk, K C, K C)
+
+
+def designs(uv: np.ndarray, config: FitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(phi, psi, inside), each (..., L, K C) (inside (..., K, L) bool) at (..., L, 2) uv."""
+    windows = config.layout.windows()
+    p, q = config.degree
+    s, t = reference.local(uv, windows)  # (..., K, L)
+    inside = (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    basis = reference.tensor_basis(s, t, p, q)  # (..., K, L, C)
+    blend = reference.blend_factor(s, config)[0] * reference.blend_factor(t, config)[0]
+    blend = blend / blend.sum(axis=-2, keepdims=True)
+
+    def stack(weight):  # (..., K, L) weight -> (..., L, K C)
+        out = np.moveaxis(weight[..., None] * basis, -3, -2)
+        return out.reshape(out.shape[:-2] + (-1,))
+
+    phi = stack(blend)
+    psi = phi if config.fit == "coupled" else stack(inside.astype(np.float64))
+    return phi, psi, inside
+
+
+@lru_cache(maxsize=32)
+def _penalties(layout: PatchLayout, degree: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    """(ridge part, smoothness part, coupling part), each (K C, K C), per unit of n."""
+    windows = layout.windows()
+    p, q = degree
+    area = (windows[:, 1] - windows[:, 0]) * (windows[:, 3] - windows[:, 2])
+    c = (p + 1) * (q + 1)
+    ridge = np.kron(np.diag(area), np.eye(c))
+    smooth = np.kron(np.diag(area), reference.smoothness_matrix(p, q))
+    coupling = np.zeros_like(ridge)
+    k = layout.count
+    for a in range(k):
+        for b in range(a + 1, k):
+            gu = _overlap_grams(windows[a, :2], windows[b, :2], p)
+            gv = _overlap_grams(windows[a, 2:], windows[b, 2:], q)
+            if gu is None or gv is None:
+                continue
+            blocks = [[np.kron(gu[i][j], gv[i][j]) for j in range(2)] for i in range(2)]
+            sa, sb = slice(a * c, (a + 1) * c), slice(b * c, (b + 1) * c)
+            coupling[sa, sa] += blocks[0][0]
+            coupling[sb, sb] += blocks[1][1]
+            coupling[sa, sb] -= blocks[0][1]
+            coupling[sb, sa] -= blocks[1][0]
+    return ridge, smooth, coupling
+
+
+def _overlap_grams(first: np.ndarray, second: np.ndarray, degree: int):
+    """Integrals over the two 1-D windows' overlap inside [0, 1] of products of their Bernstein
+    bases: [[G_aa, G_ab], [G_ba, G_bb]], each (d+1, d+1); None when they do not overlap."""
+    lo, hi = max(first[0], second[0], 0.0), min(first[1], second[1], 1.0)
+    if hi <= lo:
+        return None
+    nodes, weights = np.polynomial.legendre.leggauss(degree + 1)  # exact for degree 2d
+    x = lo + (hi - lo) * (nodes + 1) / 2
+    weights = weights * (hi - lo) / 2
+    bases = [reference.bernstein(degree, (x - w[0]) / (w[1] - w[0])) for w in (first, second)]
+    return [[(bi * weights[:, None]).T @ bj for bj in bases] for bi in bases]
+
+
+def penalty(config: FitConfig, smoothness) -> np.ndarray:
+    """R (..., K C, K C) per unit of n for scalar or (F,) smoothness."""
+    ridge, smooth, coupling = _penalties(config.layout, config.degree)
+    lam = np.asarray(smoothness, np.float64)[..., None, None]
+    base = config.ridge * ridge + (COUPLING * coupling if config.fit == "coupled" else 0.0)
+    return base + lam * smooth
+
+
+@dataclasses.dataclass(frozen=True)
+class Normal:
+    """Penalty-free normal equations of F faces: ``gram`` psi^T W psi and ``cross``
+    psi^T W phi (F or 1, K C, K C), ``rhs`` psi^T W X (F, K C, 3), ``n`` (F or 1,) = sum w,
+    ``counts`` (F or 1, K) landmarks inside each window."""
+
+    gram: np.ndarray
+    cross: np.ndarray
+    rhs: np.ndarray
+    n: np.ndarray
+    counts: np.ndarray
+
+
+def normal(uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray) -> Normal:
+    """``Normal`` of (F, L, 3) points at (L, 2) or (F, L, 2) uv with (L,) or (F, L) weights;
+    shared uv and weights give shared (1, ...) matrices."""
+    phi, psi, inside = designs(uv, config)
+    psi_w = np.swapaxes(psi * weights[..., None], -1, -2)  # (..., K C, L)
+    gram = psi_w @ psi
+    if config.fit == "patch":  # K separate systems: keep the diagonal blocks
+        k, c = config.layout.count, config.coefficients
+        blocks = np.kron(np.eye(k), np.ones((c, c)))
+        gram = gram * blocks
+    counts = np.count_nonzero(inside & (weights[..., None, :] > 0), axis=-1)
+    rhs = psi_w @ points if psi_w.ndim == 3 else np.einsum("cl,fld->fcd", psi_w, points)
+    shared = psi_w.ndim == 2
+    expand = (lambda a: a[None]) if shared else (lambda a: a)
+    n = np.atleast_1d(weights.sum(axis=-1))
+    return Normal(expand(gram), expand(psi_w @ phi), rhs, n, expand(counts))
+
+
+def solve(system: Normal, config: FitConfig, smoothness) -> tuple[np.ndarray, np.ndarray]:
+    """(A (F or 1, K C, K C), P (F, K C, 3)) for scalar or (F,) smoothness."""
+    a = system.gram + system.n[:, None, None] * penalty(config, smoothness)
+    if a.shape[0] == 1 and system.rhs.shape[0] > 1:
+        return a, np.einsum("cd,fdk->fck", np.linalg.inv(a[0]), system.rhs)
+    return a, np.linalg.solve(a, system.rhs)
+
+
+def _chunks(uv, points, weights):
+    """(uv, points, weights) slices of FACE_CHUNK faces; shared uv and weights stay whole."""
+    shared = uv.ndim == 2 and weights.ndim == 1
+    step = points.shape[0] if shared else FACE_CHUNK
+    for lo in range(0, points.shape[0], step):
+        sl = slice(lo, lo + step)
+        yield (
+            (uv, points[sl], weights)
+            if shared
+            else (
+                np.broadcast_to(uv, points.shape[:2] + (2,))[sl],
+                points[sl],
+                np.broadcast_to(weights, points.shape[:2])[sl],
+            )
+        )
+
+
+def fit(
+    uv: np.ndarray,
+    points: np.ndarray,
+    config: FitConfig,
+    weights: np.ndarray | None = None,
+    smoothness: np.ndarray | float | None = None,
+) -> ControlNets:
+    """Fit (F, L, 3) points as one system per face (``config.fit`` chooses the system): nets
+    (F, K, p+1, q+1, 3); ``cond`` (F, K) is each face's system's 2-norm condition number.
+    ``smoothness``: (F,) or scalar, default ``config.smoothness``."""
+    weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
+    lam = np.broadcast_to(config.smoothness if smoothness is None else smoothness, points.shape[:1])
+    nets, counts, cond, done = [], [], [], 0
+    for part_uv, part, part_w in _chunks(uv, points, weights):
+        f = part.shape[0]
+        system = normal(part_uv, part, config, part_w)
+        values = np.unique(lam[done : done + f])
+        coefficients = np.empty((f, config.layout.count * config.coefficients, 3))
+        condition = np.empty(f)
+        for value in values:  # faces of one smoothness share a system when uv is shared
+            chosen = lam[done : done + f] == value
+            sub = system if system.gram.shape[0] == 1 else _select(system, chosen)
+            sub = dataclasses.replace(sub, rhs=system.rhs[chosen])
+            a, coefficients[chosen] = solve(sub, config, value)
+            eig = np.linalg.eigvalsh(a)
+            condition[chosen] = eig[..., -1] / eig[..., 0]
+        nets.append(coefficients)
+        counts.append(np.broadcast_to(system.counts, (f, config.layout.count)))
+        cond.append(condition)
+        done += f
+    p, q = config.degree
+    shape = (points.shape[0], config.layout.count, p + 1, q + 1, 3)
+    cond = np.repeat(np.concatenate(cond)[:, None], config.layout.count, axis=1)
+    return ControlNets(config, np.concatenate(nets).reshape(shape), np.concatenate(counts), cond)
+
+
+def _select(system: Normal, chosen: np.ndarray) -> Normal:
+    """The faces ``chosen`` (F,) bool of a per-face ``Normal``."""
+    return Normal(
+        system.gram[chosen],
+        system.cross[chosen],
+        system.rhs[chosen],
+        system.n[chosen],
+        system.counts[chosen],
+    )
+
+
+def _groups(smoothness: np.ndarray):
+    """(value, faces (F,) bool) for each distinct smoothness."""
+    return [(value, smoothness == value) for value in np.unique(smoothness)]
+
+
+def choose_smoothness(
+    uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """(F,) smoothness from ``LAMBDAS`` minimising each face's generalised cross-validation
+    score n RSS / (n - tr H)^2, with H the hat matrix phi A^-1 psi^T W of ``config.fit``."""
+    weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
+    out = []
+    for part_uv, part, part_w in _chunks(uv, points, weights):
+        phi = designs(part_uv, config)[0]
+        system = normal(part_uv, part, config, part_w)
+        scores = []
+        for value in LAMBDAS:
+            a, coefficients = solve(system, config, value)
+            trace = np.einsum("fii->f", np.linalg.solve(a, system.cross))
+            fitted = phi @ coefficients  # (F, L, 3)
+            rss = (np.sum((fitted - part) ** 2, axis=-1) * part_w).sum(axis=-1)
+            free = system.n - trace
+            scores.append(
+                np.where(free > 0, system.n * rss / np.maximum(free, 1e-300) ** 2, np.inf)
+            )
+        out.append(np.asarray(LAMBDAS)[np.argmin(np.stack(scores), axis=0)])
+    return np.concatenate(out)
+
+
+def uncertainty(
+    uv: np.ndarray,
+    weights: np.ndarray,
+    config: FitConfig,
+    smoothness: np.ndarray,
+    rss: np.ndarray,
+    query: np.ndarray,
+    predictive: bool = False,
+) -> np.ndarray:
+    """(F, N) standard deviation sigma * sqrt(phi(u)^T A^-1 phi(u)) of one coordinate of the
+    surface at (N, 2) or (F, N, 2) query uv, for faces fitted at (L, 2) or (F, L, 2) uv with
+    (L,) or (F, L) weights, (F,) smoothness and (F,) weighted residual sums of squares of that
+    coordinate: sigma^2 = rss / (n - tr H). ``predictive`` adds the landmark noise:
+    sigma * sqrt(1 + phi^T A^-1 phi), the spread of a new landmark about the surface."""
+    faces = rss.shape[0]
+    out = np.empty((faces, query.shape[-2]))
+    shared = uv.ndim == 2 and weights.ndim == 1
+    zeros = np.zeros((faces if not shared else 1, uv.shape[-2], 3))
+    if shared:
+        system = normal(uv, zeros, config, weights)
+    for value, chosen in _groups(np.broadcast_to(smoothness, (faces,))):
+        if shared:
+            sub = system
+        else:
+            f_uv = np.broadcast_to(uv, (faces,) + uv.shape[-2:])[chosen]
+            f_w = np.broadcast_to(weights, (faces, uv.shape[-2]))[chosen]
+            sub = normal(f_uv, zeros[chosen], config, f_w)
+        a = sub.gram + sub.n[:, None, None] * penalty(config, value)
+        inverse = np.linalg.inv(a)  # (F or 1, K C, K C)
+        trace = np.einsum("fij,fji->f", inverse, sub.cross)
+        sigma = np.sqrt(rss[chosen] / np.maximum(sub.n - trace, 1e-12))
+        q = query if query.ndim == 2 else query[chosen]
+        variance = np.maximum(_quadratic(inverse, q, config), 0.0) + float(predictive)
+        out[chosen] = sigma[:, None] * np.sqrt(variance)
+    return out
+
+
+def _quadratic(inverse: np.ndarray, query: np.ndarray, config: FitConfig) -> np.ndarray:
+    """phi(u)^T A^-1 phi(u) (F or 1, N) at (N, 2) or (F, N, 2) query uv, in chunks of points."""
+    step = 8192
+    parts = []
+    for lo in range(0, query.shape[-2], step):
+        phi = designs(query[..., lo : lo + step, :], config)[0]  # (..., n, K C)
+        parts.append(np.einsum("...nc,...nc->...n", phi @ inverse, phi))
+    return np.concatenate(parts, axis=-1)
