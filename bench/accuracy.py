@@ -37,13 +37,13 @@ from bezier_batch import params, surface
 MODES = {
     "canonical": {
         "paper mode": bb.FitConfig.paper(param="canonical"),
-        "patch, no base (old default)": bb.FitConfig(param="canonical", base="none"),
-        "patch, canonical base": bb.FitConfig(param="canonical"),
-        "patch, canonical base, auto": bb.FitConfig(param="canonical", smoothness="auto"),
-        "coupled, canonical base": bb.FitConfig(param="canonical", fit="coupled"),
-        "coupled, canonical base, auto": bb.FitConfig(
-            param="canonical", fit="coupled", smoothness="auto"
+        "patch, no base (old default)": bb.FitConfig(
+            param="canonical", base="none", fit="patch", smoothness=1e-4
         ),
+        "patch, canonical base": bb.FitConfig(param="canonical", fit="patch", smoothness=1e-4),
+        "patch, canonical base, auto": bb.FitConfig(param="canonical", fit="patch"),
+        "coupled, canonical base": bb.FitConfig(param="canonical", smoothness=1e-4),
+        "coupled, canonical base, auto (default)": bb.FitConfig(param="canonical"),
         "coupled, canonical base, auto, 6x6": bb.FitConfig(
             param="canonical", fit="coupled", smoothness="auto", patches=6
         ),

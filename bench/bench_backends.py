@@ -11,6 +11,7 @@ Prints a short table and writes JSON (``--json``, default bench/results/<card-or
   range), on fresh faces, before anything is timed.
 
     python3 bench/bench_backends.py --quick
+    python3 bench/bench_backends.py --fit coupled --backends warp-cuda,numpy --sizes 256
     python3 bench/bench_backends.py --backends warp-cuda,numpy,opencl:NVIDIA --sizes 512
 """
 
@@ -30,9 +31,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import bezier_batch as bb  # noqa: E402
 from bezier_batch import params, reference  # noqa: E402
+from bezier_batch.config import HOST_CHANNELS  # noqa: E402
 from bezier_batch.synth import synthetic_faces  # noqa: E402
 
-ALL = tuple(bb.CHANNELS)
+ALL = tuple(c for c in bb.CHANNELS if c not in HOST_CHANNELS)  # what backends evaluate
+COUPLED_HOST_FACES = 2048  # faces of a per-face coupled fit (float64 solves on the host)
 BASE_FACES = 1024  # distinct synthetic faces; larger batches repeat them
 HOST_FACES = 65536  # faces of a host round-trip fit
 
@@ -136,17 +139,22 @@ def check(backend, real_face) -> dict:
     return out
 
 
-def bench_fit(backend, name: str, faces: int, repeats: int) -> dict:
+def bench_fit(backend, name: str, faces: int, repeats: int, fit: str = "patch") -> dict:
+    """Fit rates per parameterisation. ``fit="coupled"``: a shared (canonical) uv is one
+    linear map applied on the device (``device_faces_per_s``); per-face (bbox) systems are
+    float64 solves on the host, timed on at most COUPLED_HOST_FACES faces."""
     results = {}
     for param in ("bbox", "canonical"):
-        config = bb.FitConfig(param=param)
+        config = bb.FitConfig(param=param, fit=fit, smoothness=1e-4)
         uv, points, _ = prepared(faces, config)
         few = min(faces, HOST_FACES)  # the host round trip converts float64 on the host
+        if fit == "coupled" and param == "bbox":
+            few = min(few, COUPLED_HOST_FACES)
         row = {"faces": faces, "host_faces": few}
         uv_few = uv if uv.ndim == 2 else uv[:few]
         host = median_time(lambda: backend.fit(uv_few, points[:few], config), backend, repeats)  # noqa: B023
         row["host_faces_per_s"] = few / host
-        if hasattr(backend, "fit_arrays"):
+        if hasattr(backend, "fit_arrays") and not (fit == "coupled" and param == "bbox"):
             wp = backend.wp
             points_dev = backend.to_device(points, wp.vec3)
             if param == "bbox":
@@ -167,7 +175,7 @@ def bench_fit(backend, name: str, faces: int, repeats: int) -> dict:
 
 
 def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int) -> dict:
-    config = bb.FitConfig(param="canonical")
+    config = bb.FitConfig(param="canonical", fit="patch", smoothness=1e-4)
     uv, points, outline = prepared(faces, config)
     nets = backend.fit(uv, points, config)
     nets = bb.ControlNets(config, nets.nets, nets.counts, nets.cond, outline)
@@ -256,6 +264,12 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="small batches, 256 only, 3 repeats")
     parser.add_argument("--no-check", action="store_true", help="skip the accuracy check")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--fit",
+        choices=("patch", "coupled"),
+        default="patch",
+        help="the fit to time (FitConfig.fit; default patch)",
+    )
     args = parser.parse_args(argv)
     names = args.backends.split(",") if args.backends else available_backends()
     sizes = [256] if args.quick else [int(s) for s in args.sizes.split(",")]
@@ -282,7 +296,8 @@ def main(argv=None) -> int:
         if not args.no_check and name != "numpy":
             entry["check"] = check(backend, real_face)
         slow = 1 if name == "numpy" else repeats  # the reference is slow and steady: time once
-        entry["fit"] = bench_fit(backend, name, fit_faces, slow)
+        entry["fit"] = bench_fit(backend, name, fit_faces, slow, args.fit)
+        entry["fit_mode"] = args.fit
         entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow)
         report["backends"][name] = entry
         print(f"done {name}", flush=True)

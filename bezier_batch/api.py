@@ -83,25 +83,25 @@ class FitResult:
 
     def uncertainty_points(self, uv: np.ndarray, predictive: bool = False) -> np.ndarray:
         """(F, N) standard deviation of the depth channel at (N, 2) or (F, N, 2) uv, in its
-        units: sigma * sqrt(phi(u)^T A^-1 phi(u)), with A the fit's regularised normal matrix
-        and sigma^2 the depth residuals' variance (``bezier_batch.systems.uncertainty``).
-        ``predictive``: of a new landmark there, sigma * sqrt(1 + phi^T A^-1 phi)."""
+        units: sigma(u) sqrt(phi(u)^T A^-1 phi(u)), with A the fit's regularised normal matrix
+        and sigma(u)^2 the local variance of the depth residuals
+        (``bezier_batch.systems.uncertainty``). ``predictive``: of a new landmark there,
+        sigma(u) sqrt(1 + phi^T A^-1 phi)."""
         uv = np.asarray(uv, np.float64)
         weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
         return systems.uncertainty(
-            self.uv, weights, self.config, self.smoothness, self._depth_rss, uv, predictive
+            self.uv, weights, self.config, self.smoothness, self._depth_residuals, uv, predictive
         )
 
     @cached_property
-    def _depth_rss(self) -> np.ndarray:
-        """(F,) weighted sum of squared depth residuals (the displacement's z with a base)."""
+    def _depth_residuals(self) -> np.ndarray:
+        """(F, L) depth residuals at the landmarks (the displacement's z with a base)."""
         residual = surface.evaluate_points(self.backend, self.nets, self.uv) - self.points
         if self.nets.alignment is not None:  # into the aligned frame: R^T r
             residual = np.einsum(
                 "fld,fdi->fli", residual, surface.decompose(self.nets.alignment)[1]
             )
-        weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
-        return (residual[..., 2] ** 2 * weights).sum(axis=-1)
+        return residual[..., 2]
 
     def metrics(self, face: int) -> dict:
         """JSON-ready metrics of one face, with the normalisation that its units follow."""

@@ -150,9 +150,10 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     method.add_argument(
         "--fit",
         choices=("patch", "coupled"),
-        default=defaults.fit,
-        help="patch: each patch fitted alone (default, the paper); coupled: all patches of a "
-        "face in one least-squares system whose penalty makes overlapping patches agree",
+        default=None,
+        help="patch: each patch fitted alone (the paper; default with --param bbox); coupled: "
+        "all patches of a face in one least-squares system whose penalty makes overlapping "
+        "patches agree (default with --param canonical; with bbox it is solved on the host)",
     )
     method.add_argument(
         "--normalise",
@@ -170,11 +171,11 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     method.add_argument(
         "--smoothness",
         type=_smoothness,
-        default=defaults.smoothness,
+        default=None,
         metavar="X|auto",
-        help="second-difference penalty on the control net (default "
-        f"{defaults.smoothness:g}); auto: chosen per face by generalised cross-validation over "
-        "1e-6..1e-2 (the choice goes into the manifest as 'smoothness')",
+        help=f"second-difference penalty on the control net (default {defaults.smoothness:g}; "
+        "auto with --param canonical); auto: chosen per face by generalised cross-validation "
+        "over 1e-6..1e-2, on the host (the choice goes into the manifest as 'smoothness')",
     )
     out = parser.add_argument_group("outputs")
     out.add_argument(

@@ -87,7 +87,8 @@ class PatchLayout:
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Every choice of the method (defaults: 4x4 patches, overlap 0.25, bicubic, smooth blend).
+    """Every choice of the method (defaults: 4x4 patches, overlap 0.25, bicubic, smooth blend;
+    ``base``, ``fit`` and ``smoothness`` default by ``param``, resolved when built).
 
     - ``degree``: (p, q), the Bezier degree in u and in v, 1..8 each.
     - ``blend``: ``smooth`` (weight (16 s(1-s) t(1-t))^2, zero with its first derivative at the
@@ -99,6 +100,7 @@ class FitConfig:
       works for any landmark density. ``ridge`` pulls control points toward the face's centroid,
       ``smoothness`` penalises second differences of the control net along u and along v;
       ``"auto"`` picks it per face by generalised cross-validation (``bezier_batch.systems``).
+      Default: ``auto`` for ``param="canonical"``, 1e-4 otherwise.
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
       x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
@@ -107,7 +109,9 @@ class FitConfig:
       or ``none`` (the landmarks themselves; the default of the other parameterisations).
     - ``fit``: ``patch`` (each patch fitted alone, the paper) or ``coupled`` (all patches of a
       face in one least-squares system of the blended surface, with a penalty that makes
-      neighbouring patches agree where their windows overlap; ``bezier_batch.coupled``).
+      neighbouring patches agree where their windows overlap; ``bezier_batch.systems``).
+      Default: ``coupled`` for ``param="canonical"`` (one shared linear map, applied on the
+      device), ``patch`` otherwise (a per-face coupled system is solved on the host).
     """
 
     patches: tuple[int, int] = (4, 4)
@@ -116,11 +120,11 @@ class FitConfig:
     blend: Blend = "smooth"
     sigma: float = 0.25
     ridge: float = 1e-6
-    smoothness: float | Literal["auto"] = 1e-4
+    smoothness: float | Literal["auto"] | None = None
     param: Param = "bbox"
     normalise: Normalise = "none"
     base: Base | Literal["auto"] = "auto"
-    fit: Fit = "patch"
+    fit: Fit | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))
@@ -129,8 +133,13 @@ class FitConfig:
         PatchLayout(*self.patches, self.overlap)  # validates patches and overlap
         if not all(1 <= d <= MAX_DEGREE for d in self.degree):
             raise ConfigError(f"degree must be 1..{MAX_DEGREE} per direction, got {self.degree}")
+        canonical = self.param == "canonical"  # its defaults: the measured best (bench/)
         if self.base == "auto":
-            object.__setattr__(self, "base", "canonical" if self.param == "canonical" else "none")
+            object.__setattr__(self, "base", "canonical" if canonical else "none")
+        if self.fit is None:
+            object.__setattr__(self, "fit", "coupled" if canonical else "patch")
+        if self.smoothness is None:
+            object.__setattr__(self, "smoothness", "auto" if canonical else 1e-4)
         choices = (
             ("blend", BLENDS),
             ("param", PARAMS),

@@ -36,6 +36,16 @@ LAMBDAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)  # the smoothness grid of ``smoothness=
 FACE_CHUNK = 16  # faces per vectorised step: bounds memory at (chunk, K C, K C)
 
 
+def require_fixed(config: FitConfig) -> None:
+    """Raise ValueError for ``smoothness="auto"``: a backend fits one given smoothness;
+    ``bezier_batch.fit`` chooses one per face (``choose_smoothness``) and fits each group."""
+    if config.smoothness == "auto":
+        raise ValueError(
+            "backends fit one smoothness; smoothness='auto' is chosen per face by "
+            "bezier_batch.fit (bezier_batch.api.fit_nets)"
+        )
+
+
 def designs(uv: np.ndarray, config: FitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(phi, psi, inside), each (..., L, K C) (inside (..., K, L) bool) at (..., L, 2) uv."""
     windows = config.layout.windows()
@@ -194,6 +204,26 @@ def fit(
     return ControlNets(config, np.concatenate(nets).reshape(shape), np.concatenate(counts), cond)
 
 
+def shared_operator(
+    uv: np.ndarray, weights: np.ndarray, config: FitConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fit of a shared (L, 2) parameterisation and (L,) weights as one linear map:
+    (operator (K, C, L) with nets[f, k] = operator[k] @ points[f], counts (K,), cond (K,)).
+    ``patch``: the reference's per-patch pseudo-inverses (zero columns outside each window);
+    ``coupled``: the rows of the face's one system (every landmark informs every patch)."""
+    if config.fit == "patch":
+        system, weighted, counts = reference.normal_matrices(uv, weights, config)
+        operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))
+        return operator, counts, np.linalg.cond(system)
+    k, c = config.layout.count, config.coefficients
+    system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
+    a = system.gram[0] + system.n[0] * penalty(config, config.smoothness)
+    psi = designs(uv, config)[1]
+    operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
+    eig = np.linalg.eigvalsh(a)
+    return operator.reshape(k, c, -1), system.counts[0], np.full(k, eig[-1] / eig[0])
+
+
 def _select(system: Normal, chosen: np.ndarray) -> Normal:
     """The faces ``chosen`` (F,) bool of a per-face ``Normal``."""
     return Normal(
@@ -239,36 +269,62 @@ def uncertainty(
     weights: np.ndarray,
     config: FitConfig,
     smoothness: np.ndarray,
-    rss: np.ndarray,
+    residuals: np.ndarray,
     query: np.ndarray,
     predictive: bool = False,
 ) -> np.ndarray:
-    """(F, N) standard deviation sigma * sqrt(phi(u)^T A^-1 phi(u)) of one coordinate of the
+    """(F, N) standard deviation sigma(u) sqrt(phi(u)^T A^-1 phi(u)) of one coordinate of the
     surface at (N, 2) or (F, N, 2) query uv, for faces fitted at (L, 2) or (F, L, 2) uv with
-    (L,) or (F, L) weights, (F,) smoothness and (F,) weighted residual sums of squares of that
-    coordinate: sigma^2 = rss / (n - tr H). ``predictive`` adds the landmark noise:
-    sigma * sqrt(1 + phi^T A^-1 phi), the spread of a new landmark about the surface."""
-    faces = rss.shape[0]
+    (L,) or (F, L) weights, (F,) smoothness and (F, L) residuals of that coordinate.
+
+    sigma(u)^2, the landmark noise, is local: a Gaussian kernel average (bandwidth
+    ``BANDWIDTH`` in uv) of the leverage-corrected squared residuals r_m^2 / (1 - h_m), with
+    ``PRIOR`` landmarks' worth of the global estimate sum w r^2 / (n - tr H) mixed in, so that
+    it falls back to the global one far from landmarks. ``predictive`` adds the landmark noise:
+    sigma(u) sqrt(1 + phi^T A^-1 phi), the spread of a new landmark about the surface."""
+    faces = residuals.shape[0]
     out = np.empty((faces, query.shape[-2]))
     shared = uv.ndim == 2 and weights.ndim == 1
     zeros = np.zeros((faces if not shared else 1, uv.shape[-2], 3))
     if shared:
         system = normal(uv, zeros, config, weights)
     for value, chosen in _groups(np.broadcast_to(smoothness, (faces,))):
-        if shared:
-            sub = system
-        else:
-            f_uv = np.broadcast_to(uv, (faces,) + uv.shape[-2:])[chosen]
-            f_w = np.broadcast_to(weights, (faces, uv.shape[-2]))[chosen]
-            sub = normal(f_uv, zeros[chosen], config, f_w)
+        f_uv = uv if shared else np.broadcast_to(uv, (faces,) + uv.shape[-2:])[chosen]
+        f_w = weights if shared else np.broadcast_to(weights, (faces, uv.shape[-2]))[chosen]
+        sub = system if shared else normal(f_uv, zeros[chosen], config, f_w)
         a = sub.gram + sub.n[:, None, None] * penalty(config, value)
         inverse = np.linalg.inv(a)  # (F or 1, K C, K C)
-        trace = np.einsum("fij,fji->f", inverse, sub.cross)
-        sigma = np.sqrt(rss[chosen] / np.maximum(sub.n - trace, 1e-12))
+        phi, psi, _ = designs(f_uv, config)
+        rule = "lc,fcd,ld->fl" if phi.ndim == 2 else "flc,fcd,fld->fl"
+        leverage = f_w * np.einsum(rule, phi, inverse, psi)
+        trace = leverage.sum(axis=-1)
+        squared = residuals[chosen] ** 2
+        overall = (squared * f_w).sum(axis=-1) / np.maximum(sub.n - trace, 1e-12)  # (F,)
+        corrected = squared / np.maximum(1.0 - leverage, 0.1)
         q = query if query.ndim == 2 else query[chosen]
+        noise = _local_variance(f_uv, f_w, corrected, overall, q)
         variance = np.maximum(_quadratic(inverse, q, config), 0.0) + float(predictive)
-        out[chosen] = sigma[:, None] * np.sqrt(variance)
+        out[chosen] = np.sqrt(noise * variance)
     return out
+
+
+BANDWIDTH = 0.06  # uv width of the local noise estimate (tuned on held-out calibration)
+PRIOR = 1.0  # landmarks' worth of the global noise estimate in the local one
+
+
+def _local_variance(uv, weights, squared, overall, query) -> np.ndarray:
+    """(F, N) kernel average of (F, L) ``squared`` at (..., L, 2) uv with (..., L) weights, at
+    (..., N, 2) query, shrunk toward (F,) ``overall`` by ``PRIOR`` landmarks."""
+    step = 4096
+    parts = []
+    for lo in range(0, query.shape[-2], step):
+        part = query[..., lo : lo + step, :]
+        distance = np.linalg.norm(part[..., :, None, :] - uv[..., None, :, :], axis=-1)
+        kernel = np.exp(-0.5 * (distance / BANDWIDTH) ** 2) * weights[..., None, :]  # (..., n, L)
+        total = np.einsum("nl,fl->fn" if kernel.ndim == 2 else "fnl,fl->fn", kernel, squared)
+        mass = kernel.sum(axis=-1)
+        parts.append((total + PRIOR * overall[:, None]) / (mass + PRIOR))
+    return np.concatenate(parts, axis=-1)
 
 
 def _quadratic(inverse: np.ndarray, query: np.ndarray, config: FitConfig) -> np.ndarray:

@@ -148,7 +148,7 @@ def test_paper_mode_is_the_paper():
 def test_one_system_per_face_is_the_reference_fit_when_not_coupled(real_face):
     """systems' block-diagonal system of fit='patch' is exactly the reference's patches."""
     for param in ("bbox", "canonical"):
-        config = bb.FitConfig(param=param, base="none")
+        config = bb.FitConfig(param=param, base="none", fit="patch", smoothness=1e-4)
         points, _, _ = params.prepare(real_face[None], "none")
         uv = params.parameterise(points, config)
         want = bb.reference.fit(uv, points, config)
@@ -252,3 +252,15 @@ def test_new_modes_match_the_reference(backend, real_face, rng, config):
     np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
     channels = "depth,position,normal,mask,uncertainty"
     assert_close_maps(got.evaluate(24, channels), want.evaluate(24, channels), 2e-4)
+
+
+def test_shared_coupled_fit_runs_on_the_device_and_matches(backend, real_face, rng):
+    """A shared parameterisation's coupled fit is one linear map (``systems.shared_operator``)
+    that Warp and OpenCL apply on the device, as they do the per-patch one."""
+    faces = faces_like(real_face, rng, 3)
+    config = bb.FitConfig(param="canonical", fit="coupled", patches=(3, 5))
+    want = bb.fit(faces, config)
+    got = bb.fit(faces, config, backend=backend)
+    scale = np.abs(want.nets.nets).max()
+    assert np.abs(got.nets.nets - want.nets.nets).max() < 1e-5 * scale
+    np.testing.assert_allclose(got.nets.cond, want.nets.cond, rtol=1e-9)

@@ -28,18 +28,20 @@ from bezier_batch.io.outputs import FaceOutput, OutputOptions, write_contact_she
 GRID = bb.GridSpec(24, 32)
 #: What each layout must call each map's components: written out here, not taken from io.exr.
 NAMES = {
-    "texture": {"depth": "Y", "mask": "A", "position": "RGB", "normal": "RGB"},
+    "texture": {"depth": "Y", "mask": "A", "position": "RGB", "normal": "RGB", "uncertainty": "Y"},
     "compositing": {
         "depth": ["Z"],
         "mask": ["A"],
         "position": ["P.X", "P.Y", "P.Z"],
         "normal": ["N.X", "N.Y", "N.Z"],
+        "uncertainty": ["uncertainty.Y"],
     },
     "multilayer": {
         "depth": ["depth.Z"],
         "mask": ["mask.A"],
         "position": ["position.X", "position.Y", "position.Z"],
         "normal": ["normal.X", "normal.Y", "normal.Z"],
+        "uncertainty": ["uncertainty.Y"],
     },
 }
 OIIO_CODEC = {"htj2k": "htj2k32"}
@@ -112,7 +114,9 @@ def test_every_exr_variant_reads_back_in_openimageio(
     maps = face.maps["exr"]
     files = write_face(tmp_path, face, options)
     expected_files = (
-        ["007.exr", "007_position.exr", "007_normal.exr"] if layout == "texture" else ["007.exr"]
+        ["007.exr", "007_position.exr", "007_normal.exr", "007_uncertainty.exr"]
+        if layout == "texture"
+        else ["007.exr"]
     )
     assert files == expected_files
     inside = np.argwhere(maps["mask"] > 0.5)
@@ -149,6 +153,7 @@ def test_every_exr_variant_reads_back_in_openimageio(
             "007.exr": ("depth", "mask"),
             "007_position.exr": ("position", "mask"),
             "007_normal.exr": ("normal", "mask"),
+            "007_uncertainty.exr": ("uncertainty", "mask"),
         }
     expected: dict[str, np.ndarray] = {}
     for file, map_names in held.items():

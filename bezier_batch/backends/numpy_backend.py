@@ -26,6 +26,7 @@ class NumpyBackend:
         config: FitConfig,
         weights: np.ndarray | None = None,
     ) -> ControlNets:
+        systems.require_fixed(config)
         if config.fit == "coupled":
             return systems.fit(uv, points, config, weights)
         return reference.fit(uv, points, config, weights)

@@ -271,10 +271,11 @@ class OpenCLBackend:
         weights: np.ndarray | None = None,
     ) -> ControlNets:
         """Control nets (F, K, p+1, q+1, 3) of (F, L, 3) points at (F, L, 2) or (L, 2) uv."""
-        if config.fit == "coupled":  # one float64 system per face, solved on the host
-            return systems.fit(uv, points, config, weights)
+        systems.require_fixed(config)
         uv, points = np.asarray(uv, np.float64), np.asarray(points, np.float64)
         weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
+        if config.fit == "coupled" and not (uv.ndim == 2 and weights.ndim == 1):
+            return systems.fit(uv, points, config, weights)  # per face: float64 on the host
         faces, k = points.shape[0], config.layout.count
         p, q = config.degree
         if uv.ndim == 2 and weights.ndim == 1:
@@ -287,8 +288,7 @@ class OpenCLBackend:
 
     def _fit_shared(self, uv, points, config, weights):
         """One float64 operator (K, C, L) on the host, one product per face on the device."""
-        system, weighted, counts = reference.normal_matrices(uv, weights, config)
-        operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))
+        operator, counts, cond = systems.shared_operator(uv, weights, config)  # (K, C, L)
         rows = operator.shape[0] * operator.shape[1]
         faces, landmarks = points.shape[:2]
         prog = self._program("fit.cl", config.degree)
@@ -304,7 +304,7 @@ class OpenCLBackend:
             self._launch(prog, "fit_shared", (n * rows,), n, rows, landmarks, op, x, out)
             self._download(out, nets[lo : lo + n])
         shape = (faces, config.layout.count)
-        cond = np.broadcast_to(np.linalg.cond(system), shape).copy()
+        cond = np.broadcast_to(cond, shape).copy()
         return nets.astype(np.float64), np.broadcast_to(counts, shape).copy(), cond
 
     def _fit_faces(self, uv, points, config, weights):

@@ -236,11 +236,12 @@ class WarpBackend:
         config: FitConfig,
         weights: np.ndarray | None = None,
     ) -> ControlNets:
-        if config.fit == "coupled":  # one float64 system per face, solved on the host
-            return systems.fit(uv, points, config, weights)
+        systems.require_fixed(config)
         faces, count = points.shape[:2]
         if weights is None:
             weights = np.ones(uv.shape[:-1])
+        if config.fit == "coupled" and not (uv.ndim == 2 and weights.ndim == 1):
+            return systems.fit(uv, points, config, weights)  # per face: float64 on the host
         p, q = config.degree
         k = config.layout.count
         points_dev = self.to_device(points, self.wp.vec3)
@@ -385,12 +386,12 @@ class WarpBackend:
         self, uv: np.ndarray, weights: np.ndarray, config: FitConfig
     ) -> SharedOperator:
         """The float64 regularised pseudo-inverse of a shared (L, 2) parameterisation, cached."""
-        key = (config.layout, config.degree, config.ridge, config.smoothness, _digest(uv, weights))
+        key = (config.layout, config.degree, config.ridge, config.smoothness, config.fit)
+        key += (config.blend, config.sigma, _digest(uv, weights))
         if key not in self._operators:
             wp = self.wp
-            system, weighted, counts = reference.normal_matrices(uv, weights, config)
-            operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))  # (K, C, L)
-            inside = np.abs(weighted).sum(axis=-1) > 0  # (K, L)
+            operator, counts, cond = systems.shared_operator(uv, weights, config)  # (K, C, L)
+            inside = np.abs(operator).sum(axis=1) > 0  # (K, L)
             size = max(1, int(inside.sum(axis=1).max()))
             members = np.zeros((len(inside), size), np.int32)
             table = np.zeros((len(inside), size, config.coefficients))
@@ -404,7 +405,7 @@ class WarpBackend:
                 wp.array(members.ravel(), dtype=wp.int32, device=self.device),
                 wp.array(inside.sum(axis=1).astype(np.int32), dtype=wp.int32, device=self.device),
                 counts,
-                np.linalg.cond(system),
+                cond,
             )
         return self._operators[key]
 
