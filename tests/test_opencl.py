@@ -244,7 +244,9 @@ SWEEP = [
     ids=[f"{c[0]}-{c[1]}-d{c[2][0]}{c[2][1]}-p{c[3][0]}x{c[3][1]}-{c[5][0]}" for c in SWEEP],
 )
 def test_accuracy_sweep(cl_backend, faces, param, blend, degree, patches, overlap, shape):
-    config = bb.FitConfig(param=param, blend=blend, degree=degree, patches=patches, overlap=overlap)
+    config = bb.FitConfig(
+        param=param, blend=blend, degree=degree, patches=patches, overlap=overlap, base="none"
+    )  # kernels on whole faces: a displacement's nearly flat normals are float32-fragile
     data = faces[1:] if shape[0] * shape[1] > 200_000 else faces
     grid = bb.GridSpec(*shape)
     want_fit = bb.fit(data, config)
@@ -331,7 +333,7 @@ def test_agrees_with_warp_cpu(cl_backend, faces, param):
         warp = bb.get_backend("warp-cpu")
     except bb.BackendUnavailable as exc:
         unavailable(exc)
-    config = bb.FitConfig(param=param, degree=(3, 4), patches=(4, 3), blend="smooth")
+    config = bb.FitConfig(param=param, degree=(3, 4), patches=(4, 3), blend="smooth", base="none")
     grid = bb.GridSpec(128, 96)
     nets = bb.fit(faces, config).nets
     warp_maps = np.asarray(warp.evaluate(nets, grid, ALL))

@@ -10,8 +10,10 @@ from test_backends import EVAL_TOL, assert_maps_close
 
 import bezier_batch as bb
 from bezier_batch import reference as ref
+from bezier_batch.config import HOST_CHANNELS
 from bezier_batch.synth import synthetic_faces
 
+BACKEND_CHANNELS = tuple(c for c in bb.CHANNELS if c not in HOST_CHANNELS)  # backends' channels
 wp = pytest.importorskip("warp")
 warp_backend = pytest.importorskip("bezier_batch.backends.warp_backend")
 
@@ -79,14 +81,14 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     faces = np.stack([real_face, real_face * 0.9, real_face * 1.2])
     result = bb.fit(faces, bb.FitConfig(param="canonical"), backend=cpu)
     grid = bb.GridSpec(20, 30)
-    whole = cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS))
+    whole = cpu.evaluate(result.nets, grid, BACKEND_CHANNELS)
     monkeypatch.setattr(warp_backend, "ROWS_BUDGET", 1)  # one face per launch
-    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
     monkeypatch.setattr(cpu, "span", 1)  # the GPU's threads: one column of 3 rows each
     monkeypatch.setattr(cpu, "rows_per_thread", 3)
-    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
     monkeypatch.setattr(cpu, "span", 4)  # strided columns, several a thread
-    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, tuple(bb.CHANNELS)), whole)
+    np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
 
 
 def test_measure_is_the_fused_landmark_error(cpu, real_face):
