@@ -466,6 +466,7 @@ class _Pipeline:
             return
         result, faces = chunk.result, chunk.faces
         attributes = exr_attributes(result)
+        drawn = surface.display_nets(result.nets) if self.options.needs_nets else None
         starts = range(0, len(faces), self.faces_per_job)
         lease = _Lease(len(starts), chunk.release)
 
@@ -486,7 +487,7 @@ class _Pipeline:
                 stems=[face.stem for face in part],
                 metrics=result.metric_columns(start, end),
                 maps=maps,
-                nets=result.nets.nets[start:end] if self.options.needs_nets else None,
+                nets=drawn[start:end] if self.options.needs_nets else None,
                 points=result.points[start:end] if self.options.needs_nets else None,
                 attributes=attributes,
                 photos=photos if any(p is not None for p in photos) else None,

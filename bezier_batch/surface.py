@@ -181,6 +181,22 @@ def evaluate_points(engine, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
     return compose(nets.alignment, base_points(uv), displacement)
 
 
+def display_nets(nets: ControlNets) -> np.ndarray:
+    """(F, K, p+1, q+1, 3) control nets to draw over the surface: as they are without a base;
+    with one, each displacement control point added to the aligned base at its Greville point
+    (u0 + i/p (u1 - u0), v0 + j/q (v1 - v0), clipped to [0, 1]^2)."""
+    if nets.alignment is None:
+        return nets.nets
+    p, q = nets.config.degree
+    windows = nets.config.layout.windows()
+    u = windows[:, None, 0] + np.arange(p + 1) / p * (windows[:, None, 1] - windows[:, None, 0])
+    v = windows[:, None, 2] + np.arange(q + 1) / q * (windows[:, None, 3] - windows[:, None, 2])
+    at = np.stack(np.broadcast_arrays(u[:, :, None], v[:, None, :]), axis=-1)  # (K, p+1, q+1, 2)
+    base = base_points(np.clip(at, 0.0, 1.0)).reshape(-1, 3)
+    flat = nets.nets.reshape(nets.faces, -1, 3)
+    return compose(nets.alignment, base, flat).reshape(nets.nets.shape)
+
+
 def needs_host(nets: ControlNets, channels: tuple[str, ...]) -> bool:
     """Whether ``channels`` need ``evaluate`` (host work) rather than the backend's maps as they
     are: uncertainty, and position and normal of a surface with a base (depth and mask of a
