@@ -195,7 +195,8 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "--channels",
         default="depth,mask",
         metavar="LIST",
-        help="EXR channels: depth, mask, normal, position or all (default depth,mask)",
+        help="EXR channels: depth, mask, normal, position, uncertainty (the depth's standard "
+        "deviation, computed on the host) or all (default depth,mask)",
     )
     out.add_argument(
         "--dtype",

@@ -28,7 +28,7 @@ CONTACT_SHEET_LIMIT = 100
 class OutputOptions:
     """What to write for each face: ``outputs`` among exr, mesh, preview (empty: metrics only).
 
-    ``channels``: EXR maps (depth, mask, normal, position); ``layout``, ``dtype``,
+    ``channels``: EXR maps (depth, mask, normal, position, uncertainty); ``layout``, ``dtype``,
     ``compression``: see ``io.exr``; ``data_window``: ``full`` or ``mask`` (store only the
     mask's bounding box); ``mesh_format``: one or more of glb, ply, obj (a tuple or a comma
     list).
