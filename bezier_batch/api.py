@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
 
-from . import params
+from . import params, surface, systems
 from .backends import Backend, BackendUnavailable, get_backend
 from .config import CHANNELS, FitConfig, GridSpec, parse_channels
 from .params import FaceError
@@ -23,7 +23,11 @@ class FitResult:
     (F, L, 2) or (L, 2); ``centroid`` (F, 3) and ``scale`` (F,) undo the preparation:
     landmarks_flipped = points * scale + centroid. ``errors`` (F, L) distance at each landmark;
     ``rmse``, ``max_error`` (F,) in prepared units; ``extent`` (F,) largest side of the face's
-    x-y bounding box, so ``rmse / extent`` compares faces of any size.
+    x-y bounding box, so ``rmse / extent`` compares faces of any size. With a canonical base
+    (``config.base``) the nets hold the displacement from the aligned canonical face
+    (``nets.alignment``, metric ``alignment``: the 4x4 similarity canonical cm -> prepared
+    frame, row-major); ``evaluate``, ``evaluate_points`` and the errors are of the full surface
+    (``bezier_batch.surface``), and the ``depth`` channel is the displacement's z.
     """
 
     ids: list[str]
@@ -35,6 +39,7 @@ class FitResult:
     centroid: np.ndarray
     scale: np.ndarray
     errors: np.ndarray
+    weights: np.ndarray | None = None
 
     @cached_property
     def rmse(self) -> np.ndarray:
@@ -58,19 +63,22 @@ class FitResult:
         channels: str | Sequence[str] = ("depth", "mask"),
         device: bool = False,
     ) -> dict:
-        """Dense maps: channel -> (F, H, W) for depth and mask, (F, H, W, 3) for the others.
+        """Dense maps: channel -> (F, H, W) for depth, mask and uncertainty, (F, H, W, 3) for
+        position and normal.
 
-        Host NumPy views of one array; with ``device=True``, one C-contiguous array per channel
-        left where the backend computed them (Warp: ``wp.array`` on its CPU or GPU; numpy: NumPy),
-        which ``torch.from_dlpack``, ``cupy.from_dlpack``, ``jax.dlpack.from_dlpack`` and, on
-        the CPU, ``numpy.from_dlpack`` take without a copy.
+        Host NumPy views of one array (uncertainty, and position and normal of a surface with
+        a base, are composed on the host: ``surface.evaluate``); with ``device=True``, one
+        C-contiguous array per channel left where the backend computed them (Warp: ``wp.array``
+        on its CPU or GPU; numpy: NumPy), which ``torch.from_dlpack``, ``cupy.from_dlpack``,
+        ``jax.dlpack.from_dlpack`` and, on the CPU, ``numpy.from_dlpack`` take without a copy
+        (``device_maps``).
         """
         grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
         channels = parse_channels(channels)
         if device:
             check_device_maps(self.backend)
-            return self.backend.device_maps(self.nets, grid, channels)
-        stacked = self.backend.evaluate(self.nets, grid, channels)
+            return device_maps(self.backend, self.nets, grid, channels, self.uncertainty_points)
+        stacked = surface.evaluate(self.backend, self.nets, grid, channels, self.uncertainty_points)
         return split_channels(stacked, channels)
 
     def evaluate_points(self, uv: np.ndarray) -> np.ndarray:
@@ -78,7 +86,36 @@ class FitResult:
         uv = np.asarray(uv, np.float64)
         if uv.shape[-1] != 2 or not (np.isfinite(uv).all() and uv.min() >= 0 and uv.max() <= 1):
             raise ValueError("uv must be an (N, 2) or (F, N, 2) array of finite values in [0, 1]")
-        return self.backend.evaluate_points(self.nets, uv)
+        return surface.evaluate_points(self.backend, self.nets, uv)
+
+    @cached_property
+    def smoothness(self) -> np.ndarray:
+        """(F,) the smoothness each face was fitted with (chosen by GCV for ``auto``)."""
+        if self.nets.smoothness is not None:
+            return self.nets.smoothness
+        return np.full(len(self), float(self.config.smoothness))
+
+    def uncertainty_points(self, uv: np.ndarray, predictive: bool = False) -> np.ndarray:
+        """(F, N) standard deviation of the depth channel at (N, 2) or (F, N, 2) uv, in its
+        units: sigma(u) sqrt(phi(u)^T A^-1 phi(u)), with A the fit's regularised normal matrix
+        and sigma(u)^2 the local variance of the depth residuals
+        (``bezier_batch.systems.uncertainty``). ``predictive``: of a new landmark there,
+        sigma(u) sqrt(1 + phi^T A^-1 phi)."""
+        uv = np.asarray(uv, np.float64)
+        weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
+        return systems.uncertainty(
+            self.uv, weights, self.config, self.smoothness, self._depth_residuals, uv, predictive
+        )
+
+    @cached_property
+    def _depth_residuals(self) -> np.ndarray:
+        """(F, L) depth residuals at the landmarks (the displacement's z with a base)."""
+        residual = surface.evaluate_points(self.backend, self.nets, self.uv) - self.points
+        if self.nets.alignment is not None:  # into the aligned frame: R^T r
+            residual = np.einsum(
+                "fld,fdi->fli", residual, surface.decompose(self.nets.alignment)[1]
+            )
+        return residual[..., 2]
 
     def metrics(self, face: int) -> dict:
         """JSON-ready metrics of one face, with the normalisation that its units follow."""
@@ -100,6 +137,10 @@ class FitResult:
             "min_patch_landmarks": self.nets.counts.min(axis=1),
             "max_patch_cond": self.nets.cond.max(axis=1),
         }
+        if self.nets.alignment is not None:
+            columns["alignment"] = self.nets.alignment.reshape(len(self), 16)
+        if self.nets.smoothness is not None:
+            columns["smoothness"] = self.nets.smoothness
         columns = {name: np.asarray(values).tolist() for name, values in columns.items()}
         return {**columns, "normalise": [self.config.normalise] * len(self)}
 
@@ -112,6 +153,26 @@ def split_channels(stacked: np.ndarray, channels: tuple[str, ...]) -> dict[str, 
         maps[name] = stacked[..., at] if width == 1 else stacked[..., at : at + width]
         at += width
     return maps
+
+
+def device_maps(
+    engine: Backend,
+    nets: ControlNets,
+    grid: GridSpec,
+    channels: tuple[str, ...],
+    uncertainty: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> dict:
+    """Maps on ``engine``'s device: channel -> C-contiguous (F, H, W[, 3]) array. The backend
+    evaluates its own channels there; those that ``surface.needs_host`` (uncertainty, position
+    and normal with a base) are composed on the host and copied to the device."""
+    host = tuple(c for c in channels if surface.needs_host(nets, (c,)))
+    own = tuple(c for c in channels if c not in host)
+    maps = engine.device_maps(nets, grid, own) if own else {}
+    if host:
+        stacked = surface.evaluate(engine, nets, grid, host, uncertainty)
+        for name, values in split_channels(stacked, host).items():
+            maps[name] = engine.device_array(values)
+    return {name: maps[name] for name in channels}
 
 
 def check_device_maps(engine: Backend) -> None:
@@ -180,11 +241,41 @@ def fit_checked(
     uv = params.parameterise(points, config, uv)
     if weights is not None:
         weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
-    nets = replace(engine.fit(uv, points, config, weights), outline=params.outline(uv))
-    squared = engine.evaluate_points(nets, uv) - points
+    targets, alignment = surface.align(points, config, weights)
+    nets = fit_nets(engine, uv, targets, config, weights)
+    nets = replace(nets, outline=params.outline(uv), alignment=alignment)
+    squared = surface.evaluate_points(engine, nets, uv) - points
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
     errors = np.sqrt(squared[..., 0] + squared[..., 1] + squared[..., 2])
-    return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors)
+    return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors, weights)
+
+
+def fit_nets(
+    engine: Backend,
+    uv: np.ndarray,
+    points: np.ndarray,
+    config: FitConfig,
+    weights: np.ndarray | None,
+) -> ControlNets:
+    """``engine.fit``; with ``smoothness="auto"``, each face's smoothness is chosen by GCV
+    (``systems.choose_smoothness``, float64 on the host) and the engine fits the faces of each
+    chosen value together; ``nets.smoothness`` records the choice."""
+    if config.smoothness != "auto":
+        return engine.fit(uv, points, config, weights)
+    chosen = systems.choose_smoothness(uv, points, config, weights)
+    parts, order = [], []
+    for value in np.unique(chosen):
+        faces = np.flatnonzero(chosen == value)
+        part_uv = uv if uv.ndim == 2 else uv[faces]
+        part_w = weights if weights is None or weights.ndim == 1 else weights[faces]
+        parts.append(engine.fit(part_uv, points[faces], replace(config, smoothness=value), part_w))
+        order.append(faces)
+    inverse = np.argsort(np.concatenate(order))
+    nets, counts, cond = (
+        np.concatenate([getattr(part, name) for part in parts])[inverse]
+        for name in ("nets", "counts", "cond")
+    )
+    return ControlNets(config, nets, counts, cond, smoothness=chosen)
 
 
 def holdout_rmse(

@@ -140,6 +140,18 @@ def _gib(text: str) -> float:
 VERBOSE_HELP = "show the device libraries' messages (Warp's banner and module loads)"
 
 
+def _smoothness(text: str) -> float | str:
+    """'auto' or a number."""
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--smoothness must be a number or auto, got {text!r}"
+        ) from None
+
+
 def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     defaults = FitConfig()
     method = parser.add_argument_group("method")
@@ -184,6 +196,23 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "displacement map from MediaPipe's canonical UVs",
     )
     method.add_argument(
+        "--base",
+        choices=("canonical", "none"),
+        default=None,
+        help="canonical: fit the displacement from MediaPipe's canonical face, similarity-aligned "
+        "to each face (default with --param canonical; the map is then that displacement, the "
+        "alignment goes into the manifest); none: fit the landmarks themselves (default with "
+        "--param bbox)",
+    )
+    method.add_argument(
+        "--fit",
+        choices=("patch", "coupled"),
+        default=None,
+        help="patch: each patch fitted alone (the paper; default with --param bbox); coupled: "
+        "all patches of a face in one least-squares system whose penalty makes overlapping "
+        "patches agree (default with --param canonical; with bbox it is solved on the host)",
+    )
+    method.add_argument(
         "--normalise",
         choices=NORMALISES,
         default=defaults.normalise,
@@ -198,10 +227,12 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     )
     method.add_argument(
         "--smoothness",
-        type=float,
-        default=defaults.smoothness,
-        metavar="X",
-        help=f"second-difference penalty on the control net (default {defaults.smoothness:g})",
+        type=_smoothness,
+        default=None,
+        metavar="X|auto",
+        help=f"second-difference penalty on the control net (default {defaults.smoothness:g}; "
+        "auto with --param canonical); auto: chosen per face by generalised cross-validation "
+        "over 1e-6..1e-2, on the host (the choice goes into the manifest as 'smoothness')",
     )
     out = parser.add_argument_group("outputs")
     out.add_argument(
@@ -223,8 +254,9 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "--channels",
         default="depth,mask",
         metavar="LIST",
-        help="maps: depth, mask, normal, position or all (default depth,mask); none: the "
-        "store holds nets and metrics only (--outputs zarr)",
+        help="maps: depth, mask, normal, position, uncertainty (the depth's standard deviation, "
+        "computed on the host) or all (default depth,mask); none: the store holds nets and "
+        "metrics only (--outputs zarr)",
     )
     out.add_argument(
         "--dtype",
@@ -544,6 +576,8 @@ def _fit(args: argparse.Namespace) -> int:
         smoothness=args.smoothness,
         param=args.param,
         normalise=args.normalise,
+        base=args.base or "auto",
+        fit=args.fit,
     )
     outputs = (
         ()

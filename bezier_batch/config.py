@@ -16,14 +16,21 @@ import numpy as np
 Blend = Literal["smooth", "gaussian"]
 Param = Literal["bbox", "canonical", "given"]
 Normalise = Literal["none", "bbox", "interocular"]
+Base = Literal["canonical", "none"]
+Fit = Literal["patch", "coupled"]
 
 BLENDS = ("smooth", "gaussian")
 PARAMS = ("bbox", "canonical", "given")
 NORMALISES = ("none", "bbox", "interocular")
+BASES = ("canonical", "none")
+FITS = ("patch", "coupled")
 MAX_DEGREE = 8
 
 #: channel name -> number of components, in the order maps are stacked.
-CHANNELS: dict[str, int] = {"depth": 1, "position": 3, "normal": 3, "mask": 1}
+CHANNELS: dict[str, int] = {"depth": 1, "position": 3, "normal": 3, "mask": 1, "uncertainty": 1}
+#: channels computed on the host from the fit (``bezier_batch.surface.evaluate``), not by
+#: backends: ``uncertainty``, the depth channel's standard deviation.
+HOST_CHANNELS = ("uncertainty",)
 
 
 class ConfigError(ValueError):
@@ -80,7 +87,8 @@ class PatchLayout:
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Every choice of the method (defaults: 4x4 patches, overlap 0.25, bicubic, smooth blend).
+    """Every choice of the method (defaults: 4x4 patches, overlap 0.25, bicubic, smooth blend;
+    ``base``, ``fit`` and ``smoothness`` default by ``param``, resolved when built).
 
     - ``degree``: (p, q), the Bezier degree in u and in v, 1..8 each.
     - ``blend``: ``smooth`` (weight (16 s(1-s) t(1-t))^2, zero with its first derivative at the
@@ -90,10 +98,20 @@ class FitConfig:
     - ``ridge``, ``smoothness``: regularisers of each patch's least squares, both multiplied by
       the expected number of landmarks in a window (L times the window's area), so one value
       works for any landmark density. ``ridge`` pulls control points toward the face's centroid,
-      ``smoothness`` penalises second differences of the control net along u and along v.
+      ``smoothness`` penalises second differences of the control net along u and along v;
+      ``"auto"`` picks it per face by generalised cross-validation (``bezier_batch.systems``).
+      Default: ``auto`` for ``param="canonical"``, 1e-4 otherwise.
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
       x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
+    - ``base``: ``canonical`` fits the displacement from MediaPipe's canonical face, similarity-
+      aligned to each face (``bezier_batch.surface``; ``param="canonical"`` only, its default),
+      or ``none`` (the landmarks themselves; the default of the other parameterisations).
+    - ``fit``: ``patch`` (each patch fitted alone, the paper) or ``coupled`` (all patches of a
+      face in one least-squares system of the blended surface, with a penalty that makes
+      neighbouring patches agree where their windows overlap; ``bezier_batch.systems``).
+      Default: ``coupled`` for ``param="canonical"`` (one shared linear map, applied on the
+      device), ``patch`` otherwise (a per-face coupled system is solved on the host).
     """
 
     patches: tuple[int, int] = (4, 4)
@@ -102,9 +120,11 @@ class FitConfig:
     blend: Blend = "smooth"
     sigma: float = 0.25
     ridge: float = 1e-6
-    smoothness: float = 1e-4
+    smoothness: float | Literal["auto"] | None = None
     param: Param = "bbox"
     normalise: Normalise = "none"
+    base: Base | Literal["auto"] = "auto"
+    fit: Fit | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))
@@ -113,15 +133,38 @@ class FitConfig:
         PatchLayout(*self.patches, self.overlap)  # validates patches and overlap
         if not all(1 <= d <= MAX_DEGREE for d in self.degree):
             raise ConfigError(f"degree must be 1..{MAX_DEGREE} per direction, got {self.degree}")
-        for name, allowed in (("blend", BLENDS), ("param", PARAMS), ("normalise", NORMALISES)):
+        canonical = self.param == "canonical"  # its defaults: the measured best (bench/)
+        if self.base == "auto":
+            object.__setattr__(self, "base", "canonical" if canonical else "none")
+        if self.fit is None:
+            object.__setattr__(self, "fit", "coupled" if canonical else "patch")
+        if self.smoothness is None:
+            object.__setattr__(self, "smoothness", "auto" if canonical else 1e-4)
+        choices = (
+            ("blend", BLENDS),
+            ("param", PARAMS),
+            ("normalise", NORMALISES),
+            ("base", BASES),
+            ("fit", FITS),
+        )
+        for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ConfigError(
                     f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
                 )
+        if self.base == "canonical" and self.param != "canonical":
+            raise ConfigError(
+                f"base='canonical' needs param='canonical' (got param={self.param!r}): the base is "
+                "the canonical face in its own UV; use base='none'"
+            )
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ConfigError(f"sigma must be > 0, got {self.sigma}")
         for name in ("ridge", "smoothness"):
             value = getattr(self, name)
+            if name == "smoothness" and value == "auto":
+                continue
+            if isinstance(value, str):
+                raise ConfigError(f"{name} must be a number{' or auto' * (name == 'smoothness')}")
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {value}")
             object.__setattr__(self, name, float(value))
@@ -133,8 +176,10 @@ class FitConfig:
 
     @classmethod
     def paper(cls, **overrides) -> FitConfig:
-        """The paper's construction as written: Gaussian blend, no smoothness, a tiny ridge."""
-        return cls(**{"blend": "gaussian", "smoothness": 0.0, "ridge": 1e-9, **overrides})
+        """The paper's construction as written: Gaussian blend, no smoothness, a tiny ridge, no
+        base, each patch fitted alone."""
+        paper = {"blend": "gaussian", "smoothness": 0.0, "ridge": 1e-9, "base": "none"}
+        return cls(**{**paper, "fit": "patch", **overrides})
 
     @property
     def layout(self) -> PatchLayout:

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import surface
 from ._version import __version__
 from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend, no_wait
@@ -732,6 +733,8 @@ class _Pipeline:
         values = {
             "nets": result.nets.nets.reshape(n, result.nets.nets.shape[1], -1, 3),
             "outline": np.broadcast_to(result.nets.outline, (n, *result.nets.outline.shape[1:])),
+            "smoothness": result.smoothness,
+            **({"alignment": result.nets.alignment} if result.nets.alignment is not None else {}),
             "centroid": result.centroid,
             "scale": result.scale,
             "rmse": result.rmse,
@@ -807,6 +810,7 @@ def write_jobs(chunk: _Chunk, maps: dict, options: OutputOptions, per_job: int) 
     kind -> (buffer, channels))."""
     result, faces = chunk.result, chunk.faces
     attributes = exr_attributes(result)
+    drawn = surface.display_nets(result.nets) if options.needs_nets else None
     jobs = []
     for start in range(0, len(faces), per_job):
         end = min(start + per_job, len(faces))
@@ -822,7 +826,7 @@ def write_jobs(chunk: _Chunk, maps: dict, options: OutputOptions, per_job: int) 
                     FINGERPRINT: [face.fingerprint for face in part],
                 },
                 maps=maps,
-                nets=result.nets.nets[start:end] if options.needs_nets else None,
+                nets=drawn[start:end] if options.needs_nets else None,
                 points=result.points[start:end] if options.needs_nets else None,
                 attributes=attributes,
                 photos=photos if any(p is not None for p in photos) else None,
@@ -890,13 +894,23 @@ class _Staging:
         """Start evaluating ``chunk``'s maps; returns the callable that waits for them and
         returns (the buffer whose first rows hold them, (F, H, W, C), channels)."""
         result = chunk.result
+        host = surface.needs_host(result.nets, channels)  # composed with the base on the host
         if not (self.asynchronous or self.shared):
-            maps = _Fresh(self.engine.evaluate(result.nets, grid, channels))
+            maps = _Fresh(
+                surface.evaluate(
+                    self.engine, result.nets, grid, channels, result.uncertainty_points
+                )
+            )
             return lambda: (maps, channels)
         buffer = self._take((grid.height, grid.width, channel_width(channels)))
         chunk.releases.append(functools.partial(self.free[buffer.array.shape[1:]].put, buffer))
         out = buffer.array[: len(result)]
-        if self.asynchronous:
+        if host:
+            out[...] = surface.evaluate(
+                self.engine, result.nets, grid, channels, result.uncertainty_points
+            )
+            wait = no_wait
+        elif self.asynchronous:
             wait = self.engine.evaluate_async(result.nets, grid, channels, out)
         else:
             out[...] = self.engine.evaluate(result.nets, grid, channels)
@@ -944,6 +958,15 @@ def exr_attributes(result: FitResult) -> dict:
         "software": f"bezier-batch {__version__}",
         "map": "depth" if result.config.param == "bbox" else "uv displacement",
         "units": "prepared landmark units (normalised image units / scale)",
+        **(
+            {
+                "frame": "displacement in the aligned frame: position = R (s base + "
+                "displacement) + t, metrics.alignment = [[s R, t], [0, 1]] (canonical cm -> "
+                "prepared frame, row-major)"
+            }
+            if result.nets.alignment is not None
+            else {}
+        ),
     }
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .api import check_device_maps, fit_checked
+from .api import check_device_maps, device_maps, fit_checked
 from .backends import Backend, get_backend
 from .config import FitConfig, GridSpec, parse_channels
 from .params import face_problems
@@ -290,7 +290,9 @@ def _evaluated(
 ) -> Generator[Batch]:
     """Each batch's maps on the device: stored nets evaluated, landmarks fitted first."""
     for item in work:
-        nets = item.nets
-        if nets is None:
-            nets = fit_checked(item.landmarks, item.ids, config, engine).nets
-        yield Batch(item.ids, item.index, engine.device_maps(nets, grid, channels))
+        if item.nets is None:
+            fitted = fit_checked(item.landmarks, item.ids, config, engine)
+            maps = device_maps(engine, fitted.nets, grid, channels, fitted.uncertainty_points)
+        else:
+            maps = device_maps(engine, item.nets, grid, channels)
+        yield Batch(item.ids, item.index, maps)

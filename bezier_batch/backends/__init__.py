@@ -27,8 +27,11 @@ A backend whose arrays export DLPack (Warp, NumPy) can leave maps on its device:
 
         def device_maps(self, nets, grid, channels) -> dict: ...  # channel -> (F, H, W[, 3])
 
+        def device_array(self, array) -> array: ...  # a host map copied to the device
+
 one C-contiguous array per channel, complete when returned (``FitResult.evaluate(device=True)``
-and ``bb.stream`` use it). OpenCL has none: pyopencl arrays export no DLPack.
+and ``bb.stream`` use them; channels composed on the host go through ``device_array``). OpenCL
+has none: pyopencl arrays export no DLPack.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import reference
+from .. import reference, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..reference import ControlNets
 from . import BackendUnavailable
@@ -26,6 +26,9 @@ class NumpyBackend:
         config: FitConfig,
         weights: np.ndarray | None = None,
     ) -> ControlNets:
+        systems.require_fixed(config)
+        if config.fit == "coupled":
+            return systems.fit(uv, points, config, weights)
         return reference.fit(uv, points, config, weights)
 
     def evaluate(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> np.ndarray:
@@ -42,6 +45,10 @@ class NumpyBackend:
             part = stacked[..., at] if width == 1 else stacked[..., at : at + width]
             maps[name], at = np.ascontiguousarray(part), at + width
         return maps
+
+    def device_array(self, array: np.ndarray) -> np.ndarray:
+        """A host array as this backend's device array: C-contiguous float64."""
+        return np.ascontiguousarray(array, np.float64)
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         return reference.evaluate_points(nets, uv)

@@ -29,7 +29,7 @@ from functools import cache
 
 import numpy as np
 
-from .. import reference
+from .. import reference, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..reference import ControlNets
@@ -299,9 +299,12 @@ class WarpBackend:
         config: FitConfig,
         weights: np.ndarray | None = None,
     ) -> ControlNets:
+        systems.require_fixed(config)
         faces, count = points.shape[:2]
         if weights is None:
             weights = np.ones(uv.shape[:-1])
+        if config.fit == "coupled" and not (uv.ndim == 2 and weights.ndim == 1):
+            return systems.fit(uv, points, config, weights)  # per face: float64 on the host
         p, q = config.degree
         k = config.layout.count
         points_dev = self.to_device(points, self.wp.vec3)
@@ -423,6 +426,14 @@ class WarpBackend:
         self.wp.synchronize_stream(self.device.stream)
         return host.numpy()
 
+    def device_array(self, array: np.ndarray):
+        """A host array (F, H, W) or (F, H, W, 3) as a float32 ``wp.array`` on the device,
+        complete when returned (as ``device_maps``' arrays)."""
+        out = self.wp.array(np.ascontiguousarray(array, np.float32), device=self.device)
+        if self.device.is_cuda:
+            self.wp.synchronize_stream(self.device.stream)
+        return out
+
     def to_device(self, array: np.ndarray, dtype):
         """A float32 device copy of a host array; vector dtypes take the last axis."""
         return self.wp.array(
@@ -463,12 +474,12 @@ class WarpBackend:
         self, uv: np.ndarray, weights: np.ndarray, config: FitConfig
     ) -> SharedOperator:
         """The float64 regularised pseudo-inverse of a shared (L, 2) parameterisation, cached."""
-        key = (config.layout, config.degree, config.ridge, config.smoothness, _digest(uv, weights))
+        key = (config.layout, config.degree, config.ridge, config.smoothness, config.fit)
+        key += (config.blend, config.sigma, _digest(uv, weights))
         if key not in self._operators:
             wp = self.wp
-            system, weighted, counts = reference.normal_matrices(uv, weights, config)
-            operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))  # (K, C, L)
-            inside = np.abs(weighted).sum(axis=-1) > 0  # (K, L)
+            operator, counts, cond = systems.shared_operator(uv, weights, config)  # (K, C, L)
+            inside = np.abs(operator).sum(axis=1) > 0  # (K, L)
             size = max(1, int(inside.sum(axis=1).max()))
             members = np.zeros((len(inside), size), np.int32)
             table = np.zeros((len(inside), size, config.coefficients))
@@ -482,7 +493,7 @@ class WarpBackend:
                 wp.array(members.ravel(), dtype=wp.int32, device=self.device),
                 wp.array(inside.sum(axis=1).astype(np.int32), dtype=wp.int32, device=self.device),
                 counts,
-                np.linalg.cond(system),
+                cond,
             )
         return self._operators[key]
 

@@ -142,6 +142,9 @@ def store_arrays(config: FitConfig, options: StoreOptions, faces: int = 0) -> li
             float("nan"),
             "the face region's polygon in (u, v), for the mask",
         ),
+        ArraySpec(
+            "smoothness", (), "float64", ("face",), None, float("nan"), "smoothness fitted with"
+        ),
         ArraySpec("centroid", (3,), "float64", ("face", "xyz"), None, float("nan"), FRAME),
         ArraySpec("scale", (), "float64", ("face",), None, float("nan"), "normalisation scale"),
         ArraySpec("rmse", (), "float64", ("face",), None, float("nan"), "RMSE at the landmarks"),
@@ -150,6 +153,19 @@ def store_arrays(config: FitConfig, options: StoreOptions, faces: int = 0) -> li
             "rmse_rel", (), "float64", ("face",), None, float("nan"), "RMSE / the face's extent"
         ),
     ]
+    if config.base == "canonical":
+        arrays.append(
+            ArraySpec(
+                "alignment",
+                (4, 4),
+                "float64",
+                ("face", "row", "column"),
+                inner,
+                float("nan"),
+                "similarity from the canonical face (cm) to the prepared frame: the surface is "
+                "R (s B + D) + t, with B the canonical base and D the nets' displacement",
+            )
+        )
     for name in options.channels:
         vector = CHANNELS[name] > 1
         arrays.append(
@@ -817,16 +833,24 @@ class FaceStore:
 
     def nets(self, sel: Selection):
         """The selected faces' ControlNets (nets (n, K, p+1, q+1, 3) float32 as stored, their
-        outlines; ``counts`` zeros and ``cond`` ones: not stored), ready for
-        ``backend.evaluate``."""
+        outlines, smoothness and, with the canonical base, alignments (n, 4, 4); ``counts``
+        zeros and ``cond`` ones: not stored), ready for ``surface.evaluate``."""
         from ..reference import ControlNets
 
         p, q = self.config.degree
         nets = self.read("nets", sel)
         nets = nets.reshape(len(nets), self.config.layout.count, p + 1, q + 1, 3)
         shape = nets.shape[:2]
-        outline = self.read("outline", sel)
-        return ControlNets(self.config, nets, np.zeros(shape, np.int64), np.ones(shape), outline)
+        alignment = self.read("alignment", sel) if self.config.base == "canonical" else None
+        return ControlNets(
+            self.config,
+            nets,
+            np.zeros(shape, np.int64),
+            np.ones(shape),
+            self.read("outline", sel),
+            alignment=alignment,
+            smoothness=self.read("smoothness", sel),
+        )
 
     def maps(self, sel: Selection, channels: str | Sequence[str] | None = None) -> dict:
         """Stored maps: channel -> (n, H, W) or (n, H, W, 3) at the stored dtype."""
@@ -852,13 +876,21 @@ class FaceStore:
         backend="numpy",
     ) -> dict[str, np.ndarray]:
         """Maps decoded from the stored nets on any backend at any grid (default the stored
-        one): channel -> (n, H, W) or (n, H, W, 3) float32; failed faces give NaN."""
+        one): channel -> (n, H, W) or (n, H, W, 3) float32; failed faces give NaN. The
+        uncertainty channel needs the fit's residuals: it is only stored, never decoded."""
+        from .. import surface
         from ..api import split_channels
         from ..backends import get_backend
+        from ..config import HOST_CHANNELS
 
         grid = self.grid if grid is None else grid
         grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
-        channels = self._channels(channels, tuple(CHANNELS))
+        channels = self._channels(channels, tuple(c for c in CHANNELS if c not in HOST_CHANNELS))
+        if "uncertainty" in channels:
+            raise StoreError(
+                "the uncertainty channel cannot be decoded from nets (it needs the fit's "
+                "residuals): fit with --channels ...,uncertainty and read it with maps()"
+            )
         nets = self.nets(sel)
         if nets.faces == 0:
             width = {c: (CHANNELS[c],) if CHANNELS[c] > 1 else () for c in channels}
@@ -868,8 +900,12 @@ class FaceStore:
             nets,
             nets=np.where(ok[:, None, None, None, None], nets.nets, 0.0),
             outline=np.where(ok[:, None, None], nets.outline, 0.0),
+            alignment=None
+            if nets.alignment is None
+            else np.where(ok[:, None, None], nets.alignment, np.eye(4)),
         )
-        stacked = np.asarray(get_backend(backend).evaluate(nets, grid, channels), np.float32)
+        engine = get_backend(backend)
+        stacked = np.asarray(surface.evaluate(engine, nets, grid, channels), np.float32)
         stacked[~ok] = np.nan
         return split_channels(stacked, channels)
 

@@ -1,0 +1,266 @@
+"""Beyond the paper: the canonical base and its alignment (bezier_batch.surface), the coupled
+fit, automatic smoothing, uncertainty; each new mode on every backend against the reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import bezier_batch as bb
+from bezier_batch import params, surface, systems
+from bezier_batch.synth import _rotations
+
+CANONICAL = bb.FitConfig(param="canonical")
+
+
+def similarity(angles, scale: float, shift) -> np.ndarray:
+    """(4, 4) similarity: scale * rotation(angles), then shift."""
+    out = np.eye(4)
+    out[:3, :3] = scale * _rotations(np.asarray(angles, float)[None])[0]
+    out[:3, 3] = shift
+    return out
+
+
+def test_canonical_face_has_zero_displacement():
+    result = bb.fit(bb.sample_faces()["canonical"], CANONICAL)
+    assert result.config.base == "canonical"
+    assert np.abs(result.nets.nets).max() < 1e-12
+    assert result.rmse[0] < 1e-12 * result.extent[0]
+    maps = result.evaluate(32, "depth")
+    assert np.abs(maps["depth"]).max() < 1e-12
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    angles=st.tuples(*[st.floats(-0.4, 0.4)] * 3),
+    scale=st.floats(0.02, 0.2),
+    shift=st.tuples(*[st.floats(-0.1, 0.1)] * 3),
+)
+def test_similarity_of_the_canonical_face_is_recovered(angles, scale, shift):
+    """Points = M C (in the prepared frame): the alignment is M and the displacement is 0."""
+    transform = similarity(angles, scale, shift)
+    xyz = params.canonical_face().xyz
+    points = (xyz @ transform[:3, :3].T + transform[:3, 3])[None]
+    found = surface.umeyama(xyz, points)
+    np.testing.assert_allclose(found[0], transform, atol=1e-12)
+    targets = surface.displacement_targets(points, found)
+    assert np.abs(targets).max() < 1e-12 * scale * 20
+
+
+def test_similarity_transformed_face_through_fit():
+    """Landmarks in image coordinates that are a similarity of the canonical face: fit recovers
+    the transform (up to the preparation's flip and centring) and a zero displacement."""
+    transform = similarity((0.1, -0.2, 0.15), 0.03, (0.0, 0.0, 0.0))
+    xyz = params.canonical_face().xyz
+    prepared = xyz @ transform[:3, :3].T
+    landmarks = prepared * np.array([1.0, -1.0, -1.0]) + np.array([0.5, 0.5, 0.0])
+    result = bb.fit(landmarks, CANONICAL)
+    expected = transform.copy()
+    expected[:3, 3] = -(xyz.mean(axis=0) @ transform[:3, :3].T)  # centred on the centroid
+    np.testing.assert_allclose(result.nets.alignment[0], expected, atol=1e-12)
+    assert np.abs(result.nets.nets).max() < 1e-12
+    assert result.rmse[0] < 1e-12
+    np.testing.assert_allclose(result.metrics(0)["alignment"], expected.ravel(), atol=1e-12)
+
+
+def test_alignment_ignores_held_out_landmarks(real_face):
+    """Weight 0 landmarks never inform the alignment: moving them changes nothing."""
+    weights = np.ones(468)
+    weights[100:200] = 0.0
+    moved = real_face.copy()
+    moved[100:200] += 0.05
+    a = bb.fit(real_face, CANONICAL, weights=weights)
+    b = bb.fit(moved, CANONICAL, weights=weights)
+    # the centroid moves with the landmarks; the alignment is the same in image coordinates
+    shift = b.centroid - a.centroid
+    np.testing.assert_allclose(a.nets.alignment[0, :3, :3], b.nets.alignment[0, :3, :3])
+    np.testing.assert_allclose(
+        a.nets.alignment[0, :3, 3] - shift[0], b.nets.alignment[0, :3, 3], atol=1e-12
+    )
+    np.testing.assert_allclose(a.nets.nets, b.nets.nets, atol=1e-12)
+
+
+def test_base_interpolates_the_mesh_and_is_continuous():
+    face = params.canonical_face()
+    np.testing.assert_allclose(surface.base_points(face.uv), face.xyz, atol=1e-9)
+    # a fine line across the whole domain, through the mesh and out past the oval: no jumps
+    t = np.linspace(0.0, 1.0, 20001)
+    line = np.stack([t, 0.3 + 0.4 * t], axis=-1)
+    steps = np.linalg.norm(np.diff(surface.base_points(line), axis=0), axis=-1)
+    assert steps.max() < 200 * np.median(steps[steps > 0]) and steps.max() < 0.05
+
+
+def test_full_surface_channels_are_the_composition(real_face):
+    """position = R (s B + D) + t and depth = D_z, reproduced from nets + alignment alone."""
+    result = bb.fit(real_face, CANONICAL)
+    grid = bb.GridSpec(24, 20)
+    maps = result.evaluate(grid, "depth,position,normal,mask")
+    uv = surface.grid_points(grid).reshape(-1, 2)
+    displacement = bb.reference.evaluate_points(result.nets, uv)
+    expected = surface.compose(result.nets.alignment, surface.base_points(uv), displacement)
+    np.testing.assert_allclose(maps["position"].reshape(1, -1, 3), expected, atol=1e-12)
+    np.testing.assert_allclose(maps["depth"].reshape(1, -1), displacement[..., 2], atol=1e-12)
+    np.testing.assert_allclose(result.evaluate_points(uv), expected, atol=1e-12)
+    # normals: unit, pointing out of the face
+    normal = maps["normal"][0]
+    np.testing.assert_allclose(np.linalg.norm(normal, axis=-1), 1.0, atol=1e-12)
+    assert np.median(normal[maps["mask"][0] > 0, 2]) > 0.5  # the face looks at the viewer
+
+
+def assert_close_maps(got: dict, want: dict, tolerance: float) -> None:
+    for name, array in want.items():
+        scale = max(np.abs(array).max(), 1e-12)
+        assert np.abs(got[name] - array).max() <= tolerance * scale, name
+
+
+def faces_like(real_face, rng, count: int = 3) -> np.ndarray:
+    """``count`` faces: the astronaut, jittered by 1e-3 (image units)."""
+    return real_face + rng.normal(0.0, 1e-3, (count, *real_face.shape))
+
+
+def test_base_mode_matches_the_reference(backend, real_face, rng):
+    faces = faces_like(real_face, rng)
+    weights = (rng.random((3, 468)) > 0.2).astype(float)
+    want = bb.fit(faces, CANONICAL, weights=weights)
+    got = bb.fit(faces, CANONICAL, weights=weights, backend=backend)
+    np.testing.assert_allclose(got.nets.alignment, want.nets.alignment)
+    np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
+    channels = "depth,position,normal,mask"
+    assert_close_maps(got.evaluate(40, channels), want.evaluate(40, channels), 2e-4)
+
+
+def test_paper_mode_is_the_paper():
+    config = bb.FitConfig.paper(param="canonical")
+    assert (config.base, config.fit, config.smoothness, config.blend) == (
+        "none",
+        "patch",
+        0.0,
+        "gaussian",
+    )
+    with pytest.raises(bb.ConfigError, match="base='canonical' needs param='canonical'"):
+        bb.FitConfig(base="canonical")
+    with pytest.raises(bb.ConfigError, match="smoothness"):
+        bb.FitConfig(smoothness="often")
+
+
+def test_one_system_per_face_is_the_reference_fit_when_not_coupled(real_face):
+    """systems' block-diagonal system of fit='patch' is exactly the reference's patches."""
+    for param in ("bbox", "canonical"):
+        config = bb.FitConfig(param=param, base="none", fit="patch", smoothness=1e-4)
+        points, _, _ = params.prepare(real_face[None], "none")
+        uv = params.parameterise(points, config)
+        want = bb.reference.fit(uv, points, config)
+        got = systems.fit(uv, points, config)
+        np.testing.assert_allclose(got.nets, want.nets, atol=1e-12)
+
+
+def polynomial_case(rng, count: int, degree: tuple[int, int]):
+    """(uv (count, 2), points (count, 3), f) with f a random polynomial of degree (p, q)."""
+    p, q = degree
+    coefficients = rng.normal(size=(p + 1, q + 1, 3))
+
+    def f(uv):
+        powers_u = uv[..., 0, None] ** np.arange(p + 1)
+        powers_v = uv[..., 1, None] ** np.arange(q + 1)
+        return np.einsum("...i,...j,ijd->...d", powers_u, powers_v, coefficients)
+
+    uv = rng.random((count, 2))
+    return uv, f(uv), f
+
+
+def test_coupled_fit_reproduces_polynomials_across_patch_boundaries(backend, rng):
+    """150 landmarks for 5x5 bicubic patches: most windows hold fewer landmarks than control
+    points, so patches fitted alone cannot find the polynomial; the coupled fit, whose penalty
+    vanishes on a polynomial, reproduces it everywhere, across every patch boundary (up to the
+    ridge's pull, hence a tiny ridge)."""
+    uv, points, f = polynomial_case(rng, 150, (3, 3))
+    config = bb.FitConfig(patches=5, smoothness=0.0, ridge=1e-13, param="given", fit="coupled")
+    nets = backend.fit(uv, points[None], config)
+    t = np.linspace(0.0, 1.0, 41)
+    query = np.stack(np.meshgrid(t, t), axis=-1).reshape(-1, 2)  # 0.2-spaced patch borders
+    want = f(query)
+    scale = np.abs(want).max()
+    got = backend.evaluate_points(nets, query)[0]
+    assert np.abs(got - want).max() < 1e-4 * scale
+    alone = bb.reference.fit(uv, points[None], bb.FitConfig(**{**config.__dict__, "fit": "patch"}))
+    assert np.abs(bb.reference.evaluate_points(alone, query)[0] - want).max() > 1e-2 * scale
+
+
+def test_gcv_smooths_noisier_faces_more():
+    clean = bb.synthetic_faces(6, seed=5, noise=1e-4)
+    noisy = clean + np.random.default_rng(1).normal(0.0, 4e-3, clean.shape)
+    for config in (
+        bb.FitConfig(param="canonical", smoothness="auto"),
+        bb.FitConfig(param="canonical", smoothness="auto", fit="coupled"),
+    ):
+        low = bb.fit(clean, config).smoothness
+        high = bb.fit(noisy, config).smoothness
+        assert set(low) | set(high) <= set(systems.LAMBDAS)
+        assert np.all(high >= low) and np.mean(np.log(high)) > np.mean(np.log(low)) + 1.0
+
+
+def test_chosen_smoothness_is_recorded_and_reproduces_the_fit(real_face):
+    config = bb.FitConfig(param="canonical", smoothness="auto", fit="coupled")
+    result = bb.fit(real_face, config)
+    chosen = result.smoothness[0]
+    assert result.metrics(0)["smoothness"] == chosen
+    fixed = bb.fit(real_face, bb.FitConfig(param="canonical", smoothness=chosen, fit="coupled"))
+    np.testing.assert_allclose(result.nets.nets, fixed.nets.nets, atol=1e-12)
+
+
+def test_uncertainty_grows_in_a_hole(real_face):
+    """The 82 landmarks within 0.1 (uv) of the face's centre left out: the surface's standard
+    deviation there doubles, and exceeds the rest of the face's."""
+    uv = params.canonical_face().uv
+    hole = np.linalg.norm(uv - np.array([0.5, 0.5]), axis=1) < 0.1
+    for fit in ("patch", "coupled"):
+        config = bb.FitConfig(param="canonical", fit=fit)
+        full = bb.fit(real_face, config).uncertainty_points(uv)[0]
+        holed = bb.fit(real_face, config, weights=(~hole).astype(float)).uncertainty_points(uv)[0]
+        assert np.median(holed[hole]) > 2 * np.median(full[hole])
+        assert np.median(holed[hole]) > 1.4 * np.median(holed[~hole])
+        assert np.all(holed > 0)
+
+
+def test_uncertainty_map_is_the_points_on_the_grid(real_face):
+    result = bb.fit(real_face, bb.FitConfig(param="canonical", smoothness="auto"))
+    grid = bb.GridSpec(12, 10)
+    maps = result.evaluate(grid, "uncertainty,depth")
+    expected = result.uncertainty_points(surface.grid_points(grid).reshape(-1, 2))
+    np.testing.assert_allclose(maps["uncertainty"].reshape(1, -1), expected)
+    with pytest.raises(ValueError, match="uncertainty"):
+        bb.reference.evaluate(result.nets, grid, ("uncertainty",))
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        bb.FitConfig(param="canonical", fit="coupled", smoothness="auto"),
+        bb.FitConfig(fit="coupled", smoothness="auto"),
+        bb.FitConfig(smoothness="auto", patches=(3, 5), degree=(2, 4)),
+    ],
+    ids=["canonical-coupled-auto", "bbox-coupled-auto", "bbox-patch-auto"],
+)
+def test_new_modes_match_the_reference(backend, real_face, rng, config):
+    faces = faces_like(real_face, rng, 2)
+    weights = (rng.random((2, 468)) > 0.1).astype(float)
+    want = bb.fit(faces, config, weights=weights)
+    got = bb.fit(faces, config, weights=weights, backend=backend)
+    np.testing.assert_array_equal(got.smoothness, want.smoothness)
+    np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
+    channels = "depth,position,normal,mask,uncertainty"
+    assert_close_maps(got.evaluate(24, channels), want.evaluate(24, channels), 2e-4)
+
+
+def test_shared_coupled_fit_runs_on_the_device_and_matches(backend, real_face, rng):
+    """A shared parameterisation's coupled fit is one linear map (``systems.shared_operator``)
+    that Warp and OpenCL apply on the device, as they do the per-patch one."""
+    faces = faces_like(real_face, rng, 3)
+    config = bb.FitConfig(param="canonical", fit="coupled", patches=(3, 5))
+    want = bb.fit(faces, config)
+    got = bb.fit(faces, config, backend=backend)
+    scale = np.abs(want.nets.nets).max()
+    assert np.abs(got.nets.nets - want.nets.nets).max() < 1e-5 * scale
+    np.testing.assert_allclose(got.nets.cond, want.nets.cond, rtol=1e-9)
