@@ -20,7 +20,10 @@ from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.io.store import RECORDS, STORE_NAME, StoreError, read_records
 from bezier_batch.synth import write_synthetic
 
-ARRAYS = ("ids", "status", "nets", "outline", "centroid", "scale", "rmse", "max_error", "rmse_rel")
+ARRAYS = (
+    *("ids", "status", "nets", "outline", "smoothness", "centroid", "scale"),
+    *("rmse", "max_error", "rmse_rel"),
+)
 BAD = {3: np.nan, 11: np.inf}  # faces made unfittable
 
 
@@ -359,3 +362,31 @@ def test_a_face_with_other_landmarks_redoes_its_shard(tmp_path):
     depth = bb.open_store(tmp_path).evaluate(3, 32, "depth")["depth"]
     expected = bb.fit(faces[3:4]).evaluate(32, "depth")["depth"]
     np.testing.assert_allclose(depth, expected, atol=1e-6 * np.ptp(expected))
+
+
+def test_a_canonical_store_decodes_the_full_surface_with_its_alignment(tmp_path):
+    """Canonical mode fits a displacement from the aligned canonical face: the store keeps each
+    face's alignment and smoothness, and decodes position and normal of the whole surface."""
+    config = bb.FitConfig(param="canonical")
+    faces = bb.synthetic_faces(4, seed=5)
+    dispatch.run(
+        dispatch.faces_from_array(faces),
+        tmp_path,
+        config,
+        OutputOptions(outputs=("zarr",), grid=bb.GridSpec(16), shard_faces=2),
+        progress=False,
+        pool="thread",
+        writers=1,
+    )
+    store = bb.open_store(tmp_path)
+    direct = bb.fit(faces, config)
+    nets = store.nets(slice(None))
+    assert nets.alignment is not None and nets.alignment.shape == (4, 4, 4)
+    np.testing.assert_allclose(nets.alignment, direct.nets.alignment, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(nets.smoothness, direct.smoothness)
+    want = direct.evaluate(24, "depth,position,normal,mask")
+    got = store.evaluate(slice(None), 24, "depth,position,normal,mask")
+    for name in ("depth", "position", "normal"):
+        scale = np.ptp(want[name])
+        np.testing.assert_allclose(got[name], want[name], rtol=0, atol=2e-6 * scale, err_msg=name)
+    np.testing.assert_array_equal(got["mask"], want["mask"])

@@ -145,7 +145,7 @@ DENSE_CASES = [
     ((5, 5), (2, 2), (9, 12), 1),
     ((2, 4), (4, 4), (21, 28), 3),
 ]
-CHANNEL_SETS = [("depth",), ("depth", "mask"), tuple(bb.CHANNELS), ("mask", "normal")]
+CHANNEL_SETS = [("depth",), ("depth", "mask"), BACKEND_CHANNELS, ("mask", "normal")]
 
 
 @pytest.mark.parametrize("evaluation", ["tiles", "grid"])

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
-from ..config import CHANNELS, ConfigError, FitConfig, GridSpec
+from ..config import CHANNELS, HOST_CHANNELS, ConfigError, FitConfig, GridSpec
 from . import atomic, manifest
 
 STORE_NAME = "faces.zarr"
@@ -877,15 +877,16 @@ class FaceStore:
     ) -> dict[str, np.ndarray]:
         """Maps decoded from the stored nets on any backend at any grid (default the stored
         one): channel -> (n, H, W) or (n, H, W, 3) float32; failed faces give NaN. The
-        uncertainty channel needs the fit's residuals: it is only stored, never decoded."""
+        uncertainty channel needs the fit's residuals: it is only stored, never decoded
+        (``all`` means every channel that decodes)."""
         from .. import surface
         from ..api import split_channels
         from ..backends import get_backend
-        from ..config import HOST_CHANNELS
 
         grid = self.grid if grid is None else grid
         grid = grid if isinstance(grid, GridSpec) else GridSpec(grid)
-        channels = self._channels(channels, tuple(c for c in CHANNELS if c not in HOST_CHANNELS))
+        decodable = tuple(c for c in CHANNELS if c not in HOST_CHANNELS)
+        channels = self._channels(channels, decodable, decodable)
         if "uncertainty" in channels:
             raise StoreError(
                 "the uncertainty channel cannot be decoded from nets (it needs the fit's "
@@ -941,10 +942,17 @@ class FaceStore:
         return lines
 
     @staticmethod
-    def _channels(channels, default: tuple[str, ...]) -> tuple[str, ...]:
+    def _channels(
+        channels, default: tuple[str, ...], every: tuple[str, ...] | None = None
+    ) -> tuple[str, ...]:
+        """Parsed ``channels``; ``default`` for None; ``every`` (when given) for ``all``."""
         from ..config import parse_channels
 
-        return default if channels is None else parse_channels(channels)
+        if channels is None:
+            return default
+        if every is not None and parse_channels(channels) == parse_channels("all"):
+            return every
+        return parse_channels(channels)
 
 
 def export(
@@ -968,6 +976,8 @@ def export(
         raise ConfigError(f"--to must be one of {', '.join(EXPORTS)}, got {to!r}")
     wanted = store._channels(channels, store.channels or ("depth", "mask"))
     decode = (grid is not None and grid != store.grid) or not set(wanted) <= set(store.channels)
+    if decode and channels is None:  # the stored maps that decode from the nets
+        wanted = tuple(c for c in wanted if c not in HOST_CHANNELS)
     grid = grid or store.grid
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
