@@ -402,7 +402,10 @@ def test_blender_reads_the_texture_and_multilayer_maps_and_the_glb(tmp_path, fit
 
     assert result["multilayer"] == {
         "type": "MULTILAYER",
-        "passes": {"depth": "VALUE", "position": "VECTOR", "normal": "VECTOR", "mask": "VALUE"},
+        "passes": {
+            **{"depth": "VALUE", "position": "VECTOR", "normal": "VECTOR", "mask": "VALUE"},
+            "uncertainty": "VALUE",  # "all" holds the uncertainty channel too
+        },
     }
     scene = trimesh.load(tmp_path / "007.glb")
     surface = scene.geometry["surface"]
