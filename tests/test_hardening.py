@@ -599,3 +599,19 @@ def test_fuzzed_files_in_a_batch_become_failed_rows(tmp_path):
     rows = manifest.latest(tmp_path / "out")
     assert rows["good"]["status"] == "ok"
     assert summary.failed >= 1 and all(row["reason"] for row in summary.failures)
+
+
+def test_14_quiet_silences_ray_too(tmp_path, faces_file):
+    """Item 14: with -q, the Ray engine prints the summary line and nothing of Ray's own (its
+    C++ logger writes to file descriptor 2, which a subprocess sees)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError as exc:
+        if os.environ.get("BEZIER_BATCH_REQUIRE_BACKENDS") == "1":
+            pytest.fail(f"ray is required here: {exc}")
+        pytest.skip(f"ray is not installed ({exc}): pip install 'bezier-batch[ray]'")
+    out = tmp_path / "out"
+    done = fit_cli(str(faces_file), "-o", str(out), "--engine", "ray", "--grid", "16", "-q")
+    assert done.returncode == 0, done.stderr
+    printed = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
+    assert len(printed) == 1 and printed[0].startswith("wrote "), printed

@@ -18,12 +18,9 @@ import gc
 import hashlib
 import math
 import os
-import sys
-import tempfile
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 
@@ -32,6 +29,7 @@ import numpy as np
 from .. import reference, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
+from ..native import dropping_native_stderr
 from ..reference import ControlNets
 from . import BackendUnavailable, check_maps_buffer, no_wait, verbose
 
@@ -73,36 +71,13 @@ def _start(wp):
     if loud:
         wp.init()
     else:  # its native library prints this warning on every machine without a GPU
-        with _dropping_native_stderr("Could not find or load the NVIDIA CUDA driver"):
+        with dropping_native_stderr("Could not find or load the NVIDIA CUDA driver"):
             wp.init()
     # Warp's import leaves ~85 k long-lived objects (its table of builtins): in the permanent
     # generation, no later collection walks them, nor the one at the interpreter's exit
     # (0.2 s of a process's life on the 2-core machine; the import without collections: 0.06 s)
     gc.freeze()
     return wp
-
-
-@contextmanager
-def _dropping_native_stderr(drop: str):
-    """Capture file descriptor 2 within the block (native libraries write there), then write
-    back what it got, less the lines that contain ``drop``."""
-    sys.stderr.flush()
-    try:
-        saved = os.dup(2)
-    except OSError:  # no file descriptor 2: nothing to filter
-        yield
-        return
-    with tempfile.TemporaryFile() as capture:
-        os.dup2(capture.fileno(), 2)
-        try:
-            yield
-        finally:
-            sys.stderr.flush()
-            os.dup2(saved, 2)
-            os.close(saved)
-            capture.seek(0)
-            lines = capture.read().splitlines(keepends=True)
-            os.write(2, b"".join(line for line in lines if drop.encode() not in line))
 
 
 def cuda_backend(device: str | None = None) -> WarpBackend:

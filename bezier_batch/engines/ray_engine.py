@@ -55,6 +55,7 @@ from ..dispatch import (
 from ..io import atomic, manifest
 from ..io.outputs import OUTPUTS, STORE, OutputOptions, write_contact_sheet, write_face
 from ..io.report import write_report
+from ..native import dropping_native_stderr
 from ..writers import Writer, Written, make_writers, pool_kind
 
 INSTALL = 'pip install "bezier-batch[ray]"'
@@ -465,13 +466,16 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[None]:
         saved_level = os.environ.get("RAY_BACKEND_LOG_LEVEL")
         if quiet:  # Ray's C++ side (this process's core worker, raylet, workers) says less
             os.environ["RAY_BACKEND_LOG_LEVEL"] = "fatal"
+        # Ray's C++ logger announces the level it read from the environment, on descriptor 2
+        announce = "Set ray log level from environment variable"
         try:
-            ray.init(
-                address="local" if address is None else address,
-                log_to_driver=not quiet,
-                logging_level=level,
-                include_dashboard=False,
-            )
+            with dropping_native_stderr(announce) if quiet else contextlib.nullcontext():
+                ray.init(
+                    address="local" if address is None else address,
+                    log_to_driver=not quiet,
+                    logging_level=level,
+                    include_dashboard=False,
+                )
         finally:
             if saved_level is None:
                 os.environ.pop("RAY_BACKEND_LOG_LEVEL", None)
