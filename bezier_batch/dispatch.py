@@ -726,24 +726,8 @@ class _Pipeline:
     def _store(self, result: FitResult, faces: list[Face], maps: dict, release) -> None:
         """Hand a chunk's nets, metrics and maps to the store's shards (``release`` once they
         are copied and encoded)."""
-        n = len(faces)
-        kind = STORE if STORE in maps else "exr"
-        buffer, channels = maps.get(kind, (None, ()))
-        views = split_channels(buffer.array[:n], channels) if buffer is not None else {}
-        values = {
-            "nets": result.nets.nets.reshape(n, result.nets.nets.shape[1], -1, 3),
-            "outline": np.broadcast_to(result.nets.outline, (n, *result.nets.outline.shape[1:])),
-            "smoothness": result.smoothness,
-            **({"alignment": result.nets.alignment} if result.nets.alignment is not None else {}),
-            "centroid": result.centroid,
-            "scale": result.scale,
-            "rmse": result.rmse,
-            "max_error": result.max_error,
-            "rmse_rel": result.rmse / result.extent,
-            **{name: views[name] for name in self.options.channels},
-        }
+        values, metrics = store_values(result, faces, maps, self.options)
         indices, ids = np.array([f.index for f in faces]), [f.id for f in faces]
-        metrics = {**result.metric_columns(), FINGERPRINT: [f.fingerprint for f in faces]}
         self.sink.put(indices, ids, values, metrics, release)
 
     def _redo_alone(self, engine, staging, batch: list[Face], exc: Exception) -> None:
@@ -753,6 +737,31 @@ class _Pipeline:
         for face in batch:
             if (chunk := self._launch(engine, staging, [face])) is not None:
                 self._hand_off(engine, staging, chunk)
+
+
+def store_values(
+    result: FitResult, faces: list[Face], maps: dict, options: OutputOptions
+) -> tuple[dict[str, np.ndarray], dict[str, list]]:
+    """A fitted chunk's values of the store's arrays (name -> (n, ...), maps as float, from
+    ``maps``: output kind -> (buffer, channels)) and its manifest metric columns."""
+    n = len(faces)
+    kind = STORE if STORE in maps else "exr"
+    buffer, channels = maps.get(kind, (None, ()))
+    views = split_channels(buffer.array[:n], channels) if buffer is not None else {}
+    values = {
+        "nets": result.nets.nets.reshape(n, result.nets.nets.shape[1], -1, 3),
+        "outline": np.broadcast_to(result.nets.outline, (n, *result.nets.outline.shape[1:])),
+        "smoothness": result.smoothness,
+        **({"alignment": result.nets.alignment} if result.nets.alignment is not None else {}),
+        "centroid": result.centroid,
+        "scale": result.scale,
+        "rmse": result.rmse,
+        "max_error": result.max_error,
+        "rmse_rel": result.rmse / result.extent,
+        **{name: views[name] for name in options.channels},
+    }
+    metrics = {**result.metric_columns(), FINGERPRINT: [f.fingerprint for f in faces]}
+    return values, metrics
 
 
 def name_face(face: Face, seen: dict[str, str], stems: FileStems) -> Face | dict:

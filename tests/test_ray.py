@@ -16,10 +16,13 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 import pytest
+import zarr
 
+import bezier_batch as bb
 from bezier_batch import dispatch
-from bezier_batch.config import ConfigError, GridSpec
+from bezier_batch.config import GridSpec
 from bezier_batch.io.outputs import OutputOptions, write_face
+from bezier_batch.io.store import RECORDS, STORE_NAME, read_records
 from bezier_batch.synth import synthetic_faces
 
 try:
@@ -217,11 +220,78 @@ def test_the_cli_runs_the_ray_engine(tmp_path, capsys):
     assert "--actors need --engine ray" in capsys.readouterr().err
 
 
-def test_the_store_is_refused_with_a_way_out(tmp_path):
-    with pytest.raises(ConfigError, match="drop --engine ray"):
-        ray_engine.run(
-            dispatch.faces_from_array(synthetic_faces(1)),
-            tmp_path,
-            options=OutputOptions(outputs=("exr", "zarr")),
-            progress=False,
-        )
+STORE = OutputOptions(outputs=("zarr",), grid=GridSpec(32), channels="all", shard_faces=8)
+
+
+def stores_equal(a: Path, b: Path) -> None:
+    """Every array of two stores (ids, status, nets, metrics, maps) and their shard records."""
+    one, two = (zarr.open_group(p / STORE_NAME, mode="r") for p in (a, b))
+    assert set(one.array_keys()) == set(two.array_keys())
+    for name in one.array_keys():
+        np.testing.assert_array_equal(one[name][:], two[name][:], err_msg=name)
+    assert read_records(a / STORE_NAME) == read_records(b / STORE_NAME)
+
+
+@pytest.fixture(scope="module")
+def two_stores(tmp_path_factory):
+    """30 faces (2 bad, 4 shards) into the store by the local engine and by Ray (a shard of 8
+    fitted in chunks of 3)."""
+    faces, _ = faces_with_bad_ones(30)
+    local, distributed = (tmp_path_factory.mktemp(name) for name in ("local", "ray"))
+    dispatch.run(dispatch.faces_from_array(faces), local, options=STORE, progress=False)
+    summary = ray_engine.run(
+        dispatch.faces_from_array(faces), distributed, options=STORE, chunk=3, progress=False
+    )
+    return faces, local, distributed, summary
+
+
+def test_the_store_equals_the_local_engines(two_stores):
+    faces, local, distributed, summary = two_stores
+    assert (summary.ok, summary.failed) == (28, 2)
+    stores_equal(local, distributed)
+    store = bb.open_store(distributed)
+    assert store.ids == [str(i) for i in range(30)]
+    assert list(np.flatnonzero(store.status == 2)) == [3, 11]
+    assert np.isnan(store.maps([3, 11], "depth")["depth"]).all()
+    expected, got = by_id(local), by_id(distributed)
+    assert got.keys() == expected.keys()
+    for face_id, row in expected.items():
+        for field in ("status", "reason", "rmse", "max_error", "files", "landmarks_blake2b"):
+            assert got[face_id].get(field) == row.get(field), (face_id, field)
+
+
+def test_a_rerun_skips_every_shard(two_stores):
+    faces, _, distributed, _ = two_stores
+    files = sorted((distributed / STORE_NAME).rglob("c/*/*"))
+    before = {p: p.stat().st_mtime_ns for p in files}
+    again = ray_engine.run(
+        dispatch.faces_from_array(faces), distributed, options=STORE, chunk=3, progress=False
+    )
+    assert (again.ok, again.skipped, again.failed) == (0, 28, 2)  # failures reported again
+    assert {p: p.stat().st_mtime_ns for p in files} == before
+    assert len((distributed / RECORDS).read_text().splitlines()) == 4
+    assert by_id(distributed).keys() == {str(i) for i in range(30)}
+
+
+def test_a_worker_killed_mid_shard_writes_every_shard_once(tmp_path):
+    faces, bad = faces_with_bad_ones(40)
+    options = OutputOptions(outputs=("exr", "zarr"), grid=GridSpec(32), shard_faces=8)
+    marker, out, local = tmp_path / "killed", tmp_path / "out", tmp_path / "local"
+    summary = ray_engine.run(
+        dispatch.faces_from_array(faces),
+        out,
+        options=options,
+        chunk=4,
+        progress=False,
+        writer=functools.partial(exit_once, marker),
+    )
+    assert marker.exists()  # a worker died
+    assert (summary.ok, summary.failed) == (38, 2)
+    rows = by_id(out)
+    assert rows.keys() == {str(i) for i in range(40)}
+    assert {i for i, row in rows.items() if row["status"] == "ok"} == rows.keys() - bad
+    records = [json.loads(line) for line in (out / RECORDS).read_text().splitlines()]
+    assert sorted(r["shard"] for r in records) == list(range(5))  # each recorded once
+    assert not list(out.rglob(".*partial"))
+    dispatch.run(dispatch.faces_from_array(faces), local, options=options, progress=False)
+    stores_equal(local, out)  # every shard whole and readable

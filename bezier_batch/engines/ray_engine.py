@@ -1,23 +1,30 @@
 """The batch pipeline on a Ray cluster (Ray Data): ``run`` takes ``dispatch.run``'s arguments
 and writes the same files, manifest and config.json.
 
-    driver     faces -> dispatch.admit (ids, stems, fingerprints, done faces skipped) -> blocks
-    Ray Data   a Dataset of the blocks (``chunk`` faces each) -> map_batches(BlockFitter)
-    actors     one per GPU (or one per CPU): check, fit, evaluate, write files atomically -> rows
-    driver     rows -> manifest.jsonl, one row per face (a retried block's second rows dropped)
+    driver     faces -> named (ids, stems, fingerprints), done faces skipped -> blocks
+    Ray Data   a Dataset of the blocks (``chunk`` faces, or one store shard, each)
+               -> map_batches(BlockFitter)
+    actors     one per GPU (or one per CPU): check, fit, evaluate, write files (and the
+               block's store shard) atomically -> rows (and the shard's record)
+    driver     the store's arrays grown over a block's shard, its rows -> manifest.jsonl (one
+               row per face: a retried block's second rows dropped), then the shard's record
+               -> shards.jsonl, as the local engine orders them
 
 The driver decides everything that depends on the whole run (ids, file stems, what is done), as
 the local engine's reader does, so both engines name and skip faces alike and a run may resume
 with either. An actor holds its backend (compiled kernels) and a writer pool from ``__init__``
-on. A worker that dies mid-block is restarted and its block retried (its files are rewritten
-atomically, the same bytes); a face that fails deterministically gets a ``failed`` row inside
-the actor, so no block is retried for it. Needs ``pip install "bezier-batch[ray]"``.
+on. A worker that dies mid-block is restarted and its block retried (its files, store shard
+included, are rewritten atomically, the same bytes; the driver records the shard once); a face
+that fails deterministically gets a ``failed`` row inside the actor, so no block is retried for
+it. Needs ``pip install "bezier-batch[ray]"``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
+import itertools
 import json
 import logging
 import os
@@ -50,11 +57,14 @@ from ..dispatch import (
     is_done,
     launch_chunk,
     name_face,
+    store_values,
     write_jobs,
 )
 from ..io import atomic, manifest
-from ..io.outputs import OUTPUTS, STORE, OutputOptions, write_contact_sheet, write_face
+from ..io.outputs import STORE, OutputOptions, write_contact_sheet, write_face
 from ..io.report import write_report
+from ..io.store import RECORDS, STORE_NAME, ShardFiles, ShardSink, StoreWriter, ok_lines
+from ..params import outline_indices
 from ..writers import Writer, Written, make_writers, pool_kind
 
 INSTALL = 'pip install "bezier-batch[ray]"'
@@ -126,21 +136,24 @@ def run(
     started = time.perf_counter()
     config = config or FitConfig()
     options = options or OutputOptions()
-    if STORE in options.outputs:
-        raise ConfigError(
-            f"--engine ray writes per-face files ({', '.join(OUTPUTS)}); the dataset store "
-            f"(--outputs {STORE}) is written by the local engine: drop --engine ray, or "
-            f"{STORE} from --outputs"
-        )
     directory = Path(directory)
     atomic.remove_partials(directory)
+    store = store_options = None
+    if STORE in options.outputs:
+        store_options = options.store_options(len(outline_indices()))
+        store = StoreWriter(directory / STORE_NAME, config, store_options, overwrite)
     label = f"{backend} (ray)"
     finished = dispatch._prepare_directory(
-        directory, config, options, [SimpleNamespace(name=label)], overwrite
+        directory,
+        config,
+        options,
+        [SimpleNamespace(name=label)],
+        overwrite,
+        store.keep if store is not None else None,
     )
     per_chunk = faces_per_chunk(options, chunk, memory_budget, 1)
     summary = Summary(directory, backends=[label])
-    driver = _Driver(options, summary)
+    driver = _Driver(options, summary, store)
     with manifest.Manifest(directory) as rows:
         blocks = driver.read(faces, rows, finished, per_chunk)
         bar = Progress(progress, summary.total + sum(len(b) for b in blocks))
@@ -161,9 +174,18 @@ def run(
                     writers=plan.writers,
                     pool=plan.pool,
                     per_chunk=per_chunk,
+                    store=store_options,
                 )
                 driver.fit(ray, blocks, fitter, plan, rows, bar)
         bar.close(summary)
+    if store is not None and driver.read_all and driver.output_error is None:
+        try:
+            store.finish(driver.sink.total)
+            if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
+                kept = store.keep(manifest.latest(directory)).values()
+                atomic.write_bytes(rows.path, "".join(map(manifest.line, kept)).encode())
+        except OSError as exc:
+            driver.output_error = dispatch.output_error(exc, store.path)
     if "preview" in options.outputs and driver.output_error is None:
         try:
             write_contact_sheet(directory, manifest.stream(directory))
@@ -183,40 +205,85 @@ def run(
 
 
 class _Driver:
-    """The driver's side of a run: reads and names the faces, records the actors' rows."""
+    """The driver's side of a run: reads and names the faces, records the actors' rows and
+    (with a store) grows its arrays over each written shard and records it."""
 
-    def __init__(self, options: OutputOptions, summary: Summary):
-        self.options, self.summary = options, summary
+    def __init__(self, options: OutputOptions, summary: Summary, store: StoreWriter | None):
+        self.options, self.summary, self.store = options, summary, store
         self.output_error: dispatch.OutputError | None = None
         self.interrupted = False
         self.recorded: set[str] = set()
+        self.shards: set[int] = set()  # recorded in this run
+        self.sink = None if store is None else ShardSink(store, 1, False, None, lambda: False)
+        self.read_all = False  # the input was read to its end
+        self.done: dict[str, str | None] = {}
+        self.blocks: list[list[Face]] = []
+        self.pending: list[Face] = []
+        self.key: int | None = None
+        self.per_chunk = 1
 
     def read(self, faces, rows, finished, per_chunk) -> list[list[Face]]:
         """Name every face as the local engine does; records the rows of faces that need no
-        fitting (skipped, unreadable, duplicates) and returns the others in blocks."""
+        fitting (skipped, unreadable, duplicates) and returns the others in blocks: of
+        ``per_chunk`` faces, or with a store each store shard to write whole (its faces in
+        input order, unreadable ones included: they keep their slots)."""
         seen: dict[str, str] = {}
         stems = FileStems(self.options, finished)
-        done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
-        blocks, pending = [], []
+        self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
+        self.per_chunk = per_chunk
         for face in faces:
             face = name_face(face, seen, stems)
             if isinstance(face, dict):  # a duplicate id
-                row = face
-            elif is_done(face, done):
-                row = {"id": face.id, "status": "skipped"}
-            elif face.problem:
-                row = {"id": face.id, "status": "failed", "reason": face.problem}
+                found = [face]
+            elif self.sink is None:
+                found = self._take(face)
             else:
-                pending.append(face)
-                if len(pending) == per_chunk:
-                    blocks.append(pending)
-                    pending = []
-                continue
-            if not self._record_row(row, rows):
+                seats = self.sink.admit(face, face.id, face.fingerprint)
+                found = [row for seat in seats for row in self._seat(seat)]
+            if not all(self._record_row(row, rows) for row in found):
                 return []
-        if pending:
-            blocks.append(pending)
-        return blocks
+        if self.sink is not None:
+            found = [row for seat in self.sink.end() for row in self._seat(seat)]
+            self.sink.close()
+            if not all(self._record_row(row, rows) for row in found):
+                return []
+            self.read_all = True
+        if self.pending:
+            self.blocks.append(self.pending)
+        return self.blocks
+
+    def _take(self, face: Face) -> list[dict]:
+        """A face to fit for its files: skipped when done, failed when unreadable."""
+        if is_done(face, self.done):
+            return [{"id": face.id, "status": "skipped"}]
+        if face.problem:
+            return [{"id": face.id, "status": "failed", "reason": face.problem}]
+        self._add(face, None)
+        return []
+
+    def _seat(self, seat) -> list[dict]:
+        """A face as the store admitted it, taken as the local engine takes it: a face of a
+        shard to write goes to that shard's block; a recorded shard's faces are skipped
+        (failures reported again), or fitted for the files they lack (``index`` -1: no shard)."""
+        face = dataclasses.replace(seat.item, index=seat.index)
+        if not seat.stored:
+            self.done.pop(face.id, None)  # its shard is written anew
+            self._add(face, seat.index // self.store.faces)
+            return []
+        if seat.reason is not None:
+            return [{"id": face.id, "status": "failed", "reason": seat.reason}]
+        if not self.options.files or is_done(face, self.done):
+            return [{"id": face.id, "status": "skipped"}]
+        return self._take(dataclasses.replace(face, index=-1))
+
+    def _add(self, face: Face, key: int | None) -> None:
+        """Add a face to the block of ``key`` (a shard, or None: blocks of ``per_chunk``)."""
+        full = key is None and len(self.pending) == self.per_chunk
+        if self.pending and (key != self.key or full):
+            self.blocks.append(self.pending)
+            self.pending = []
+        self.key = key
+        self.pending.append(face)
 
     def fit(self, ray, blocks, fitter: dict, plan: SimpleNamespace, rows, bar: Progress) -> None:
         """Fit the blocks on the actors; record each face's first row as it comes. Faces of
@@ -229,7 +296,7 @@ class _Driver:
             fitted = dataset.map_batches(
                 BlockFitter,
                 fn_constructor_kwargs=fitter,
-                batch_size=max(len(b) for b in blocks),
+                batch_size=None if self.store else max(len(b) for b in blocks),  # a shard whole
                 batch_format="pyarrow",
                 compute=ActorPoolStrategy(
                     size=plan.actors,
@@ -255,8 +322,11 @@ class _Driver:
             ) from exc
 
     def _record_block(self, batch, rows) -> bool:
-        """Record a block's new rows (ids seen before are a retried block's: dropped);
-        False when the run must stop (the disk is full, the manifest cannot be written)."""
+        """Record a block's new rows (ids seen before are a retried block's: dropped), then,
+        the arrays grown over them, its new shards; False when the run must stop (the disk is
+        full, the manifest or the shard records cannot be written)."""
+        records = [json.loads(r) for r in batch.column("record").to_pylist() if r]
+        records = [r for r in records if r["shard"] not in self.shards]
         written = Written([])
         for line in batch.column("line").to_pylist():
             if not line:  # a block that wrote nothing: the disk filled
@@ -271,11 +341,24 @@ class _Driver:
             else:
                 written.failed.append(row)
         try:
+            for record in records:
+                self.store.grow(record["shard"], record["count"])
+        except OSError as exc:
+            self.output_error = dispatch.output_error(exc, self.store.path)
+            return False
+        try:
             rows.add_lines(written.lines)
         except OSError as exc:
             self.output_error = dispatch.output_error(exc, rows.path)
             return False
         self.summary.add_written(written)
+        try:
+            for record in records:
+                self.store.commit(record)
+                self.shards.add(record["shard"])
+        except OSError as exc:
+            self.output_error = dispatch.output_error(exc, rows.path.parent / RECORDS)
+            return False
         full = next((m for m in batch.column("disk_full").to_pylist() if m), None)
         if full is not None:
             self.output_error = DiskFullError(errno.ENOSPC, full)
@@ -300,7 +383,11 @@ def _table(faces: list[Face]):
     a list (one buffer for the block)."""
     import pyarrow as pa
 
-    arrays = [np.ascontiguousarray(f.landmarks, np.float64).ravel() for f in faces]
+    arrays = [
+        np.zeros(0) if f.landmarks is None else np.ascontiguousarray(f.landmarks, np.float64)
+        for f in faces
+    ]
+    arrays = [a.ravel() for a in arrays]
     offsets = np.cumsum([0, *(a.size for a in arrays)], dtype=np.int64)
     return pa.table(
         {
@@ -309,6 +396,8 @@ def _table(faces: list[Face]):
             "fingerprint": [f.fingerprint for f in faces],
             "source": [f.source for f in faces],
             "photo": [str(f.photo) if f.photo is not None else None for f in faces],
+            "index": pa.array([f.index for f in faces], pa.int64()),
+            "problem": pa.array([f.problem for f in faces], pa.string()),
             "landmarks": pa.LargeListArray.from_arrays(offsets, np.concatenate(arrays)),
         }
     )
@@ -317,63 +406,107 @@ def _table(faces: list[Face]):
 def _faces(table) -> list[Face]:
     landmarks = table.column("landmarks").combine_chunks()
     values, offsets = landmarks.values.to_numpy(), landmarks.offsets.to_numpy()
-    columns = table.select(["id", "stem", "fingerprint", "source", "photo"]).to_pydict()
+    names = ["id", "stem", "fingerprint", "source", "photo", "index", "problem"]
+    columns = table.select(names).to_pydict()
     return [
         Face(
             face_id,
-            values[start:end].reshape(-1, 3),
+            values[start:end].reshape(-1, 3) if problem is None else None,
+            problem=problem,
             photo=Path(photo) if photo is not None else None,
             stem=stem,
             source=source,
             fingerprint=sums,
+            index=index,
         )
-        for face_id, stem, sums, source, photo, start, end in zip(
-            columns["id"],
-            columns["stem"],
-            columns["fingerprint"],
-            columns["source"],
-            columns["photo"],
-            offsets[:-1],
-            offsets[1:],
-            strict=True,
+        for face_id, stem, sums, source, photo, index, problem, start, end in zip(
+            *(columns[name] for name in names), offsets[:-1], offsets[1:], strict=True
         )
     ]
 
 
 class BlockFitter:
     """A Ray Data actor: its backend and writer pool, made once; called with a block of faces
-    (an Arrow table of ``_table``), it checks, fits, evaluates and writes them (atomic files)
-    and returns their manifest lines (``line``) and, when the disk filled, ``disk_full``."""
+    (an Arrow table of ``_table``), it checks, fits, evaluates and writes them (atomic files;
+    with a store, each shard of the block whole) and returns their manifest lines (``line``),
+    the records of the shards written (``record``) and, when the disk filled, ``disk_full``."""
 
-    def __init__(self, directory, config, options, backend, writer, writers, pool, per_chunk):
+    def __init__(
+        self, directory, config, options, backend, writer, writers, pool, per_chunk, store
+    ):
         self.directory, self.config, self.options = Path(directory), config, options
         self.engine = get_backend(backend)
         self.writers = make_writers(pool, writers, self.directory, options, writer)
         self.per_chunk, self.per_job = per_chunk, faces_per_job(per_chunk, writers)
+        self.store = (
+            None if store is None else ShardFiles(self.directory / STORE_NAME, config, store)
+        )
         self.stop = threading.Event()
         self.computing = threading.Lock()
         self.local = threading.local()  # a staging per calling thread (calls may overlap)
         self.stagings: list[dispatch._Staging] = []
 
     def __call__(self, block) -> dict[str, list[str]]:
-        fittable, failed = check_chunk(_faces(block), self.config.param)
-        lines = [
-            manifest.line({"id": f.id, "status": "failed", "reason": why}) for f, why in failed
-        ]
+        lines, records, full = [], [], ""
+        for shard, faces in itertools.groupby(_faces(block), self._shard_of):
+            written, record, full = self._block(list(faces), shard)
+            lines += written
+            records += [record] if record else []
+            if full:
+                self.writers.halt()
+                break
+        rows = max(len(lines), len(records), 1)
+        return {
+            "line": lines + [""] * (rows - len(lines)),
+            "record": records + [""] * (rows - len(records)),
+            "disk_full": [full] * rows,
+        }
+
+    def _shard_of(self, face: Face) -> int | None:
+        return face.index // self.store.faces if self.store and face.index >= 0 else None
+
+    def _block(self, faces: list[Face], shard: int | None) -> tuple[list[str], str, str]:
+        """Fit and write faces (all of ``shard``, or of no shard: None); returns their lines,
+        the shard's record (JSON) and the disk-full message (then no shard is written)."""
+        state = self.store.shard() if shard is not None else None
+        first = shard * self.store.faces if shard is not None else 0
+        lines: list[str] = []
+
+        def failed(face: Face, reason: str) -> None:
+            lines.append(manifest.line({"id": face.id, "status": "failed", "reason": reason}))
+            if state is not None:
+                state.fail(face.index - first, reason)
+
+        for face in faces:
+            if face.problem:
+                failed(face, face.problem)
+        fittable, bad = check_chunk([f for f in faces if not f.problem], self.config.param)
+        for face, reason in bad:
+            failed(face, reason)
         arrived: queue.Queue = queue.Queue()
-        jobs = self._fit(fittable, arrived, lines)
+        jobs = sum(
+            self._fit(fittable[start : start + self.per_chunk], arrived, failed, state, first)
+            for start in range(0, len(fittable), self.per_chunk)
+        )
         written = [arrived.get() for _ in range(jobs)]
         if self.writers.failure is not None:  # a writer process died: stop, as locally
             raise self.writers.failure
         lines += [line for w in written for line in w.lines]
         full = next((w.disk_full for w in written if w.disk_full is not None), "")
-        if full:
-            self.writers.halt()
-        return {"line": lines or [""], "disk_full": [full] * (len(lines) or 1)}
+        if state is None:
+            return lines, "", full
+        if not full:
+            prints = [f.fingerprint for f in faces]
+            record = self.store.write_shard(shard, [f.id for f in faces], prints, state)
+            full = record if isinstance(record, str) else ""
+        if full:  # no row without its shard
+            return [], "", full
+        return lines + state.lines, json.dumps(record), ""
 
-    def _fit(self, faces: list[Face], arrived: queue.Queue, lines: list[str]) -> int:
-        """Fit and evaluate a chunk and hand it to the writers (a chunk that fails is redone a
-        face at a time); returns how many write jobs will put their Written into ``arrived``."""
+    def _fit(self, faces: list[Face], arrived: queue.Queue, failed, state, first: int) -> int:
+        """Fit and evaluate a chunk, gather it into the shard ``state`` (None: no store) and
+        hand it to the writers (a chunk that fails is redone a face at a time); returns how
+        many write jobs will put their Written into ``arrived``."""
         if not faces:
             return 0
         staging = self._staging()
@@ -386,7 +519,18 @@ class BlockFitter:
                     chunk.release()
                     raise
         except BACKEND_ERRORS as exc:
-            return self._redo_alone(faces, exc, arrived, lines)
+            if len(faces) == 1:
+                failed(faces[0], f"backend {self.engine.name} failed: {exc}")
+                return 0
+            return sum(self._fit([face], arrived, failed, state, first) for face in faces)
+        if state is not None:
+            values, metrics = store_values(chunk.result, faces, maps, self.options)
+            at = np.arange(len(faces))
+            state.fill(self.store, at, np.array([f.index - first for f in faces]), values)
+            if not self.options.files:
+                state.lines += ok_lines([f.id for f in faces], at, metrics)
+                chunk.release()
+                return 0
         jobs = write_jobs(chunk, maps, self.options, self.per_job)
         lease = dispatch._Lease(len(jobs), chunk.release)
 
@@ -397,13 +541,6 @@ class BlockFitter:
         for job in jobs:
             self.writers.submit(job, on_done)
         return len(jobs)
-
-    def _redo_alone(self, faces, exc, arrived, lines) -> int:
-        if len(faces) == 1:
-            reason = f"backend {self.engine.name} failed: {exc}"
-            lines.append(manifest.line({"id": faces[0].id, "status": "failed", "reason": reason}))
-            return 0
-        return sum(self._fit([face], arrived, lines) for face in faces)
 
     def _staging(self) -> dispatch._Staging:
         if not hasattr(self.local, "staging"):

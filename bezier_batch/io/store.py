@@ -338,7 +338,81 @@ def read_records(path: Path) -> dict[int, dict]:
     return records
 
 
-class StoreWriter:
+class ShardFiles:
+    """The shard files of the store at ``path``: encodes and writes them, touching nothing else
+    (a Ray actor's side of the store; ``StoreWriter`` adds the arrays and the records)."""
+
+    def __init__(self, path: Path, config: FitConfig, options: StoreOptions):
+        self.path, self.config, self.options = Path(path), config, options
+        self.faces = options.shard_faces or auto_shard_faces(config, options)
+        self.specs = store_arrays(config, options, self.faces)
+        self.encoders = [_Encoder(spec, options.codec) for spec in self.specs]
+
+    def shard_file(self, spec: ArraySpec, shard: int) -> Path:
+        return self.path / spec.name / "c" / str(shard) / Path(*(["0"] * len(spec.shape)))
+
+    def buffers(self) -> dict[str, np.ndarray]:
+        """Empty shard buffers of the arrays other than maps: name -> (shard_faces, ...)
+        filled with each array's fill."""
+        return {
+            s.name: np.full(
+                (self.faces, *s.shape), s.fill, dtype=object if s.dtype == "str" else s.dtype
+            )
+            for s in self.specs
+            if s.name not in CHANNELS
+        }
+
+    def shard(self) -> _Shard:
+        """An empty shard to gather faces in."""
+        names = [s.name for s in self.specs if s.name in CHANNELS]
+        return _Shard(self.buffers(), {name: [None] * self.faces for name in names})
+
+    def encode_maps(self, values: dict[str, np.ndarray], at: np.ndarray, chunks: dict) -> None:
+        """Encode faces ``at`` of ``values`` (name -> (n, H, W[, 3]) float maps) into their
+        inner chunks: ``chunks[name][slot]`` for each (position, slot) pair of ``at``."""
+        for spec, encoder in zip(self.specs, self.encoders, strict=True):
+            if spec.name in CHANNELS:
+                for position, slot in at:
+                    chunks[spec.name][slot] = encoder.chunk(values[spec.name][position])
+
+    def write_files(self, shard: int, count: int, buffers: dict, chunks: dict) -> int:
+        """Write every array's file of ``shard`` (its first ``count`` faces: ``buffers`` of
+        the small arrays, encoded ``chunks`` of the maps), each atomically; returns the bytes
+        written. Raises OSError (ENOSPC: the disk is full)."""
+        written = 0
+        for spec, encoder in zip(self.specs, self.encoders, strict=True):
+            if spec.name in CHANNELS:
+                data = encoder.assemble(chunks[spec.name], self.faces)
+            else:
+                data = encoder.shard(buffers[spec.name], count)
+            target = self.shard_file(spec, shard)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            atomic.write_bytes(target, data)
+            written += len(data)
+        return written
+
+    def write_shard(self, shard: int, ids: list[str], prints: list, state: _Shard) -> dict | str:
+        """Write a gathered shard's files (``ids``, ``prints``: its faces' ids and landmark
+        fingerprints), retrying transient errors; returns its record, or the message when the
+        disk is full."""
+        state.buffers["ids"][: len(ids)] = ids
+        record = {"shard": shard, "first": shard * self.faces, "count": len(ids), "ids": ids}
+        record["fingerprints"] = prints
+        for attempt in range(1, WRITE_ATTEMPTS + 1):
+            try:
+                size = self.write_files(shard, len(ids), state.buffers, state.chunks)
+                break
+            except OSError as exc:
+                if exc.errno == errno.ENOSPC:
+                    return f"disk full while writing shard {shard} into {self.path}"
+                if attempt == WRITE_ATTEMPTS:
+                    raise
+                time.sleep(0.05 * 4**attempt)
+        record.update(bytes=size, failed=state.failed)
+        return record
+
+
+class StoreWriter(ShardFiles):
     """The store of a run: opens or creates ``path``, writes shards, records them.
 
     A store of another configuration is refused (ConfigError) when it holds recorded shards,
@@ -351,9 +425,7 @@ class StoreWriter:
         import zarr
 
         _check_path(path)
-        self.path, self.config, self.options = path, config, options
-        self.faces = options.shard_faces or auto_shard_faces(config, options)
-        self.specs = store_arrays(config, options, self.faces)
+        super().__init__(path, config, options)
         self.attributes = store_attributes(config, options, self.faces)
         records = {} if overwrite else read_records(path)
         old = self._old_attributes()
@@ -384,7 +456,6 @@ class StoreWriter:
         self.lock = threading.Lock()
         lines = "".join(json.dumps(r) + "\n" for r in self.records.values())
         atomic.write_bytes(records_path(path), lines.encode())
-        self.encoders = [_Encoder(spec, options.codec) for spec in self.specs]
 
     def _old_attributes(self) -> dict | None:
         try:
@@ -414,9 +485,6 @@ class StoreWriter:
         stored = {i for record in self.records.values() for i in record["ids"]}
         return {face_id: row for face_id, row in finished.items() if face_id in stored}
 
-    def shard_file(self, spec: ArraySpec, shard: int) -> Path:
-        return self.path / spec.name / "c" / str(shard) / Path(*(["0"] * len(spec.shape)))
-
     def _on_disk(self, shard: int) -> bool:
         return all(self.shard_file(spec, shard).exists() for spec in self.specs)
 
@@ -426,44 +494,11 @@ class StoreWriter:
                 if name.startswith(".") and name.endswith(atomic.TEMP_SUFFIX):
                     Path(folder, name).unlink(missing_ok=True)
 
-    def buffers(self) -> dict[str, np.ndarray]:
-        """Empty shard buffers of the arrays other than maps: name -> (shard_faces, ...)
-        filled with each array's fill."""
-        return {
-            s.name: np.full(
-                (self.faces, *s.shape), s.fill, dtype=object if s.dtype == "str" else s.dtype
-            )
-            for s in self.specs
-            if s.name not in CHANNELS
-        }
-
-    def encode_maps(self, values: dict[str, np.ndarray], at: np.ndarray, chunks: dict) -> None:
-        """Encode faces ``at`` of ``values`` (name -> (n, H, W[, 3]) float maps) into their
-        inner chunks: ``chunks[name][slot]`` for each (position, slot) pair of ``at``."""
-        for spec, encoder in zip(self.specs, self.encoders, strict=True):
-            if spec.name in CHANNELS:
-                for position, slot in at:
-                    chunks[spec.name][slot] = encoder.chunk(values[spec.name][position])
-
-    def write_shard(self, shard: int, count: int, buffers: dict, chunks: dict) -> int:
-        """Write every array's file of ``shard`` (its first ``count`` faces: ``buffers`` of
-        the small arrays, encoded ``chunks`` of the maps), then grow the arrays to cover it;
-        returns the bytes written. Raises OSError (ENOSPC: the disk is full) with nothing
-        recorded."""
-        written = 0
-        for spec, encoder in zip(self.specs, self.encoders, strict=True):
-            if spec.name in CHANNELS:
-                data = encoder.assemble(chunks[spec.name], self.faces)
-            else:
-                data = encoder.shard(buffers[spec.name], count)
-            target = self.shard_file(spec, shard)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            atomic.write_bytes(target, data)
-            written += len(data)
+    def grow(self, shard: int, count: int) -> None:
+        """Grow the arrays to cover ``shard`` of ``count`` faces (once its files are written)."""
         with self.lock:
             if shard * self.faces + count > self.length:
                 self.resize(shard * self.faces + count)
-        return written
 
     def commit(self, record: dict) -> None:
         """Record a written shard (after its faces' manifest rows)."""
@@ -516,6 +551,20 @@ class _Shard:
     lines: list[str] = field(default_factory=list)
     shares: list[float] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
+
+    def fill(self, files: ShardFiles, at: np.ndarray, slots: np.ndarray, values: dict) -> None:
+        """Copy faces ``at`` of ``values`` (name -> (n, ...) of the store's arrays) into
+        ``slots``, status ok, and encode their maps."""
+        for name, buffer in self.buffers.items():
+            if name in values:
+                buffer[slots] = values[name][at]
+        self.buffers["status"][slots] = STATUS["ok"]
+        files.encode_maps(values, list(zip(at, slots, strict=True)), self.chunks)
+
+    def fail(self, slot: int, reason: str) -> None:
+        """A face that failed: status failed (its maps stay NaN), ``reason`` recorded."""
+        self.buffers["status"][slot] = STATUS["failed"]
+        self.failed[str(slot)] = reason
 
 
 #: done(lines, shares, disk_full message or None, commit or None), called in a writer thread
@@ -631,15 +680,8 @@ class ShardSink:
         try:
             if self.stopped():
                 return
-            for name, buffer in state.buffers.items():
-                if name in values:
-                    buffer[slots] = values[name][at]
-            state.buffers["status"][slots] = STATUS["ok"]
-            self.writer.encode_maps(values, list(zip(at, slots, strict=True)), state.chunks)
-            lines = []
-            if self.rows:
-                names = list(metrics)
-                lines = [ok_line(ids[i], {n: metrics[n][i] for n in names}) for i in at]
+            state.fill(self.writer, at, slots, values)
+            lines = ok_lines(ids, at, metrics) if self.rows else []
             with self.lock:
                 state.lines += lines
                 state.shares += values["rmse_rel"][at].tolist() if self.rows else []
@@ -661,16 +703,13 @@ class ShardSink:
             return
         with self.lock:
             state = self._state(shard)
-            state.buffers["status"][slot] = STATUS["failed"]
-            state.failed[str(slot)] = reason
+            state.fail(slot, reason)
             state.resolved += 1
             self._maybe_write(shard)
 
     def _state(self, shard: int) -> _Shard:
         if shard not in self.shards:
-            names = [s.name for s in self.writer.specs if s.name in CHANNELS]
-            chunks = {name: [None] * self.faces for name in names}
-            self.shards[shard] = _Shard(self.writer.buffers(), chunks)
+            self.shards[shard] = self.writer.shard()
         return self.shards[shard]
 
     def _expected(self, shard: int) -> int:
@@ -686,7 +725,6 @@ class ShardSink:
             return
         del self.shards[shard]
         ids, prints = (list(column) for column in zip(*self.keys.pop(shard), strict=True))
-        state.buffers["ids"][: len(ids)] = ids
         while not self.slots.acquire(timeout=0.1):
             if self.stopped():
                 return
@@ -696,21 +734,11 @@ class ShardSink:
         try:
             if self.stopped():
                 return
-            record = {"shard": shard, "first": shard * self.faces, "count": len(ids), "ids": ids}
-            record["fingerprints"] = prints
-            for attempt in range(1, WRITE_ATTEMPTS + 1):
-                try:
-                    size = self.writer.write_shard(shard, len(ids), state.buffers, state.chunks)
-                    break
-                except OSError as exc:
-                    if exc.errno == errno.ENOSPC:
-                        message = f"disk full while writing shard {shard} into {self.writer.path}"
-                        self.done([], [], message, None)
-                        return
-                    if attempt == WRITE_ATTEMPTS:
-                        raise
-                    time.sleep(0.05 * 4**attempt)
-            record.update(bytes=size, failed=state.failed)
+            record = self.writer.write_shard(shard, ids, prints, state)
+            if isinstance(record, str):  # the disk is full
+                self.done([], [], record, None)
+                return
+            self.writer.grow(shard, len(ids))
             self.done(state.lines, state.shares, None, lambda: self.writer.commit(record))
         except BaseException as exc:  # noqa: BLE001 (reported by the pipeline)
             self.failure = self.failure or exc
@@ -732,6 +760,12 @@ def _key(record: dict, slot: int) -> tuple[str, str | None]:
 def ok_line(face_id: str, metrics: dict) -> str:
     """The manifest line of a face whose only output is the store."""
     return manifest.line({"id": face_id, "status": "ok", "reason": None, **metrics, "files": []})
+
+
+def ok_lines(ids: list[str], at: np.ndarray, metrics: dict[str, list]) -> list[str]:
+    """The manifest lines of faces ``at`` (``ids``, ``metrics`` columns) whose only output is
+    the store."""
+    return [ok_line(ids[i], {name: column[i] for name, column in metrics.items()}) for i in at]
 
 
 # -- reading ------------------------------------------------------------------------------------
