@@ -1,11 +1,12 @@
 """The Ray engine beside the local engine: the same faces, outputs and machine, in one run.
 
     python bench/bench_ray.py [--faces 3000] [--grid 128] [--backend numpy] [--outputs exr]
-        [--actors N] [--writers N] [--local-writers N] [--pool auto] [--address ADDR]
-        [--repeats 1] [--json bench/results/NAME.json]
+        [--shard-faces N] [--actors N] [--writers N] [--local-writers N] [--pool auto]
+        [--address ADDR] [--repeats 1] [--json bench/results/NAME.json]
 
 Both engines read the same .npy of synthetic faces and write the same files (depth + mask EXR,
-texture layout, half, zip, by default) into fresh folders: ``dispatch.run`` (one worker,
+texture layout, half, zip, by default; ``--outputs zarr`` the store, ``--shard-faces`` a shard,
+one Ray block each) into fresh folders: ``dispatch.run`` (one worker,
 ``--local-writers`` writers, default the CPU count) and ``engines.ray_engine.run`` (``--actors``
 actors, default one per GPU for warp-cuda, else one per CPU, ``--writers`` each). Rates as in
 ``bench_dispatch``: **steady** (faces finished per second between 10% and 90% done) and
@@ -77,6 +78,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=128)
     parser.add_argument("--backend", default="numpy")
     parser.add_argument("--outputs", default="exr")
+    parser.add_argument("--shard-faces", type=int)
     parser.add_argument("--chunk", type=int, default=256)
     parser.add_argument("--actors", type=int)
     parser.add_argument("--writers", type=int)
@@ -86,7 +88,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    options = OutputOptions(outputs=tuple(args.outputs.split(",")), grid=GridSpec(args.grid))
+    options = OutputOptions(
+        outputs=tuple(args.outputs.split(",")),
+        grid=GridSpec(args.grid),
+        shard_faces=args.shard_faces,
+    )
     root = Path(tempfile.mkdtemp(prefix="bench-ray-"))
     path = root / "faces.npy"
     write_synthetic(path, args.faces, seed=0)

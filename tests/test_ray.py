@@ -240,7 +240,12 @@ def two_stores(tmp_path_factory):
     local, distributed = (tmp_path_factory.mktemp(name) for name in ("local", "ray"))
     dispatch.run(dispatch.faces_from_array(faces), local, options=STORE, progress=False)
     summary = ray_engine.run(
-        dispatch.faces_from_array(faces), distributed, options=STORE, chunk=3, progress=False
+        dispatch.faces_from_array(faces),
+        distributed,
+        options=STORE,
+        chunk=3,
+        writers=2,  # a chunk's maps encoded on two threads
+        progress=False,
     )
     return faces, local, distributed, summary
 

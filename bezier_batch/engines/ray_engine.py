@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import errno
+import functools
 import itertools
 import json
 import logging
@@ -33,6 +34,7 @@ import threading
 import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -441,6 +443,8 @@ class BlockFitter:
         self.store = (
             None if store is None else ShardFiles(self.directory / STORE_NAME, config, store)
         )
+        self.threads = writers
+        self.encoding = ThreadPoolExecutor(writers, "encode")  # a shard's maps, as locally
         self.stop = threading.Event()
         self.computing = threading.Lock()
         self.local = threading.local()  # a staging per calling thread (calls may overlap)
@@ -526,7 +530,10 @@ class BlockFitter:
         if state is not None:
             values, metrics = store_values(chunk.result, faces, maps, self.options)
             at = np.arange(len(faces))
-            state.fill(self.store, at, np.array([f.index - first for f in faces]), values)
+            slots = np.array([f.index - first for f in faces])
+            fill = functools.partial(self._fill, state, slots, values)
+            parts = np.array_split(at, min(len(at), self.threads))
+            list(self.encoding.map(fill, parts))  # disjoint slots, as ShardSink encodes
             if not self.options.files:
                 state.lines += ok_lines([f.id for f in faces], at, metrics)
                 chunk.release()
@@ -549,7 +556,11 @@ class BlockFitter:
             self.stagings.append(self.local.staging)
         return self.local.staging
 
+    def _fill(self, state, slots: np.ndarray, values: dict, at: np.ndarray) -> None:
+        state.fill(self.store, at, slots[at], values)
+
     def __del__(self) -> None:
+        self.encoding.shutdown()
         self.writers.close()
         for staging in self.stagings:
             staging.close()

@@ -14,7 +14,9 @@ file (the sharding codec, one inner chunk per face for maps and ``NETS_CHUNK`` f
 and outlines; one chunk for the small per-face arrays). The writer encodes those files itself,
 with numcodecs, exactly as the arrays' codec metadata says (zarr-python writes them at about
 0.6 ms per inner chunk, slower than the fit), each written to a temporary name and renamed into
-place; then the shard is recorded in ``shards.jsonl`` and the arrays grow to cover it. Arrays
+place; then the arrays grow to cover it and, after its faces' manifest rows, the shard is
+recorded in ``shards.jsonl``. ``ShardFiles`` encodes and writes shard files alone (a Ray
+actor's part); ``StoreWriter`` adds the arrays and the records (the run's driver). Arrays
 start empty and grow shard by shard, so a stream of unknown length needs no count; shards may
 finish out of order, and faces of a shard not yet written read as fill values (status 0).
 """
