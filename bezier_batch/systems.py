@@ -23,6 +23,7 @@ posterior variance phi(u)^T A^-1 phi(u) for the uncertainty.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from functools import lru_cache
 
 import numpy as np
@@ -136,7 +137,7 @@ def normal(uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.nd
         blocks = np.kron(np.eye(k), np.ones((c, c)))
         gram = gram * blocks
     counts = np.count_nonzero(inside & (weights[..., None, :] > 0), axis=-1)
-    rhs = psi_w @ points if psi_w.ndim == 3 else np.einsum("cl,fld->fcd", psi_w, points)
+    rhs = psi_w @ points if psi_w.ndim == 3 else apply(psi_w, points)
     shared = psi_w.ndim == 2
     expand = (lambda a: a[None]) if shared else (lambda a: a)
     n = np.atleast_1d(weights.sum(axis=-1))
@@ -144,27 +145,26 @@ def normal(uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.nd
 
 
 def solve(system: Normal, config: FitConfig, smoothness) -> tuple[np.ndarray, np.ndarray]:
-    """(A (F or 1, K C, K C), P (F, K C, 3)) for scalar or (F,) smoothness."""
+    """(A (F, K C, K C), P (F, K C, 3)) of per-face systems for scalar or (F,) smoothness."""
     a = system.gram + system.n[:, None, None] * penalty(config, smoothness)
-    if a.shape[0] == 1 and system.rhs.shape[0] > 1:
-        return a, np.einsum("cd,fdk->fck", np.linalg.inv(a[0]), system.rhs)
     return a, np.linalg.solve(a, system.rhs)
 
 
+def apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """matrix (M, L) applied to every face of (F, L, 3) points: (F, M, 3), as one GEMM."""
+    faces, count = points.shape[:2]
+    stacked = np.moveaxis(points, 0, 1).reshape(count, -1)  # (L, F 3)
+    return np.moveaxis((matrix @ stacked).reshape(-1, faces, 3), 1, 0)
+
+
 def _chunks(uv, points, weights):
-    """(uv, points, weights) slices of FACE_CHUNK faces; shared uv and weights stay whole."""
-    shared = uv.ndim == 2 and weights.ndim == 1
-    step = points.shape[0] if shared else FACE_CHUNK
-    for lo in range(0, points.shape[0], step):
-        sl = slice(lo, lo + step)
+    """(uv (f, L, 2), points (f, L, 3), weights (f, L)) slices of FACE_CHUNK faces."""
+    for lo in range(0, points.shape[0], FACE_CHUNK):
+        sl = slice(lo, lo + FACE_CHUNK)
         yield (
-            (uv, points[sl], weights)
-            if shared
-            else (
-                np.broadcast_to(uv, points.shape[:2] + (2,))[sl],
-                points[sl],
-                np.broadcast_to(weights, points.shape[:2])[sl],
-            )
+            np.broadcast_to(uv, points.shape[:2] + (2,))[sl],
+            points[sl],
+            np.broadcast_to(weights, points.shape[:2])[sl],
         )
 
 
@@ -180,6 +180,16 @@ def fit(
     ``smoothness``: (F,) or scalar, default ``config.smoothness``."""
     weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
     lam = np.broadcast_to(config.smoothness if smoothness is None else smoothness, points.shape[:1])
+    p, q = config.degree
+    shape = (points.shape[0], config.layout.count, p + 1, q + 1, 3)
+    if uv.ndim == 2 and weights.ndim == 1:  # one cached operator per smoothness
+        coefficients = np.empty((points.shape[0], config.layout.count * config.coefficients, 3))
+        counts, cond = np.empty(shape[:2], np.int64), np.empty(shape[:2])
+        for value, chosen in _groups(lam):
+            shared = shared_system(uv, weights, config, value)
+            coefficients[chosen] = apply(shared.operator, points[chosen])
+            counts[chosen], cond[chosen] = shared.counts, shared.cond
+        return ControlNets(config, coefficients.reshape(shape), counts, cond)
     nets, counts, cond, done = [], [], [], 0
     for part_uv, part, part_w in _chunks(uv, points, weights):
         f = part.shape[0]
@@ -187,19 +197,15 @@ def fit(
         values = np.unique(lam[done : done + f])
         coefficients = np.empty((f, config.layout.count * config.coefficients, 3))
         condition = np.empty(f)
-        for value in values:  # faces of one smoothness share a system when uv is shared
+        for value in values:
             chosen = lam[done : done + f] == value
-            sub = system if system.gram.shape[0] == 1 else _select(system, chosen)
-            sub = dataclasses.replace(sub, rhs=system.rhs[chosen])
-            a, coefficients[chosen] = solve(sub, config, value)
+            a, coefficients[chosen] = solve(_select(system, chosen), config, value)
             eig = np.linalg.eigvalsh(a)
             condition[chosen] = eig[..., -1] / eig[..., 0]
         nets.append(coefficients)
         counts.append(np.broadcast_to(system.counts, (f, config.layout.count)))
         cond.append(condition)
         done += f
-    p, q = config.degree
-    shape = (points.shape[0], config.layout.count, p + 1, q + 1, 3)
     cond = np.repeat(np.concatenate(cond)[:, None], config.layout.count, axis=1)
     return ControlNets(config, np.concatenate(nets).reshape(shape), np.concatenate(counts), cond)
 
@@ -215,13 +221,47 @@ def shared_operator(
         system, weighted, counts = reference.normal_matrices(uv, weights, config)
         operator = np.linalg.solve(system, np.swapaxes(weighted, -1, -2))
         return operator, counts, np.linalg.cond(system)
-    k, c = config.layout.count, config.coefficients
-    system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
-    a = system.gram[0] + system.n[0] * penalty(config, config.smoothness)
-    psi = designs(uv, config)[1]
-    operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
-    eig = np.linalg.eigvalsh(a)
-    return operator.reshape(k, c, -1), system.counts[0], np.full(k, eig[-1] / eig[0])
+    k = config.layout.count
+    shared = shared_system(uv, weights, config, config.smoothness)
+    return shared.operator.reshape(k, config.coefficients, -1), shared.counts, shared.cond
+
+
+@dataclasses.dataclass(frozen=True)
+class Shared:
+    """One smoothness's fit of a shared (L, 2) uv with (L,) weights: ``operator`` (K C, L)
+    A^-1 psi^T W (coefficients = operator @ points), ``trace`` tr H, ``n`` sum w, ``counts``
+    (K,) landmarks inside each window, ``cond`` (K,) A's condition number (the face's)."""
+
+    operator: np.ndarray
+    trace: float
+    n: float
+    counts: np.ndarray
+    cond: np.ndarray
+
+
+_SHARED: dict[tuple, Shared] = {}
+SHARED_CACHE = 64  # entries of ``shared_system``'s cache (about K C L 8 bytes each)
+
+
+def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> Shared:
+    """``Shared`` of ``config.fit`` at ``smoothness``, cached per (uv, weights, config, value)."""
+    digest = hashlib.sha1(np.ascontiguousarray(uv, np.float64).tobytes())
+    digest.update(np.ascontiguousarray(weights, np.float64).tobytes())
+    key = (dataclasses.replace(config, smoothness=float(smoothness)), uv.shape, digest.digest())
+    if key not in _SHARED:
+        if len(_SHARED) >= SHARED_CACHE:
+            del _SHARED[next(iter(_SHARED))]
+        system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
+        a = system.gram[0] + system.n[0] * penalty(config, smoothness)
+        phi, psi, _ = designs(uv, config)
+        operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
+        trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
+        eig = np.linalg.eigvalsh(a)
+        cond = np.full(config.layout.count, eig[-1] / eig[0])
+        for array in (operator, system.counts[0], cond):
+            array.flags.writeable = False
+        _SHARED[key] = Shared(operator, trace, float(system.n[0]), system.counts[0], cond)
+    return _SHARED[key]
 
 
 def _select(system: Normal, chosen: np.ndarray) -> Normal:
@@ -244,8 +284,12 @@ def choose_smoothness(
     uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
 ) -> np.ndarray:
     """(F,) smoothness from ``LAMBDAS`` minimising each face's generalised cross-validation
-    score n RSS / (n - tr H)^2, with H the hat matrix phi A^-1 psi^T W of ``config.fit``."""
+    score n RSS / (n - tr H)^2, with H the hat matrix phi A^-1 psi^T W of ``config.fit``.
+    Shared (L, 2) uv and (L,) weights: one cached operator per value for all faces
+    (``shared_system``); otherwise one system per face."""
     weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
+    if uv.ndim == 2 and weights.ndim == 1:
+        return _choose_shared(uv, points, config, weights)
     out = []
     for part_uv, part, part_w in _chunks(uv, points, weights):
         phi = designs(part_uv, config)[0]
@@ -256,12 +300,35 @@ def choose_smoothness(
             trace = np.einsum("fii->f", np.linalg.solve(a, system.cross))
             fitted = phi @ coefficients  # (F, L, 3)
             rss = (np.sum((fitted - part) ** 2, axis=-1) * part_w).sum(axis=-1)
-            free = system.n - trace
-            scores.append(
-                np.where(free > 0, system.n * rss / np.maximum(free, 1e-300) ** 2, np.inf)
-            )
+            scores.append(_gcv(system.n, rss, trace))
         out.append(np.asarray(LAMBDAS)[np.argmin(np.stack(scores), axis=0)])
     return np.concatenate(out)
+
+
+def _gcv(n, rss, trace):
+    """n RSS / (n - tr H)^2, infinite where n <= tr H."""
+    free = n - trace
+    return np.where(free > 0, n * rss / np.maximum(free, 1e-300) ** 2, np.inf)
+
+
+def _choose_shared(uv, points, config, weights) -> np.ndarray:
+    """``choose_smoothness`` of (F, L, 3) points at shared (L, 2) uv with (L,) weights: per
+    value two GEMMs for all faces (coefficients S Y, fitted phi S Y) in chunks of faces."""
+    phi = designs(uv, config)[0]  # (L, K C)
+    shared = [shared_system(uv, weights, config, value) for value in LAMBDAS]
+    faces, count = points.shape[:2]
+    out = np.empty(faces)
+    step = 512
+    for lo in range(0, faces, step):
+        part = points[lo : lo + step]
+        stacked = np.moveaxis(part, 0, 1).reshape(count, -1)  # (L, f 3)
+        scores = []
+        for one in shared:
+            residual = phi @ (one.operator @ stacked) - stacked
+            rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)  # (f,)
+            scores.append(_gcv(one.n, rss, one.trace))
+        out[lo : lo + step] = np.asarray(LAMBDAS)[np.argmin(np.stack(scores), axis=0)]
+    return out
 
 
 def uncertainty(
