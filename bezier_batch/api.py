@@ -244,7 +244,7 @@ def fit_checked(
     targets, alignment = surface.align(points, config, weights)
     nets = fit_nets(engine, uv, targets, config, weights)
     nets = replace(nets, outline=params.outline(uv), alignment=alignment)
-    squared = surface.evaluate_points(engine, nets, uv) - points
+    squared = surface.landmark_residuals(engine, nets, uv, points, targets)
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
     errors = np.sqrt(squared[..., 0] + squared[..., 1] + squared[..., 2])
     return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors, weights)

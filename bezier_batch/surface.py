@@ -45,23 +45,33 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None =
     sum_m w_m |target_m - (s R source_m + t)|^2 (Umeyama 1991, reflections excluded).
     """
     faces = target.shape[0]
-    w = np.ones(target.shape[:2]) if weights is None else np.broadcast_to(weights, target.shape[:2])
-    w = w / w.sum(axis=1, keepdims=True)
-    mu_s = w @ source  # (F, 3)
-    mu_t = np.einsum("fl,fld->fd", w, target)
-    src = source[None] - mu_s[:, None]
-    dst = target - mu_t[:, None]
-    cov = np.einsum("fl,fli,flj->fij", w, dst, src)
+    if weights is None or np.ndim(weights) == 1:  # shared weights: one centred source
+        w = np.ones(target.shape[1]) if weights is None else np.asarray(weights, np.float64)
+        w = w / w.sum()
+        mu_s = w @ source  # (3,)
+        src = source - mu_s
+        mu_t = np.tensordot(target, w, axes=(1, 0))  # (F, 3)
+        # sum_m w_m (t_m - mu_t) src_m^T = sum_m w_m t_m src_m^T, as sum_m w_m src_m = 0
+        cov = np.tensordot(target, w[:, None] * src, axes=(1, 0))  # (F, 3, 3)
+        variance = np.full(faces, w @ (src * src).sum(axis=-1))
+        mu_s = np.broadcast_to(mu_s, (faces, 3))
+    else:
+        w = np.asarray(weights, np.float64)
+        w = w / w.sum(axis=1, keepdims=True)
+        mu_s = w @ source  # (F, 3)
+        mu_t = (w[:, None, :] @ target)[:, 0]
+        src = source[None] - mu_s[:, None]
+        cov = np.swapaxes((target - mu_t[:, None]) * w[..., None], 1, 2) @ src  # (F, 3, 3)
+        variance = (w * (src * src).sum(axis=-1)).sum(axis=-1)
     u, d, vt = np.linalg.svd(cov)
     sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
     fix = np.ones((faces, 3))
     fix[:, 2] = np.where(sign == 0, 1.0, sign)
     rotation = (u * fix[:, None, :]) @ vt
-    variance = np.einsum("fl,fld,fld->f", w, src, src)
     scale = (d * fix).sum(axis=1) / variance
     out = np.zeros((faces, 4, 4))
     out[:, :3, :3] = scale[:, None, None] * rotation
-    out[:, :3, 3] = mu_t - scale[:, None] * np.einsum("fij,fj->fi", rotation, mu_s)
+    out[:, :3, 3] = mu_t - scale[:, None] * (rotation @ mu_s[..., None])[..., 0]
     out[:, 3, 3] = 1.0
     return out
 
@@ -81,7 +91,7 @@ def canonical_points(count: int) -> np.ndarray:
 def displacement_targets(points: np.ndarray, alignment: np.ndarray) -> np.ndarray:
     """D = R^T (X - t) - s C (F, L, 3): the fit's targets in the aligned frame."""
     scale, rotation, shift = decompose(alignment)
-    local = np.einsum("fld,fdi->fli", points - shift[:, None], rotation)  # R^T (X - t)
+    local = (points - shift[:, None]) @ rotation  # R^T (X - t)
     return local - scale[:, None, None] * canonical_points(points.shape[1])
 
 
@@ -89,7 +99,9 @@ def compose(alignment: np.ndarray, base: np.ndarray, displacement: np.ndarray) -
     """S = R (s B + D) + t (F, N, 3) from base (N, 3) and displacement (F, N, 3)."""
     scale, rotation, shift = decompose(alignment)
     aligned = scale[:, None, None] * base + displacement
-    return np.einsum("fij,fnj->fni", rotation, aligned) + shift[:, None]
+    aligned = aligned @ np.swapaxes(rotation, 1, 2)  # R (s B + D)
+    aligned += shift[:, None]
+    return aligned
 
 
 @lru_cache(maxsize=1)
@@ -179,6 +191,22 @@ def evaluate_points(engine, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
     if nets.alignment is None:
         return displacement
     return compose(nets.alignment, base_points(uv), displacement)
+
+
+def landmark_residuals(
+    engine, nets: ControlNets, uv: np.ndarray, points: np.ndarray, targets: np.ndarray
+) -> np.ndarray:
+    """(F, L, 3) surface minus (F, L, 3) prepared ``points`` at their (L, 2) or (F, L, 2) uv;
+    with a base, in the aligned frame (R^T (S - X) = D(u) + s (B(u) - C) - ``targets``, the
+    same lengths without composing the surface)."""
+    displacement = engine.evaluate_points(nets, uv)
+    if nets.alignment is None:
+        return displacement - points
+    scale = decompose(nets.alignment)[0]
+    offset = base_points(uv) - canonical_points(points.shape[1])  # B(u_m) - C_m, 0 at vertices
+    residual = displacement - targets
+    residual += scale[:, None, None] * offset
+    return residual
 
 
 def display_nets(nets: ControlNets) -> np.ndarray:

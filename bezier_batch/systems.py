@@ -230,13 +230,16 @@ def shared_operator(
 class Shared:
     """One smoothness's fit of a shared (L, 2) uv with (L,) weights: ``operator`` (K C, L)
     A^-1 psi^T W (coefficients = operator @ points), ``trace`` tr H, ``n`` sum w, ``counts``
-    (K,) landmarks inside each window, ``cond`` (K,) A's condition number (the face's)."""
+    (K,) landmarks inside each window, ``cond`` (K,) A's condition number (the face's);
+    ``coupled`` only: ``quadratic`` (K C, K C) Q = A^-1 + n A^-1 R A^-1, so that with
+    b = phi^T W y, RSS = y^T W y - b^T Q b (as A P = b and G = A - n R: no residuals needed)."""
 
     operator: np.ndarray
     trace: float
     n: float
     counts: np.ndarray
     cond: np.ndarray
+    quadratic: np.ndarray | None
 
 
 _SHARED: dict[tuple, Shared] = {}
@@ -252,15 +255,21 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
         if len(_SHARED) >= SHARED_CACHE:
             del _SHARED[next(iter(_SHARED))]
         system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
-        a = system.gram[0] + system.n[0] * penalty(config, smoothness)
-        phi, psi, _ = designs(uv, config)
+        n, r = system.n[0], penalty(config, smoothness)
+        a = system.gram[0] + n * r
+        psi = designs(uv, config)[1]
         operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
         trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
         eig = np.linalg.eigvalsh(a)
         cond = np.full(config.layout.count, eig[-1] / eig[0])
+        quadratic = None
+        if config.fit == "coupled":
+            inverse = np.linalg.inv(a)
+            quadratic = inverse + n * (inverse @ r @ inverse)
+            quadratic.flags.writeable = False
         for array in (operator, system.counts[0], cond):
             array.flags.writeable = False
-        _SHARED[key] = Shared(operator, trace, float(system.n[0]), system.counts[0], cond)
+        _SHARED[key] = Shared(operator, trace, float(n), system.counts[0], cond, quadratic)
     return _SHARED[key]
 
 
@@ -312,8 +321,10 @@ def _gcv(n, rss, trace):
 
 
 def _choose_shared(uv, points, config, weights) -> np.ndarray:
-    """``choose_smoothness`` of (F, L, 3) points at shared (L, 2) uv with (L,) weights: per
-    value two GEMMs for all faces (coefficients S Y, fitted phi S Y) in chunks of faces."""
+    """``choose_smoothness`` of (F, L, 3) points at shared (L, 2) uv with (L,) weights, all
+    faces at once in chunks: ``coupled``, RSS = y^T W y - b^T Q b from one projection
+    b = phi^T W y (``Shared.quadratic``: one (K C)^2 GEMM per value); ``patch``, the residuals
+    phi S y - y (two GEMMs per value)."""
     phi = designs(uv, config)[0]  # (L, K C)
     shared = [shared_system(uv, weights, config, value) for value in LAMBDAS]
     faces, count = points.shape[:2]
@@ -322,10 +333,17 @@ def _choose_shared(uv, points, config, weights) -> np.ndarray:
     for lo in range(0, faces, step):
         part = points[lo : lo + step]
         stacked = np.moveaxis(part, 0, 1).reshape(count, -1)  # (L, f 3)
+        if config.fit == "coupled":
+            total = weights @ (stacked * stacked).reshape(count, -1, 3).sum(axis=-1)  # (f,)
+            projected = (phi * weights[:, None]).T @ stacked  # (K C, f 3)
         scores = []
         for one in shared:
-            residual = phi @ (one.operator @ stacked) - stacked
-            rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)  # (f,)
+            if config.fit == "coupled":
+                explained = (one.quadratic @ projected) * projected
+                rss = total - explained.reshape(-1, part.shape[0], 3).sum(axis=(0, 2))
+            else:
+                residual = phi @ (one.operator @ stacked) - stacked
+                rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
             scores.append(_gcv(one.n, rss, one.trace))
         out[lo : lo + step] = np.asarray(LAMBDAS)[np.argmin(np.stack(scores), axis=0)]
     return out
