@@ -50,9 +50,10 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None =
         w = w / w.sum()
         mu_s = w @ source  # (3,)
         src = source - mu_s
-        mu_t = np.tensordot(target, w, axes=(1, 0))  # (F, 3)
-        # sum_m w_m (t_m - mu_t) src_m^T = sum_m w_m t_m src_m^T, as sum_m w_m src_m = 0
-        cov = np.tensordot(target, w[:, None] * src, axes=(1, 0))  # (F, 3, 3)
+        # one pass over the targets: mu_t and the covariance sum_m w_m (t_m - mu_t) src_m^T,
+        # which is sum_m w_m t_m src_m^T as sum_m w_m src_m = 0
+        moments = np.tensordot(target, w[:, None] * np.c_[np.ones(len(w)), src], axes=(1, 0))
+        mu_t, cov = moments[..., 0], moments[..., 1:]  # (F, 3), (F, 3, 3)
         variance = np.full(faces, w @ (src * src).sum(axis=-1))
         mu_s = np.broadcast_to(mu_s, (faces, 3))
     else:
@@ -91,8 +92,10 @@ def canonical_points(count: int) -> np.ndarray:
 def displacement_targets(points: np.ndarray, alignment: np.ndarray) -> np.ndarray:
     """D = R^T (X - t) - s C (F, L, 3): the fit's targets in the aligned frame."""
     scale, rotation, shift = decompose(alignment)
-    local = (points - shift[:, None]) @ rotation  # R^T (X - t)
-    return local - scale[:, None, None] * canonical_points(points.shape[1])
+    local = points @ rotation  # R^T (X - t) = R^T X - R^T t
+    local -= shift[:, None] @ rotation
+    local -= scale[:, None, None] * canonical_points(points.shape[1])
+    return local
 
 
 def compose(alignment: np.ndarray, base: np.ndarray, displacement: np.ndarray) -> np.ndarray:

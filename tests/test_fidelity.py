@@ -264,3 +264,44 @@ def test_shared_coupled_fit_runs_on_the_device_and_matches(backend, real_face, r
     scale = np.abs(want.nets.nets).max()
     assert np.abs(got.nets.nets - want.nets.nets).max() < 1e-5 * scale
     np.testing.assert_allclose(got.nets.cond, want.nets.cond, rtol=1e-9)
+
+
+@pytest.mark.parametrize("fit", ["coupled", "patch"])
+@pytest.mark.parametrize("held_out", [False, True], ids=["all", "held-out"])
+def test_shared_gcv_is_the_per_face_gcv(fit, held_out, rng):
+    """Shared uv and weights (one cached operator per smoothness for all faces) choose the
+    smoothness of one system per face, and fit the same nets (float64)."""
+    faces = np.concatenate(
+        [bb.synthetic_faces(4, seed=int(rng.integers(1 << 30)), noise=n) for n in (1e-4, 5e-3)]
+    )
+    config = bb.FitConfig(param="canonical", fit=fit, patches=(3, 4))
+    weights = (rng.random(468) > 0.2).astype(float) if held_out else np.ones(468)
+    points = params.prepare(faces, "none")[0]
+    uv = params.parameterise(points, config)
+    targets = surface.align(points, config, weights)[0]
+    each_uv = np.broadcast_to(uv, points.shape[:2] + (2,))
+    each_w = np.broadcast_to(weights, points.shape[:2])
+    shared = systems.choose_smoothness(uv, targets, config, weights)
+    each = systems.choose_smoothness(each_uv, targets, config, each_w)  # one system per face
+    np.testing.assert_array_equal(shared, each)
+    assert len(set(shared)) > 1
+    got = systems.fit(uv, targets, config, weights, smoothness=shared)
+    want = systems.fit(each_uv, targets, config, each_w, smoothness=shared)
+    np.testing.assert_allclose(got.nets, want.nets, rtol=0, atol=1e-9 * np.abs(want.nets).max())
+    np.testing.assert_allclose(got.cond, want.cond, rtol=1e-9)
+    np.testing.assert_array_equal(got.counts, want.counts)
+
+
+def test_shared_weights_alignment_and_errors_are_the_per_face_ones(rng):
+    """umeyama with (L,) weights is that with (F, L) weights; fit errors measured in the
+    aligned frame are those of the composed surface."""
+    faces = bb.synthetic_faces(3, seed=int(rng.integers(1 << 30)))
+    weights = (rng.random(468) > 0.2).astype(float)
+    xyz = surface.canonical_points(468)
+    points = params.prepare(faces, "none")[0]
+    shared = surface.umeyama(xyz, points, weights)
+    each = surface.umeyama(xyz, points, np.broadcast_to(weights, points.shape[:2]))
+    np.testing.assert_allclose(shared, each, rtol=0, atol=1e-12)
+    result = bb.fit(faces, CANONICAL, weights=weights)
+    composed = np.linalg.norm(result.evaluate_points(result.uv) - result.points, axis=-1)
+    np.testing.assert_allclose(result.errors, composed, rtol=0, atol=1e-12)
