@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -243,6 +244,7 @@ class Shared:
 
 
 _SHARED: dict[tuple, Shared] = {}
+_LOCK = threading.Lock()
 SHARED_CACHE = 64  # entries of ``shared_system``'s cache (about K C L 8 bytes each)
 
 
@@ -251,26 +253,30 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
     digest = hashlib.sha1(np.ascontiguousarray(uv, np.float64).tobytes())
     digest.update(np.ascontiguousarray(weights, np.float64).tobytes())
     key = (dataclasses.replace(config, smoothness=float(smoothness)), uv.shape, digest.digest())
-    if key not in _SHARED:
-        if len(_SHARED) >= SHARED_CACHE:
-            del _SHARED[next(iter(_SHARED))]
-        system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
-        n, r = system.n[0], penalty(config, smoothness)
-        a = system.gram[0] + n * r
-        psi = designs(uv, config)[1]
-        operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
-        trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
-        eig = np.linalg.eigvalsh(a)
-        cond = np.full(config.layout.count, eig[-1] / eig[0])
-        quadratic = None
-        if config.fit == "coupled":
-            inverse = np.linalg.inv(a)
-            quadratic = inverse + n * (inverse @ r @ inverse)
-            quadratic.flags.writeable = False
-        for array in (operator, system.counts[0], cond):
-            array.flags.writeable = False
-        _SHARED[key] = Shared(operator, trace, float(n), system.counts[0], cond, quadratic)
-    return _SHARED[key]
+    found = _SHARED.get(key)
+    if found is not None:
+        return found
+    system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
+    n, r = system.n[0], penalty(config, smoothness)
+    a = system.gram[0] + n * r
+    psi = designs(uv, config)[1]
+    operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
+    trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
+    eig = np.linalg.eigvalsh(a)
+    cond = np.full(config.layout.count, eig[-1] / eig[0])
+    quadratic = None
+    if config.fit == "coupled":
+        inverse = np.linalg.inv(a)
+        quadratic = inverse + n * (inverse @ r @ inverse)
+        quadratic.flags.writeable = False
+    for array in (operator, system.counts[0], cond):
+        array.flags.writeable = False
+    found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic)
+    with _LOCK:  # dispatcher threads share the cache
+        while len(_SHARED) >= SHARED_CACHE:
+            _SHARED.pop(next(iter(_SHARED)))
+        _SHARED[key] = found
+    return found
 
 
 def _select(system: Normal, chosen: np.ndarray) -> Normal:
