@@ -419,28 +419,37 @@ def run(
             pipeline.record(item, rows, summary)
             bar.update(summary)
     bar.close(summary)
-    if store is not None and pipeline.read_all and pipeline.output_error is None:
+    return finish_run(directory, options, store, pipeline, summary, started)
+
+
+def finish_run(directory: Path, options: OutputOptions, store, stage, summary, started: float):
+    """The end of a run of either engine (``stage``: its pipeline or Ray driver, with
+    ``read_all``, ``sink``, ``output_error`` and ``interrupted``): the store's arrays finished
+    once every input was read, the contact sheet and report.html written; then the run's
+    output error or RunInterrupted raised, else its Summary returned."""
+    if store is not None and stage.read_all and stage.output_error is None:
         try:
-            store.finish(pipeline.sink.total)
+            store.finish(stage.sink.total)
             if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
                 kept = store.keep(manifest.latest(directory)).values()
-                atomic.write_bytes(rows.path, "".join(map(manifest.line, kept)).encode())
+                lines = "".join(map(manifest.line, kept))
+                atomic.write_bytes(directory / manifest.NAME, lines.encode())
         except OSError as exc:
-            pipeline.output_error = output_error(exc, store.path)
-    if "preview" in options.outputs and pipeline.output_error is None:
+            stage.output_error = output_error(exc, store.path)
+    if "preview" in options.outputs and stage.output_error is None:
         try:
             write_contact_sheet(directory, manifest.stream(directory))
         except OSError as exc:
-            pipeline.output_error = output_error(exc, directory / "contact_sheet.png")
-    if pipeline.output_error is None:
+            stage.output_error = output_error(exc, directory / "contact_sheet.png")
+    if stage.output_error is None:
         try:
             write_report(directory)
         except OSError as exc:
-            pipeline.output_error = output_error(exc, directory / "report.html")
+            stage.output_error = output_error(exc, directory / "report.html")
     summary.seconds = time.perf_counter() - started
-    if pipeline.output_error is not None:
-        raise pipeline.output_error
-    if pipeline.interrupted:
+    if stage.output_error is not None:
+        raise stage.output_error
+    if stage.interrupted:
         raise RunInterrupted(summary)
     return summary
 

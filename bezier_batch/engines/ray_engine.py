@@ -51,7 +51,6 @@ from ..dispatch import (
     Face,
     FileStems,
     Progress,
-    RunInterrupted,
     Summary,
     check_chunk,
     faces_per_chunk,
@@ -63,8 +62,7 @@ from ..dispatch import (
     write_jobs,
 )
 from ..io import atomic, manifest
-from ..io.outputs import STORE, OutputOptions, write_contact_sheet, write_face
-from ..io.report import write_report
+from ..io.outputs import STORE, OutputOptions, write_face
 from ..io.store import RECORDS, STORE_NAME, ShardFiles, ShardSink, StoreWriter, ok_lines
 from ..native import dropping_native_stderr
 from ..params import outline_indices
@@ -181,30 +179,7 @@ def run(
                 )
                 driver.fit(ray, blocks, fitter, plan, rows, bar)
         bar.close(summary)
-    if store is not None and driver.read_all and driver.output_error is None:
-        try:
-            store.finish(driver.sink.total)
-            if store.stale:  # faces left the store (renamed, fewer inputs): so do their rows
-                kept = store.keep(manifest.latest(directory)).values()
-                atomic.write_bytes(rows.path, "".join(map(manifest.line, kept)).encode())
-        except OSError as exc:
-            driver.output_error = dispatch.output_error(exc, store.path)
-    if "preview" in options.outputs and driver.output_error is None:
-        try:
-            write_contact_sheet(directory, manifest.stream(directory))
-        except OSError as exc:
-            driver.output_error = dispatch.output_error(exc, directory / "contact_sheet.png")
-    if driver.output_error is None:
-        try:
-            write_report(directory)
-        except OSError as exc:
-            driver.output_error = dispatch.output_error(exc, directory / "report.html")
-    summary.seconds = time.perf_counter() - started
-    if driver.output_error is not None:
-        raise driver.output_error
-    if driver.interrupted:
-        raise RunInterrupted(summary)
-    return summary
+    return dispatch.finish_run(directory, options, store, driver, summary, started)
 
 
 class _Driver:
