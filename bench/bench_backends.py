@@ -143,12 +143,14 @@ def check(backend, real_face) -> dict:
     return out
 
 
-def bench_fit(backend, name: str, faces: int, repeats: int, fit: str = "patch") -> dict:
+def bench_fit(
+    backend, name: str, faces: int, repeats: int, fit: str = "patch", params=("bbox", "canonical")
+) -> dict:
     """Fit rates per parameterisation. ``fit="coupled"``: a shared (canonical) uv is one
     linear map applied on the device (``device_faces_per_s``); per-face (bbox) systems are
     float64 solves on the host, timed on at most COUPLED_HOST_FACES faces."""
     results = {}
-    for param in ("bbox", "canonical"):
+    for param in params:
         config = bb.FitConfig(param=param, fit=fit, smoothness=1e-4)
         uv, points, _ = prepared(faces, config)
         few = min(faces, HOST_FACES)  # the host round trip converts float64 on the host
@@ -277,7 +279,12 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--backends", help="comma-separated names (default: all available)")
     parser.add_argument("--faces", type=int, help="faces per batch (default: 100 CPU, 262144 GPU)")
-    parser.add_argument("--sizes", default="256,512,1024", help="grid sides, comma-separated")
+    parser.add_argument(
+        "--sizes", default="256,512,1024", help="grid sides, comma-separated ('' : no evaluation)"
+    )
+    parser.add_argument(
+        "--params", default="bbox,canonical", help="parameterisations of the fit, comma-separated"
+    )
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--quick", action="store_true", help="small batches, 256 only, 3 repeats")
     parser.add_argument("--no-check", action="store_true", help="skip the accuracy check")
@@ -290,7 +297,7 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     names = args.backends.split(",") if args.backends else available_backends()
-    sizes = [256] if args.quick else [int(s) for s in args.sizes.split(",")]
+    sizes = [256] if args.quick else [int(s) for s in args.sizes.split(",") if s]
     repeats = 3 if args.quick else args.repeats
     real_face = bb.sample_faces()["astronaut"]
     report = {"host": platform.node(), "python": platform.python_version(), "backends": {}}
@@ -314,7 +321,8 @@ def main(argv=None) -> int:
         if not args.no_check and name != "numpy":
             entry["check"] = check(backend, real_face)
         slow = 1 if name == "numpy" else repeats  # the reference is slow and steady: time once
-        entry["fit"] = bench_fit(backend, name, fit_faces, slow, args.fit)
+        params = tuple(args.params.split(","))
+        entry["fit"] = bench_fit(backend, name, fit_faces, slow, args.fit, params)
         entry["fit_mode"] = args.fit
         copy_rate = entry["copy"]["bytes_per_s"]
         entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow, copy_rate)

@@ -1,25 +1,37 @@
 #!/usr/bin/env bash
 # The GPU session's runs on the lent machine, after the wheels (../shared/tools/device-wheels.sh:
-# runs 1..N-1 copy their part; run N `source .whlN/install.sh`). Writes logs and JSON into $OUT
-# (default ./gpu-out). Parts (no argument: all):
-#   tests     the card and the Warp CUDA tests (backends, kernels, device maps, store decoding)
+# runs 1..N-1 copy their part; run N `source .whlN/install.sh`). Writes logs and JSON into
+# $GPU_OUT (default /tmp/gpu-out) and, where the device tool's $OUT is set, packs them into one
+# $OUT/gpu-<parts>.tar.gz (the tool brings back at most 8 files). Parts (no argument: all; or a quoted list, "card variants kernels"):
+#   card      the card's name, driver, memory and clocks
+#   tests     the Warp CUDA tests (backends, kernels, device maps, store decoding)
+#   variants  the depth product by v8 tiles, Warp tile_matmul and cuBLAS beside the write floor
+#   opencl    the backend benchmark on NVIDIA's OpenCL platform, Warp CUDA in the same run
+#   coupled   the coupled fit (canonical: one operator on the device) beside the patch fit
 #   kernels   the backend benchmark: v3 and the dense v8 evaluation side by side, with each
 #             figure's share of the write floor (bench/NOTES-warp.md)
 #   data      bb.stream vs device-resident evaluate (and the zero-copy DLPack check), the Zarr
 #             store vs per-face EXR zip and nets only beside dd
 #   dispatch  the dispatcher end to end vs the encode ceiling, steady-state, medians of 3
+#   ray       the Ray engine beside the local engine, EXR at 256^2 (needs Ray installed)
 set -uo pipefail
-part=${1:-all}
-out=${OUT:-gpu-out}
+parts=" ${1:-all} "
+out=${GPU_OUT:-/tmp/gpu-out}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
-want() { [[ $part == all || $part == "$1" ]]; }
-if want tests; then
+want() { [[ $parts == " all " || $parts == *" $1 "* ]]; }
+if want card || want tests; then
   nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv | tee "$out/card.txt"
   nproc | sed 's/^/cores: /' | tee -a "$out/card.txt"
-  BEZIER_BATCH_BACKENDS=warp-cuda timeout 200 python3 -m pytest -q -p no:cacheprovider \
-    tests/test_warp.py tests/test_device.py tests/test_store.py -k "cuda or decode or stream or device" \
-    2>&1 | tee "$out/gpu-tests.log" | tail -6
+fi
+if want variants; then
+  timeout 150 python3 bench/gpu_depth_variants.py --json "$out/gpu-depth-variants.json" 2>&1 \
+    | grep -v '^Module' | tee "$out/gpu-depth-variants.log"
+fi
+if want tests; then
+  BEZIER_BATCH_BACKENDS=warp-cuda,opencl:NVIDIA timeout 240 python3 -m pytest -q -p no:cacheprovider \
+    tests/test_backends.py tests/test_warp.py tests/test_device.py tests/test_fidelity.py \
+    tests/test_store.py -k "cuda or NVIDIA" 2>&1 | tee "$out/gpu-tests.log" | tail -15
 fi
 if want kernels; then
   timeout 330 python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 5 \
@@ -32,6 +44,21 @@ if want data; then
     --codecs lz4,none --dir /tmp/store-bench --json "$out/gpu-store.json" 2>&1 \
     | tee "$out/gpu-store.log" | tail -14
 fi
+if want opencl; then
+  timeout 250 python3 bench/bench_backends.py --backends warp-cuda,opencl:NVIDIA --sizes 256,512 \
+    --repeats 3 --json "$out/gpu-opencl.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-opencl.log"
+fi
+if want coupled; then
+  for fit in patch coupled; do
+    timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit $fit --params canonical \
+      --sizes "" --no-check --json "$out/gpu-fit-$fit.json" 2>&1 | grep -v '^Module' \
+      | tee "$out/gpu-fit-$fit.log"
+  done
+fi
+if want ray; then
+  timeout 300 python3 bench/bench_ray.py --backend warp-cuda --faces 6000 --grid 256 --outputs exr \
+    --actors 1 --json "$out/gpu-ray.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-ray.log"
+fi
 if want dispatch; then
   for grid_faces in "256 6000" "512 4000"; do
     set -- $grid_faces
@@ -39,4 +66,7 @@ if want dispatch; then
       --pools process --repeats 3 --kernel-only --json "$out/gpu-dispatch-steady-$1.json" 2>&1 \
       | grep -v '^Module' | tee "$out/gpu-dispatch-steady-$1.log" | tail -10
   done
+fi
+if [[ -n ${OUT:-} ]]; then
+  tar -C "$out" -czf "$OUT/gpu-$(echo ${parts} | tr ' ' '-').tar.gz" .
 fi
