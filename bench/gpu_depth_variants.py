@@ -109,13 +109,18 @@ def record(name, seconds, checked=True):
     rows_out.append(row)
     floor = rows_out[0]["s"] if rows_out and rows_out[0]["variant"] == "fill" else None
     share = f"{floor / seconds:5.0%}" if floor else "  -  "
-    print(f"{name:<22} {F / seconds / 1e6:8.3f} M faces/s  floor share {share}  err {err:.1e}",
-          flush=True)
+    print(
+        f"{name:<22} {F / seconds / 1e6:8.3f} M faces/s  floor share {share}  err {err:.1e}",
+        flush=True,
+    )
 
 
 print(f"{device} faces {F} grid {H}x{W} kc {KC}: {S.size * 4 / 2**30:.2f} GiB of maps", flush=True)
-record("fill", timed(lambda: wp.launch(fill, dim=lanes.shape[0], outputs=[lanes], device=device)),
-       checked=False)
+record(
+    "fill",
+    timed(lambda: wp.launch(fill, dim=lanes.shape[0], outputs=[lanes], device=device)),
+    checked=False,
+)
 
 tiles = warp_eval.tiles_kernels()[1, warp_eval.WIDE["one"]]
 groups = W // 4
@@ -125,16 +130,39 @@ dummy = wp.zeros(max(H, 1), dtype=float, device=device)
 counts = wp.zeros(H, dtype=wp.int32, device=device)
 ROWS = warp_eval.TILE_ROWS[1]
 for block in (256, 128):
+
     def launch_v8(block=block):
         wp.launch(
             tiles,
             dim=(F, -(-H // ROWS), groups),
-            inputs=[R.flatten(), None, None, col4, dummy4, dummy4, dummy4, dummy, dummy, counts,
-                    1, 0, H, W, KC, 1, 1, 0, -1, -1, -1],
+            inputs=[
+                R.flatten(),
+                None,
+                None,
+                col4,
+                dummy4,
+                dummy4,
+                dummy4,
+                dummy,
+                dummy,
+                counts,
+                1,
+                0,
+                H,
+                W,
+                KC,
+                1,
+                1,
+                0,
+                -1,
+                -1,
+                -1,
+            ],
             outputs=[S.flatten(), lanes],
             block_dim=block,
             device=device,
         )
+
     S.zero_()
     record(f"v8 tiles b{block}", timed(launch_v8))
 
@@ -145,8 +173,14 @@ for tm, tn, block in ((32, 64, 128), (64, 64, 128), (64, 128, 256), (16, 128, 12
     S.zero_()
 
     def launch_tile(kernel=kernel, tm=tm, tn=tn, block=block):
-        wp.launch_tiled(kernel, dim=((F * H) // tm, W // tn), inputs=[R, U], outputs=[S],
-                        block_dim=block, device=device)
+        wp.launch_tiled(
+            kernel,
+            dim=((F * H) // tm, W // tn),
+            inputs=[R, U],
+            outputs=[S],
+            block_dim=block,
+            device=device,
+        )
 
     try:
         record(f"tile {tm}x{tn} b{block}", timed(launch_tile))
@@ -165,6 +199,16 @@ if device.is_cuda:
         print("torch: not installed", flush=True)
 
 if args.json:
-    Path(args.json).write_text(json.dumps({"device": str(device), "name": device.name,
-                                           "faces": F, "grid": H, "kc": KC, "rows": rows_out},
-                                          indent=1))
+    Path(args.json).write_text(
+        json.dumps(
+            {
+                "device": str(device),
+                "name": device.name,
+                "faces": F,
+                "grid": H,
+                "kc": KC,
+                "rows": rows_out,
+            },
+            indent=1,
+        )
+    )
