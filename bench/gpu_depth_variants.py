@@ -9,6 +9,8 @@ same run). Variants:
 - ``v8 tiles bN``: ``evaluate_tiles_1_1`` (today's dense kernel), block_dim N;
 - ``tile MxN bB``: Warp tiles: ``tile_load`` R (M x kc) and U (kc x N), ``tile_matmul`` in
   FP32, ``tile_store``, block_dim B;
+- ``fused MxN bB``: the rows pass inside the same kernel: R's tile = V's tile (M x kc) times
+  the face's dense net Z_f (kc x kc), then times U's tile; nothing but the maps written;
 - ``torch``: cuBLAS SGEMM through torch.matmul with TF32 off (the library's bound);
 - ``fill``: a vec4 store kernel over S (the write floor).
 
@@ -43,14 +45,20 @@ wp.init()
 device = wp.get_device(args.device)
 F, H, W, KC = args.faces, args.grid, args.grid, args.kc
 rng = np.random.default_rng(0)
-R_host = rng.standard_normal((F * H, KC)).astype(np.float32)
+V_host = rng.random((H, KC)).astype(np.float32)  # dense row table
+Z_host = rng.standard_normal((F, KC, KC)).astype(np.float32)  # the faces' dense z nets
+R_host = np.matmul(V_host, Z_host).reshape(F * H, KC)  # what the rows pass writes
 U_host = rng.random((KC, W)).astype(np.float32)
 R = wp.array(R_host, dtype=float, device=device)
+V = wp.array(V_host, dtype=float, device=device)
+Z = wp.array(Z_host.reshape(F * KC, KC), dtype=float, device=device)
 U = wp.array(U_host, dtype=float, device=device)
 S = wp.empty((F * H, W), dtype=float, device=device)
 lanes = wp.array(ptr=S.ptr, dtype=wp.vec4, shape=S.size // 4, device=device)
 sample = rng.choice(F * H, size=min(F * H, 4096), replace=False)
-exact = R_host[sample].astype(np.float64) @ U_host.astype(np.float64)
+face, row = np.divmod(sample, H)
+R_exact = np.einsum("sk,skl->sl", V_host[row].astype(np.float64), Z_host[face].astype(np.float64))
+exact = R_exact @ U_host.astype(np.float64)
 scale = np.abs(exact).max()
 
 
@@ -70,6 +78,27 @@ def tile_kernel(tm: int, tn: int, kc: int):
         wp.tile_store(S, c, offset=(i * tm, j * tn))
 
     return product
+
+
+def fused_kernel(tm: int, tn: int, kc: int, height: int):
+    @wp.kernel(module="unique")
+    def fused(
+        V: wp.array2d(dtype=float),
+        Z: wp.array2d(dtype=float),
+        U: wp.array2d(dtype=float),
+        S: wp.array2d(dtype=float),
+    ):
+        f, i, j = wp.tid()
+        v = wp.tile_load(V, shape=(tm, kc), offset=(i * tm, 0))
+        z = wp.tile_load(Z, shape=(kc, kc), offset=(f * kc, 0))
+        r = wp.tile_zeros(shape=(tm, kc), dtype=float)
+        wp.tile_matmul(v, z, r)
+        u = wp.tile_load(U, shape=(kc, tn), offset=(0, j * tn))
+        c = wp.tile_zeros(shape=(tm, tn), dtype=float)
+        wp.tile_matmul(r, u, c)
+        wp.tile_store(S, c, offset=(f * height + i * tm, j * tn))
+
+    return fused
 
 
 def timed(launch, n=args.repeats) -> float:
@@ -166,7 +195,7 @@ for block in (256, 128):
     S.zero_()
     record(f"v8 tiles b{block}", timed(launch_v8))
 
-for tm, tn, block in ((32, 64, 128), (64, 64, 128), (64, 128, 256), (16, 128, 128), (128, 64, 256)):
+for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (128, 64, 256)):
     if (F * H) % tm or W % tn:
         continue
     kernel = tile_kernel(tm, tn, KC)
@@ -186,6 +215,27 @@ for tm, tn, block in ((32, 64, 128), (64, 64, 128), (64, 128, 256), (16, 128, 12
         record(f"tile {tm}x{tn} b{block}", timed(launch_tile))
     except Exception as exc:  # a tile shape this Warp cannot build: say so, go on
         print(f"tile {tm}x{tn} b{block}: {type(exc).__name__}: {exc}", flush=True)
+
+for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (32, 128, 256)):
+    if H % tm or W % tn:
+        continue
+    kernel = fused_kernel(tm, tn, KC, H)
+    S.zero_()
+
+    def launch_fused(kernel=kernel, tm=tm, tn=tn, block=block):
+        wp.launch_tiled(
+            kernel,
+            dim=(F, H // tm, W // tn),
+            inputs=[V, Z, U],
+            outputs=[S],
+            block_dim=block,
+            device=device,
+        )
+
+    try:
+        record(f"fused {tm}x{tn} b{block}", timed(launch_fused))
+    except Exception as exc:  # a tile shape this Warp cannot build: say so, go on
+        print(f"fused {tm}x{tn} b{block}: {type(exc).__name__}: {exc}", flush=True)
 
 if device.is_cuda:
     try:
