@@ -218,16 +218,22 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int, copy_rat
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
             cpu_warp = hasattr(backend, "wp") and not is_gpu(backend)  # its depth is BLAS in both
             if "device_faces_per_s" in row and hasattr(backend, "evaluation") and not cpu_warp:
-                # the previous kernels (v3: evaluate_grid), same run, same buffers
-                backend.evaluation = "grid"
-                try:
-                    row["device_faces_per_s_v3"] = count / median_time(run, backend, repeats)  # noqa: B023
-                finally:
-                    backend.evaluation = "auto"
+                # the previous kernels (v4: evaluate_tiles, v3: evaluate_grid), same run and
+                # buffers; v4 is today's kernel for all but depth alone
+                for version, path in (("v4", "tiles"), ("v3", "grid")):
+                    if version == "v4" and channels != ("depth",):
+                        continue
+                    backend.evaluation = path
+                    try:
+                        rate = count / median_time(run, backend, repeats)  # noqa: B023
+                        row[f"device_faces_per_s_{version}"] = rate
+                    finally:
+                        backend.evaluation = "auto"
             best = row.get("device_faces_per_s", row["host_faces_per_s"])
             row["samples_per_s"] = best * size * size
             # roofline: the share of the write floor (bytes written / the copy rate measured)
-            for key in ("device_faces_per_s", "device_faces_per_s_v3", "host_faces_per_s"):
+            keys = ("device_faces_per_s", "device_faces_per_s_v4", "device_faces_per_s_v3")
+            for key in (*keys, "host_faces_per_s"):
                 if key in row:
                     share = row[key] * row["bytes_per_face"] / copy_rate
                     row[key.replace("faces_per_s", "floor_share")] = share
@@ -345,7 +351,10 @@ def print_table(report: dict, sizes) -> None:
         return "" if x is None else f"{100 * x:5.1f}%"
 
     head = f"{'backend':<16}{'what':<22}{'host faces/s':>14}{'device faces/s':>16}"
-    print(head + f"{'G samples/s':>13}{'of floor':>10}{'v3 device':>12}{'v3 floor':>10}")
+    print(
+        head + f"{'G samples/s':>13}{'of floor':>10}{'v4 device':>12}{'v4 floor':>10}"
+        f"{'v3 device':>12}{'v3 floor':>10}"
+    )
     for name, entry in report["backends"].items():
         print(f"{name:<16}{'copy GB/s':<22}{entry['copy']['bytes_per_s'] / 1e9:>14.1f}")
         for param, row in entry["fit"].items():
@@ -358,7 +367,9 @@ def print_table(report: dict, sizes) -> None:
             print(
                 f"{'':<16}{'eval ' + key:<22}{rate(row['host_faces_per_s']):>14}"
                 f"{rate(row.get('device_faces_per_s')):>16}{row['samples_per_s'] / 1e9:>13.2f}"
-                f"{share(floor):>10}{rate(row.get('device_faces_per_s_v3')):>12}"
+                f"{share(floor):>10}{rate(row.get('device_faces_per_s_v4')):>12}"
+                f"{share(row.get('device_floor_share_v4')):>10}"
+                f"{rate(row.get('device_faces_per_s_v3')):>12}"
                 f"{share(row.get('device_floor_share_v3')):>10}"
             )
         for key, value in entry.get("check", {}).items():

@@ -16,7 +16,10 @@ needs no grid kernel); F faces, K patches, E covering patches per column or row.
 ``evaluate_tiles_<mode>`` (v4, the default) forms the same sums as dense products of the row
 coefficients and column tables grouped by patch column (zero where a patch does not cover),
 for every degree in one module; ``evaluate_grid_<mode>`` (v3) is the previous kernel, kept for
-the benchmark's side-by-side figures.
+the benchmark's side-by-side figures. ``evaluate_product`` (v9, depth alone) is the whole
+depth map as one tiled FP32 product per block, rows pass included: a block loads its rows of
+the dense row table V, the face's dense z net Z_f and its columns of the dense column table U
+into shared memory and forms (V Z_f) U with two ``wp.tile_matmul``; only the maps are written.
 """
 
 import functools
@@ -274,12 +277,46 @@ def tiles_kernels() -> dict:
     return {layout: tiles_kernel(*layout) for layout in TILE_LAYOUTS}
 
 
+#: rows x columns of a depth map that one ``evaluate_product`` block forms, and its threads
+PRODUCT_TILE = (32, 64)
+PRODUCT_BLOCK = 128
+
+
+@functools.cache
+def product_kernel(kv: int, ku: int, tm: int = PRODUCT_TILE[0], tn: int = PRODUCT_TILE[1]):
+    """``evaluate_product``: depth maps S (F, H, W) = V (H, kv) Z_f (kv, ku) U (ku, W) for dense
+    nets Z (F, kv, ku), float32; launch_tiled over (F, ceil(H / tm), ceil(W / tn)), each block
+    one tm x tn tile of one face (tiles past H or W are cut at the edge)."""
+    module = f"bezier_batch_warp_product_{kv}_{ku}_{tm}_{tn}"
+    wp.set_module_options({"enable_backward": False}, module=module)
+
+    @wp.kernel(name="evaluate_product", module=module)
+    def evaluate_product(
+        V: wp.array2d(dtype=float),
+        Z: wp.array3d(dtype=float),
+        U: wp.array2d(dtype=float),
+        S: wp.array3d(dtype=float),
+    ):
+        f, i, j = wp.tid()
+        v = wp.tile_load(V, shape=(tm, kv), offset=(i * tm, 0))
+        z = wp.tile_reshape(wp.tile_load(Z, shape=(1, kv, ku), offset=(f, 0, 0)), shape=(kv, ku))
+        rows = wp.tile_zeros(shape=(tm, ku), dtype=float)
+        wp.tile_matmul(v, z, rows)
+        u = wp.tile_load(U, shape=(ku, tn), offset=(0, j * tn))
+        depth = wp.tile_zeros(shape=(tm, tn), dtype=float)
+        wp.tile_matmul(rows, u, depth)
+        wp.tile_store(S, wp.tile_reshape(depth, shape=(1, tm, tn)), offset=(f, i * tm, j * tn))
+
+    return evaluate_product
+
+
 @functools.cache
 def eval_kernels(p: int, q: int) -> SimpleNamespace:
     """Kernels for degree (p, q), compiled once per process in one module:
-    ``blend_rows_depth``, ``blend_rows``, ``blend_rows_derivative``, ``evaluate_grid_<mode>``
-    for each of MODES, ``mask_rows_cpu``, ``evaluate_points``, ``measure_landmarks``; the types
-    ``Coeffs`` (p + 1 floats), ``CoeffsXYZ`` ((p + 1) x 3) and ``Lanes`` (8 floats)."""
+    ``blend_rows_depth``, ``blend_rows``, ``blend_rows_derivative``, ``dense_z``,
+    ``evaluate_grid_<mode>`` for each of MODES, ``mask_rows_cpu``, ``evaluate_points``,
+    ``measure_landmarks``; the types ``Coeffs`` (p + 1 floats), ``CoeffsXYZ`` ((p + 1) x 3)
+    and ``Lanes`` (8 floats)."""
     P, Q = p + 1, q + 1
     Coeffs = wp.types.vector(length=P, dtype=float)
     CoeffsXYZ = wp.types.matrix(shape=(P, 3), dtype=float)
@@ -315,6 +352,15 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
                     for ii in range(P):
                         acc[ii] += b * nets[f, k, ii * Q + jj][2]
         out_rows[tid] = acc
+
+    @wp.kernel(name="dense_z", module=module)
+    def dense_z(nets: wp.array3d(dtype=wp.vec3), cols: int, out: wp.array3d(dtype=float)):
+        """The nets' z (F, K, C) as dense nets (F, rows Q, cols P): out[f, r Q + jj, c P + ii]
+        = z of control point (ii, jj) of patch r cols + c; thread per (f, k, ii Q + jj)."""
+        f, k, n = wp.tid()
+        r = k // cols
+        c = k % cols
+        out[f, r * Q + n % Q, c * P + n // Q] = nets[f, k, n][2]
 
     def rows_kernel(derivative: bool):
         @wp.kernel(name="blend_rows_derivative" if derivative else "blend_rows", module=module)
@@ -533,6 +579,7 @@ def eval_kernels(p: int, q: int) -> SimpleNamespace:
         return evaluate_grid
 
     kernels = {"blend_rows_depth": blend_rows_depth, "blend_rows": rows_kernel(False)}
+    kernels["dense_z"] = dense_z
     kernels["mask_rows_cpu"] = mask_rows_cpu
     kernels["blend_rows_derivative"] = rows_kernel(True)
     kernels.update({f"evaluate_grid_{mode}": grid_kernel(mode) for mode in MODES.values()})

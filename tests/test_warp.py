@@ -112,12 +112,14 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     result = bb.fit(faces, bb.FitConfig(), backend="numpy")
     grid = bb.GridSpec(24, 20)
     budget = warp_backend.ROWS_BUDGET
-    for evaluation in ("tiles", "grid"):
+    for evaluation in ("product", "tiles", "grid"):
         monkeypatch.setattr(cpu, "evaluation", evaluation)
         monkeypatch.setattr(warp_backend, "ROWS_BUDGET", budget)
         whole = cpu.evaluate(result.nets, grid, BACKEND_CHANNELS)
+        depth = cpu.evaluate(result.nets, grid, ("depth",))
         monkeypatch.setattr(warp_backend, "ROWS_BUDGET", 1)  # one face per launch
         np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
+        np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, ("depth",)), depth)
     monkeypatch.setattr(cpu, "span", 1)  # v3 with the GPU's threads: one column of 3 rows each
     monkeypatch.setattr(cpu, "rows_per_thread", 3)
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
@@ -146,9 +148,11 @@ DENSE_CASES = [
     ((2, 4), (4, 4), (21, 28), 3),
 ]
 CHANNEL_SETS = [("depth",), ("depth", "mask"), BACKEND_CHANNELS, ("mask", "normal")]
+#: the dense-grid kernels: v9 (depth alone as a tiled product; other channels by v4), v4, v3
+EVALUATIONS = ["product", "tiles", "grid"]
 
 
-@pytest.mark.parametrize("evaluation", ["tiles", "grid"])
+@pytest.mark.parametrize("evaluation", EVALUATIONS)
 @pytest.mark.parametrize("case", DENSE_CASES, ids=lambda c: f"p{c[0]}-k{c[1]}-g{c[2]}-f{c[3]}")
 def test_dense_kernels_match_the_reference(dense, monkeypatch, evaluation, case, real_face):
     degree, patches, (height, width), count = case
@@ -165,7 +169,7 @@ def test_dense_kernels_match_the_reference(dense, monkeypatch, evaluation, case,
             assert_maps_close(got, want, result.nets, grid, channels, EVAL_TOL)
 
 
-@pytest.mark.parametrize("evaluation", ["tiles", "grid"])
+@pytest.mark.parametrize("evaluation", EVALUATIONS)
 @pytest.mark.parametrize("degree", [(1, 2), (3, 3), (2, 4)])
 def test_dense_kernels_blend_a_partition_of_unity(dense, monkeypatch, evaluation, degree):
     """Every patch's net at one constant point: the blend of the patches is that point."""
@@ -176,12 +180,14 @@ def test_dense_kernels_blend_a_partition_of_unity(dense, monkeypatch, evaluation
     nets = ref.ControlNets(config, np.broadcast_to(point, shape).copy(), None, None)
     maps = dense.evaluate(nets, bb.GridSpec(19, 24), ("depth", "position"))
     np.testing.assert_allclose(maps[..., 0], point[2], atol=1e-6)
+    depth = dense.evaluate(nets, bb.GridSpec(19, 24), ("depth",))
+    np.testing.assert_allclose(depth, point[2], atol=1e-6)
     np.testing.assert_allclose(
         maps[..., 1:], np.broadcast_to(point, maps.shape[:-1] + (3,)), atol=1e-6
     )
 
 
-@pytest.mark.parametrize("evaluation", ["tiles", "grid"])
+@pytest.mark.parametrize("evaluation", EVALUATIONS)
 @pytest.mark.parametrize("degree", [(1, 1), (3, 2)])
 def test_dense_kernels_reproduce_polynomials_of_the_fitted_degree(
     dense, monkeypatch, evaluation, degree, rng
@@ -206,6 +212,8 @@ def test_dense_kernels_reproduce_polynomials_of_the_fitted_degree(
     )
     got = dense.evaluate(nets, grid, ("position",))[0]
     assert np.abs(got - truth).max() <= 1e-4 * np.ptp(truth)
+    depth = dense.evaluate(nets, grid, ("depth",))[0, ..., 0]
+    assert np.abs(depth - truth[..., 2]).max() <= 1e-4 * np.ptp(truth)
 
 
 def test_measure_is_the_fused_landmark_error(cpu, real_face):

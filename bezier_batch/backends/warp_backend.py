@@ -139,6 +139,8 @@ class GridTables:
     dcol4: object  # the same of col_du
     alpha4: object  # (G,) vec4 of col_alpha
     u4: object  # (G,) vec4 of u_axis (2 past W: never inside an outline)
+    u_dense: object  # (cols (p + 1), W) 2-D: col_u by patch column (evaluate_product's U)
+    v_dense: object  # (H, rows (q + 1)) 2-D: row_v by patch row (evaluate_product's V)
 
 
 @dataclass(frozen=True)
@@ -240,10 +242,11 @@ def by_patch_column(patch: np.ndarray, table: np.ndarray, cols: int) -> np.ndarr
 class WarpBackend:
     """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py).
 
-    ``evaluation`` picks the dense-grid kernels: "auto" (depth and mask by BLAS and runs on the
-    CPU, else "tiles"), "tiles" (v4: ``evaluate_tiles_*``, dense products in registers, 16-byte
-    stores) or "grid" (v3: ``evaluate_grid_*``, the previous kernels, kept for the benchmark's
-    side-by-side figures).
+    ``evaluation`` picks the dense-grid kernels: "auto" (on the CPU depth and mask by BLAS and
+    runs; on GPUs depth alone by "product", else "tiles"), "product" (v9: ``evaluate_product``,
+    depth alone as one tiled FP32 product a block, other channels by "tiles"), "tiles" (v4:
+    ``evaluate_tiles_*``, dense products in registers, 16-byte stores) or "grid" (v3:
+    ``evaluate_grid_*``), the previous kernels kept for the benchmark's side-by-side figures.
     """
 
     evaluation = "auto"
@@ -529,8 +532,16 @@ class WarpBackend:
             raise ValueError(f"more than {self.kernels_eval.MAX_SLOTS} patches cover a column")
         path = self.evaluation
         if path == "auto":
-            path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
+            path = "blas" if self.device.is_cpu and mode <= 1 else "product"
+        if path == "product" and tuple(channels) != ("depth",):
+            path = "tiles"  # the product kernel forms depth alone
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
+        if path == "product":
+            kv, ku = config.layout.rows * (config.degree[1] + 1), cols * pp
+            grid_kernel = self.kernels_eval.product_kernel(kv, ku)
+            tm, tn = self.kernels_eval.PRODUCT_TILE
+            tiles = (-(-height // tm), -(-width // tn))
+            self.wp.load_module(kernels.dense_z.module, device=self.device)  # before threads
         if path == "tiles":
             wide = self.kernels_eval.WIDE["scalar"]
             if width % 4 == 0:
@@ -580,6 +591,30 @@ class WarpBackend:
                             tables,
                             maps[f0 * height : (f0 + n) * height, :, at["depth"]],
                         )
+                    continue
+                if path == "product":
+                    if scratch["size"] < n:
+                        scratch.update(size=n, z=wp.empty((n, kv, ku), float, self.device))
+                    z = scratch["z"][:n]
+                    part = nets.nets[f0 : f0 + n]
+                    wp.launch(
+                        kernels.dense_z,
+                        dim=part.shape,
+                        inputs=[part, cols],
+                        outputs=[z],
+                        device=self.device,
+                    )
+                    depth_maps = wp.array(
+                        ptr=out[f0].ptr, dtype=float, shape=(n, height, width), device=self.device
+                    )
+                    wp.launch_tiled(
+                        grid_kernel,
+                        dim=(n, *tiles),
+                        inputs=[tables.v_dense, z, tables.u_dense],
+                        outputs=[depth_maps],
+                        block_dim=self.kernels_eval.PRODUCT_BLOCK,
+                        device=self.device,
+                    )
                     continue
                 size = n * height * cols
                 if scratch["size"] < size:
@@ -729,11 +764,9 @@ class WarpBackend:
                 return put(np.swapaxes(table, 1, 2).astype(np.float32), kernels.Coeffs).flatten()
 
             kernels = self.kernels_eval.eval_kernels(p, q)
-            col_dense = row_dense = None
-            if self.device.is_cpu:
-                col_dense = by_patch_column(col_patch, col_u, cols).astype(np.float32)
-                rows = config.layout.rows
-                row_dense = np.ascontiguousarray(by_patch_column(row_patch, row_v, rows).T, "f4")
+            col_dense = by_patch_column(col_patch, col_u, cols).astype(np.float32)
+            rows = config.layout.rows
+            row_dense = np.ascontiguousarray(by_patch_column(row_patch, row_v, rows).T, "f4")
             groups = -(-grid.width // 4)
 
             def fours(a, fill=0.0):  # (..., W) -> (... G) of vec4, padded with fill
@@ -752,12 +785,14 @@ class WarpBackend:
                 put(beta.astype(np.float32)),
                 put(u.astype(np.float32)),
                 put(v.astype(np.float32)),
-                col_dense,
-                row_dense,
+                col_dense if self.device.is_cpu else None,
+                row_dense if self.device.is_cpu else None,
                 fours(by_patch_column(col_patch, col_u, cols)),
                 fours(by_patch_column(col_patch, col_du, cols)),
                 fours(alpha),
                 fours(u, 2.0),
+                put(col_dense),
+                put(row_dense),
             )
         return self._tables[key]
 
