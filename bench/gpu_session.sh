@@ -34,7 +34,7 @@ if want tests; then
     tests/test_store.py -k "cuda or NVIDIA" 2>&1 | tee "$out/gpu-tests.log" | tail -15
 fi
 if want kernels; then
-  timeout 330 python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 5 \
+  timeout 300 python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 3 \
     --json "$out/gpu-kernels.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-kernels.log"
 fi
 if want data; then
