@@ -157,6 +157,7 @@ col4 = wp.array(ptr=U.ptr, dtype=wp.vec4, shape=KC * groups, device=device)
 dummy4 = wp.zeros(groups, dtype=wp.vec4, device=device)
 dummy = wp.zeros(max(H, 1), dtype=float, device=device)
 counts = wp.zeros(H, dtype=wp.int32, device=device)
+spans = wp.array(np.tile([0, KC], (groups, 1)).astype(np.int32), dtype=wp.vec2i, device=device)
 ROWS = warp_eval.TILE_ROWS[1]
 for block in (256, 128):
 
@@ -172,6 +173,7 @@ for block in (256, 128):
                 dummy4,
                 dummy4,
                 dummy4,
+                spans,
                 dummy,
                 dummy,
                 counts,

@@ -127,6 +127,7 @@ def tiles_kernel(mode: int, wide: int):
         dcol4: wp.array(dtype=wp.vec4),
         alpha4: wp.array(dtype=wp.vec4),
         u4: wp.array(dtype=wp.vec4),
+        k_span: wp.array(dtype=wp.vec2i),
         row_beta: wp.array(dtype=float),
         crossings: wp.array(dtype=float),
         crossing_count: wp.array(dtype=wp.int32),
@@ -149,7 +150,9 @@ def tiles_kernel(mode: int, wide: int):
         rows (F, H, kc) z row coefficients, or rows_xyz / drows_xyz (F, H, kc) xyz and their
         v-derivatives (kc = patch columns x (p + 1), from blend_rows*); col4 / dcol4 (kc, G) the
         column tables U, dU/du of 4 columns each (G = W / 4 rounded up, zero past W), alpha4
-        (G,) A'/A, u4 (G,) u of the columns, row_beta (H,) B'/B; crossings (O, H, stride) and
+        (G,) A'/A, u4 (G,) u of the columns, k_span (G,) the range of k where U may be nonzero
+        for the group's columns (the patch columns that cover them: the sums skip only
+        zeros), row_beta (H,) B'/B; crossings (O, H, stride) and
         counts (O, H) of the outline(s), flat. Thread (f, t, g): rows t ROWS .. + ROWS - 1 of
         face f, columns 4 g .. 4 g + 3: the column tables are read once for all its rows, the
         row coefficients are the same for the whole warp (one broadcast load), every output
@@ -174,7 +177,8 @@ def tiles_kernel(mode: int, wide: int):
             start = Starts()  # each row's coefficients (past the last row: the last row's)
             for r in range(ROWS):
                 start[r] = (f * height + wp.min(i0 + r, height - 1)) * kc
-            for k in range(kc):
+            span = k_span[g]
+            for k in range(span[0], span[1]):
                 u = col4[k * groups + g]
                 du = wp.vec4()
                 if wp.static(mode == 3):

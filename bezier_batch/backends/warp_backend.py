@@ -139,6 +139,7 @@ class GridTables:
     dcol4: object  # the same of col_du
     alpha4: object  # (G,) vec4 of col_alpha
     u4: object  # (G,) vec4 of u_axis (2 past W: never inside an outline)
+    k_span: object  # (G,) vec2i: the k range of the patch columns covering each 4 columns
     u_dense: object  # (cols (p + 1), W) 2-D: col_u by patch column (evaluate_product's U)
     v_dense: object  # (H, rows (q + 1)) 2-D: row_v by patch row (evaluate_product's V)
 
@@ -237,6 +238,19 @@ def by_patch_column(patch: np.ndarray, table: np.ndarray, cols: int) -> np.ndarr
         slot, column = np.nonzero(patch == c)
         dense[c][:, column] = table[slot, :, column].T
     return dense.reshape(cols * table.shape[1], patch.shape[1])
+
+
+def column_spans(patch: np.ndarray, groups: int, degree_count: int) -> np.ndarray:
+    """(groups, 2) int32: for each 4 grid columns, the range [lo, hi) of dense column-table
+    rows (patch column c: rows c (p + 1) .. c (p + 1) + p) of the patch columns that cover any
+    of them (``axis_table``'s patch (E, W)); empty past W."""
+    spans = np.zeros((groups, 2), np.int32)
+    for g in range(groups):
+        covering = patch[:, 4 * g : 4 * g + 4]
+        covering = covering[covering >= 0]
+        if covering.size:
+            spans[g] = covering.min() * degree_count, (covering.max() + 1) * degree_count
+    return spans
 
 
 class WarpBackend:
@@ -709,6 +723,7 @@ class WarpBackend:
                 tables.dcol4,
                 tables.alpha4,
                 tables.u4,
+                tables.k_span,
                 tables.row_beta,
                 *outlines,
                 *sizes,
@@ -791,6 +806,7 @@ class WarpBackend:
                 fours(by_patch_column(col_patch, col_du, cols)),
                 fours(alpha),
                 fours(u, 2.0),
+                put(column_spans(col_patch, groups, p + 1), wp.vec2i),
                 put(col_dense),
                 put(row_dense),
             )
