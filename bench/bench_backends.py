@@ -139,6 +139,10 @@ def check(backend, real_face) -> dict:
                 np.abs(maps[..., 4:7] - truth[..., 4:7]).max(-1)[inside].max()
             )
             out[f"{param}_{label}_mask_pixels_differ"] = int((maps[..., 7] != truth[..., 7]).sum())
+            depth = backend.evaluate(nets, grid, ("depth",))  # depth alone: its own kernel
+            out[f"{param}_{label}_depth_rel"] = float(
+                (np.abs(depth[..., 0] - truth[..., 0]) / span[..., 0]).max()
+            )
         out[f"{param}_rmse_rel"] = float(np.abs(got.rmse - want.rmse).max() / want.rmse.max())
     return out
 
