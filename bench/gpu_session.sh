@@ -7,7 +7,7 @@
 #   tests     the Warp CUDA tests (backends, kernels, device maps, store decoding)
 #   variants  the depth product by v8 tiles, Warp tile_matmul and cuBLAS beside the write floor
 #   opencl    the backend benchmark on NVIDIA's OpenCL platform, Warp CUDA in the same run
-#   coupled   the coupled fit (canonical: one operator on the device) beside the patch fit
+#   coupled   the coupled fit (canonical: one operator on the device; the patch fit is in kernels)
 #   kernels   the backend benchmark: v3 and the dense v8 evaluation side by side, with each
 #             figure's share of the write floor (bench/NOTES-warp.md)
 #   data      bb.stream vs device-resident evaluate (and the zero-copy DLPack check), the Zarr
@@ -49,11 +49,9 @@ if want opencl; then
     --repeats 3 --json "$out/gpu-opencl.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-opencl.log"
 fi
 if want coupled; then
-  for fit in patch coupled; do
-    timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit $fit --params canonical \
-      --sizes "" --no-check --json "$out/gpu-fit-$fit.json" 2>&1 | grep -v '^Module' \
-      | tee "$out/gpu-fit-$fit.log"
-  done
+  timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit coupled --params canonical \
+    --sizes "" --no-check --json "$out/gpu-fit-coupled.json" 2>&1 | grep -v '^Module' \
+    | tee "$out/gpu-fit-coupled.log"
 fi
 if want ray; then
   timeout 300 python3 bench/bench_ray.py --backend warp-cuda --faces 6000 --grid 256 --outputs exr \
