@@ -19,13 +19,16 @@ parts=" ${1:-all} "
 out=${GPU_OUT:-/tmp/gpu-out}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
-want() { [[ $parts == " all " || $parts == *" $1 "* ]]; }
+want() { pack; [[ $parts == " all " || $parts == *" $1 "* ]]; }
+pack() {  # what is there so far into $OUT (also when a later part outruns the call's limit)
+  if [[ -n ${OUT:-} ]]; then tar -C "$out" -czf "$OUT/gpu-$(echo ${parts} | tr ' ' '-').tar.gz" .; fi
+}
 if want card || want tests; then
   nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv | tee "$out/card.txt"
   nproc | sed 's/^/cores: /' | tee -a "$out/card.txt"
 fi
 if want variants; then
-  timeout 150 python3 bench/gpu_depth_variants.py --json "$out/gpu-depth-variants.json" 2>&1 \
+  timeout ${VARIANTS_S:-150} python3 bench/gpu_depth_variants.py --json "$out/gpu-depth-variants.json" 2>&1 \
     | grep -v '^Module' | tee "$out/gpu-depth-variants.log"
 fi
 if want tests; then
@@ -34,13 +37,13 @@ if want tests; then
     tests/test_store.py -k "cuda or NVIDIA" 2>&1 | tee "$out/gpu-tests.log" | tail -15
 fi
 if want kernels; then
-  timeout 300 python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 3 \
+  timeout ${KERNELS_S:-300} python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 3 \
     --json "$out/gpu-kernels.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-kernels.log"
 fi
 if want data; then
-  timeout 100 python3 bench/bench_stream.py --backend warp-cuda --faces 65536 --batch 1024 --grid 512 \
+  timeout ${STREAM_S:-100} python3 bench/bench_stream.py --backend warp-cuda --faces 32768 --batch 1024 --grid 512 \
     --channels depth --json "$out/gpu-stream-depth.json" 2>&1 | tee "$out/gpu-stream.log" | tail -12
-  timeout 200 python3 bench/bench_store.py --backend warp-cuda --faces 20000 --nets-faces 200000 \
+  timeout ${STORE_S:-200} python3 bench/bench_store.py --backend warp-cuda --faces 20000 --nets-faces 200000 \
     --codecs lz4,none --dir /tmp/store-bench --json "$out/gpu-store.json" 2>&1 \
     | tee "$out/gpu-store.log" | tail -14
 fi
@@ -65,6 +68,4 @@ if want dispatch; then
       | grep -v '^Module' | tee "$out/gpu-dispatch-steady-$1.log" | tail -10
   done
 fi
-if [[ -n ${OUT:-} ]]; then
-  tar -C "$out" -czf "$OUT/gpu-$(echo ${parts} | tr ' ' '-').tar.gz" .
-fi
+pack
