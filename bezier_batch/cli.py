@@ -599,16 +599,17 @@ def _fit(args: argparse.Namespace) -> int:
     )
     if args.engine == "local" and (args.ray_address or args.actors):
         raise ConfigError("--ray-address and --actors need --engine ray")
+    inputs = dict(output=args.output, max_input_bytes=args.max_input_bytes)
     if args.engine == "ray":
         from .engines import ray_engine
 
         engine = functools.partial(ray_engine.run, address=args.ray_address, actors=args.actors)
+        faces = ray_engine.FileInputs(args.inputs, args.images, **inputs)  # read in the actors
     else:
         engine = run
+        faces = faces_from_files(args.inputs, args.images, **inputs)
     summary = engine(
-        faces_from_files(
-            args.inputs, args.images, output=args.output, max_input_bytes=args.max_input_bytes
-        ),
+        faces,
         args.output,
         config,
         options,

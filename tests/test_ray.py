@@ -3,15 +3,20 @@ mid-run, a driver killed mid-run, bad faces. One local Ray instance of 2 CPUs fo
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import OpenEXR
@@ -187,7 +192,7 @@ def test_bad_inputs_become_failed_rows_as_in_the_local_engine(tmp_path):
     summaries = {}
     for engine, run in (("local", dispatch.run), ("ray", ray_engine.run)):
         summaries[engine] = run(
-            dispatch.faces_from_files([inputs]),
+            ray_engine.FileInputs([inputs]),  # Ray's actors read the files
             tmp_path / engine,
             options=OPTIONS,
             chunk=8,
@@ -300,3 +305,193 @@ def test_a_worker_killed_mid_shard_writes_every_shard_once(tmp_path):
     assert not list(out.rglob(".*partial"))
     dispatch.run(dispatch.faces_from_array(faces), local, options=options, progress=False)
     stores_equal(local, out)  # every shard whole and readable
+
+
+def test_the_driver_reads_ids_only():
+    """Blocks of FileInputs carry (file, face k), no landmarks; ids and stems as locally."""
+    faces = synthetic_faces(10, seed=2)
+    with tempfile.TemporaryDirectory() as folder:
+        np.save(Path(folder) / "a.npy", faces)
+        np.savez(Path(folder) / "b.npz", landmarks=faces[:3], ids=np.array(["x", "a#1", "y"]))
+        inputs = ray_engine.FileInputs([folder])
+        driver = ray_engine._Driver(OPTIONS, dispatch.Summary(Path(folder)), None, time.time())
+        rows = SimpleNamespace(add=lambda row: None)
+        blocks = driver.read(inputs, rows, {}, 4)
+        tables = [ray_engine._table(block) for block in blocks]
+        read_ids = [f.id for f in inputs]  # iterating it: faces_from_files's Faces
+    assert all(len(t.column("landmarks").combine_chunks().values) == 0 for t in tables)
+    ids = [i for t in tables for i in t.column("id").to_pylist()]
+    assert ids == [f"a#{k}" for k in range(10)] + ["x", "y"]  # b's "a#1": a duplicate row
+    assert read_ids == [*ids[:10], "x", "a#1", "y"]
+    assert {r["id"] for r in driver.summary.failures} == {"a#1 (duplicate)"}
+
+
+def test_streamed_store_reruns_redo_only_a_changed_shard(tmp_path):
+    """FileInputs into EXR + the store: as the local engine; a rerun skips every shard; a face
+    changed in its file has its shard (only) rewritten, equal to a fresh local run's."""
+    faces, _ = faces_with_bad_ones(30)
+    options = OutputOptions(outputs=("exr", "zarr"), grid=GridSpec(32), shard_faces=8)
+    source = tmp_path / "in" / "faces.npy"
+    source.parent.mkdir()
+    np.save(source, faces)
+    out = tmp_path / "ray"
+
+    def ray_run():
+        return ray_engine.run(
+            ray_engine.FileInputs([source]), out, options=options, chunk=4, progress=False
+        )
+
+    def local_run(directory):
+        return dispatch.run(
+            dispatch.faces_from_files([source]), directory, options=options, progress=False
+        )
+
+    summary = ray_run()
+    local_run(tmp_path / "local")
+    assert (summary.ok, summary.failed) == (28, 2)
+    stores_equal(tmp_path / "local", out)
+    expected, got = by_id(tmp_path / "local"), by_id(out)
+    assert got.keys() == expected.keys()
+    for face_id, row in expected.items():
+        for field in ("status", "reason", "rmse", "files", "landmarks_blake2b"):
+            assert got[face_id].get(field) == row.get(field), (face_id, field)
+    files = sorted((out / STORE_NAME).rglob("c/*/*")) + sorted(out.glob("*.exr"))
+    before = {p: p.stat().st_mtime_ns for p in files}
+    again = ray_run()
+    assert (again.ok, again.skipped, again.failed) == (0, 28, 2)
+    assert {p: p.stat().st_mtime_ns for p in files} == before
+    faces[20] += 0.001  # shard 2 (faces 16 to 23)
+    np.save(source, faces)
+    changed = ray_run()
+    assert (changed.ok, changed.skipped, changed.failed) == (8, 20, 2)
+    rewritten = {p for p in files if p.stat().st_mtime_ns != before[p]}
+    exr = {p.name for p in rewritten if p.suffix == ".exr"}
+    assert exr == {f"faces_{k}.exr" for k in range(16, 24)}
+    local_run(tmp_path / "fresh")
+    stores_equal(tmp_path / "fresh", out)
+    lines = (out / RECORDS).read_text().splitlines()
+    shards = [json.loads(line)["shard"] for line in lines]
+    assert sorted(shards) == [0, 1, 2, 2, 3] and shards[-1] == 2  # appended again
+    assert by_id(out).keys() == expected.keys()
+
+
+def crash(directory: Path, face, options) -> list[str]:
+    """A writer that ends its process (the Ray worker) on every call."""
+    os._exit(1)
+
+
+def test_a_block_that_kills_its_worker_every_time_stops_the_run(tmp_path):
+    with pytest.raises(ray_engine.WorkerDied, match="died 4 times"):
+        ray_engine.run(
+            dispatch.faces_from_array(synthetic_faces(4, seed=3)),
+            tmp_path,
+            options=OPTIONS,
+            chunk=4,
+            actors=1,
+            progress=False,
+            writer=crash,
+        )
+
+
+# -- joining a running cluster: a head started here (`ray start --head`), in its own folder --
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def head():
+    """A Ray head of 3 CPUs with a Ray Client server (`ray start --head --block`, its files in
+    a temporary folder, its processes in a session of their own: all ended afterwards)."""
+    folder = Path(tempfile.mkdtemp(prefix="bb-ray-", dir="/tmp"))  # short: socket paths
+    port, client_port = free_port(), free_port()
+    env = {
+        **{k: v for k, v in os.environ.items() if not k.startswith("RAY_ADDRESS")},
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        "RAY_TMPDIR": str(folder),
+    }
+    command = [
+        str(Path(sys.executable).with_name("ray")),
+        "start",
+        "--head",
+        "--block",
+        f"--port={port}",
+        f"--ray-client-server-port={client_port}",
+        "--num-cpus=3",  # this machine has 2: "3 Ray actors" ran there
+        "--include-dashboard=false",
+        "--disable-usage-stats",
+        f"--temp-dir={folder}",
+    ]
+    log = open(folder / "head.log", "wb")  # noqa: SIM115 (closed below)
+    process = subprocess.Popen(
+        command, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            assert process.poll() is None, (folder / "head.log").read_text()
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", client_port)) == 0:
+                    break
+            time.sleep(0.25)
+        else:
+            pytest.fail(f"the Ray head did not start: {(folder / 'head.log').read_text()}")
+        address = f"127.0.0.1:{port}"
+        yield SimpleNamespace(address=address, client_port=client_port, env=env)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGTERM)  # `ray start --block` ends what it started
+        try:
+            process.wait(20)
+        except subprocess.TimeoutExpired:
+            pass
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)  # and whatever is left of its session
+        process.wait()
+        log.close()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def fit_through(head, address: str, tmp_path: Path) -> None:
+    """The CLI in a process of its own joins the head at ``address``: the same manifest and
+    maps as the local engine here."""
+    np.save(tmp_path / "faces.npy", synthetic_faces(12, seed=1))
+    out, local = tmp_path / "out", tmp_path / "local"
+    command = [sys.executable, "-m", "bezier_batch.cli", "fit", str(tmp_path / "faces.npy")]
+    command += ["-o", str(out), "--grid", "32", "-q", "--engine", "ray", "--chunk", "4"]
+    done = subprocess.run(
+        [*command, "--ray-address", address],
+        env=head.env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "in 3 Ray actors" in done.stdout  # on the head
+    options = OutputOptions(grid=GridSpec(32))
+    faces = dispatch.faces_from_files([tmp_path / "faces.npy"])
+    dispatch.run(faces, local, options=options, chunk=4, progress=False)
+    expected, got = by_id(local), by_id(out)
+    assert got.keys() == expected.keys() == {f"faces#{k}" for k in range(12)}
+    for face_id, row in expected.items():
+        for field in ("status", "rmse", "max_error", "files", "landmarks_blake2b"):
+            assert got[face_id].get(field) == row.get(field), (face_id, field)
+        for name in row["files"]:
+            a, b = pixels(local / name), pixels(out / name)
+            assert a.keys() == b.keys() and all(np.array_equal(a[c], b[c]) for c in a)
+
+
+def test_ray_client_address(head, tmp_path):
+    """--ray-address ray://HOST:PORT: the Dataset runs in an actor on the cluster."""
+    fit_through(head, f"ray://127.0.0.1:{head.client_port}", tmp_path)
+
+
+def test_ray_address_auto(head, tmp_path):
+    """--ray-address auto: the cluster Ray's own lookup finds, RAY_ADDRESS first (on a node
+    of the cluster, `ray start`'s record would do; this machine may run other Ray instances,
+    and auto without RAY_ADDRESS would pick one of them)."""
+    head = SimpleNamespace(**{**vars(head), "env": {**head.env, "RAY_ADDRESS": head.address}})
+    fit_through(head, "auto", tmp_path)

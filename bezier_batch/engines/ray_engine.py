@@ -1,22 +1,31 @@
 """The batch pipeline on a Ray cluster (Ray Data): ``run`` takes ``dispatch.run``'s arguments
 and writes the same files, manifest and config.json.
 
-    driver     faces -> named (ids, stems, fingerprints), done faces skipped -> blocks
-    Ray Data   a Dataset of the blocks (``chunk`` faces, or one store shard, each)
-               -> map_batches(BlockFitter)
-    actors     one per GPU (or one per CPU): check, fit, evaluate, write files (and the
-               block's store shard) atomically -> rows (and the shard's record)
+    driver     inputs -> named faces (ids, stems; duplicates, unreadable files) -> blocks of
+               descriptors: (file, face k) of ``FileInputs``, no landmarks (or the landmarks
+               of Faces given in memory) -> with a store, one block per shard
+    Ray Data   a Dataset of the blocks -> map_batches(BlockFitter), an actor pool
+    actors     one per GPU (or one per CPU): read the block's landmarks from its files, take
+               their fingerprints, skip the faces (and store shards) already done, check, fit,
+               evaluate, write files (and the block's store shard) atomically -> rows (and the
+               shard's record)
     driver     the store's arrays grown over a block's shard, its rows -> manifest.jsonl (one
                row per face: a retried block's second rows dropped), then the shard's record
                -> shards.jsonl, as the local engine orders them
 
-The driver decides everything that depends on the whole run (ids, file stems, what is done), as
-the local engine's reader does, so both engines name and skip faces alike and a run may resume
-with either. An actor holds its backend (compiled kernels) and a writer pool from ``__init__``
-on. A worker that dies mid-block is restarted and its block retried (its files, store shard
-included, are rewritten atomically, the same bytes; the driver records the shard once); a face
-that fails deterministically gets a ``failed`` row inside the actor, so no block is retried for
-it. Needs ``pip install "bezier-batch[ray]"``.
+The driver decides what depends on the whole run in input order (ids, file stems, duplicates,
+store slots) as the local engine's reader does; what needs the landmarks (their fingerprint:
+is a finished face, or a recorded shard, the same input?) is decided in the actor by the local
+engine's rule, so both engines name and skip faces alike and a run may resume with either. The
+driver reads each file's ids only (an .npy is memory-mapped: none of its landmarks are read
+there), so it holds no landmarks. An actor holds its backend (compiled kernels) and a writer
+pool from ``__init__`` on. A worker that dies mid-block is restarted and its block retried (its
+files, store shard included, are rewritten atomically, the same bytes; the driver records the
+shard once), at most BLOCK_RETRIES times (counted by a small actor: Ray Data retries a dead
+actor's task without bound); a face that fails deterministically gets a ``failed`` row inside
+the actor, so no block is retried for it. Through Ray Client (``ray://``) the Dataset runs in
+an actor on the cluster (Ray Data's executor needs a core worker, which a client lacks) and
+streams the rows back. Needs ``pip install "bezier-batch[ray]"``.
 """
 
 from __future__ import annotations
@@ -32,7 +41,6 @@ import os
 import queue
 import threading
 import time
-import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -55,6 +63,8 @@ from ..dispatch import (
     check_chunk,
     faces_per_chunk,
     faces_per_job,
+    fingerprint,
+    input_files,
     is_done,
     launch_chunk,
     name_face,
@@ -62,8 +72,9 @@ from ..dispatch import (
     write_jobs,
 )
 from ..io import atomic, manifest
+from ..io.landmarks import DEFAULT_MAX_BYTES, LandmarkFileError, image_paths, read
 from ..io.outputs import STORE, OutputOptions, write_face
-from ..io.store import RECORDS, STORE_NAME, ShardFiles, ShardSink, StoreWriter, ok_lines
+from ..io.store import RECORDS, STORE_NAME, ShardFiles, StoreWriter, ok_lines
 from ..native import dropping_native_stderr
 from ..params import outline_indices
 from ..writers import Writer, Written, make_writers, pool_kind
@@ -93,6 +104,54 @@ def import_ray():
     return ray
 
 
+class FileInputs:
+    """Landmark files and folders (``dispatch.faces_from_files``'s arguments) for the Ray
+    engine to read in its actors: the driver reads each file's ids only. Iterating it gives
+    ``faces_from_files``'s Faces, so the local engine takes it too."""
+
+    def __init__(
+        self,
+        inputs: Iterable[str | Path],
+        images: str | Path | None = None,
+        *,
+        output: str | Path | None = None,
+        max_input_bytes: int = DEFAULT_MAX_BYTES,
+    ):
+        self.inputs, self.images = list(inputs), images
+        self.output, self.max_input_bytes = output, max_input_bytes
+
+    def __iter__(self) -> Iterator[Face]:
+        return dispatch.faces_from_files(
+            self.inputs, self.images, output=self.output, max_input_bytes=self.max_input_bytes
+        )
+
+    def entries(self) -> Iterator[tuple[Face, tuple[str, int] | None]]:
+        """``faces_from_files``'s Faces in its order, without landmarks, each with where its
+        landmarks are: (file, face k), or None for a face that could not be read."""
+        for path in input_files(self.inputs, self.output):
+            try:
+                batch = read(path, max_bytes=self.max_input_bytes)
+            except LandmarkFileError as exc:
+                yield Face(Path(path).stem, problem=str(exc), source=str(path)), None
+                continue
+            for face_id, reason in batch.skipped.items():
+                yield Face(face_id, problem=reason, source=str(path)), None
+            photos = image_paths(batch, self.images)
+            several = len(batch.ids) > 1
+            for k, (face_id, photo) in enumerate(zip(batch.ids, photos, strict=True)):
+                source = f"{path}, face {k}" if several else str(path)
+                yield Face(face_id, photo=photo, source=source), (str(path), k)
+
+
+def _entries(faces: Iterable[Face]) -> Iterator[tuple[Face, object]]:
+    """(a Face without landmarks, where they are: (file, k), the array itself, or None)."""
+    if isinstance(faces, FileInputs):
+        yield from faces.entries()
+        return
+    for face in faces:
+        yield dataclasses.replace(face, landmarks=None), face.landmarks
+
+
 @dispatch._locked
 def run(
     faces: Iterable[Face],
@@ -115,13 +174,17 @@ def run(
 ) -> Summary:
     """``dispatch.run`` on Ray: the same files, manifest rows and Summary; raises as it does.
 
-    ``address``: None starts a local Ray instance sized to this machine (and stops it at the
-    end); ``auto`` or ``ray://HOST:PORT`` joins a running cluster; a Ray already initialised in
-    this process is used as it is. ``actors``: how many (default: one per GPU of the cluster
-    for a ``warp-cuda`` backend, or ``auto`` where the cluster has GPUs; else one per CPU).
+    ``faces``: a ``FileInputs`` (its files are read in the actors, the driver reads their ids
+    only) or any Faces (their landmarks go from the driver to the actors). ``address``: None
+    starts a local Ray instance sized to this machine (and stops it at the end); ``auto`` or
+    ``ray://HOST:PORT`` joins a running cluster; a Ray already initialised in this process is
+    used as it is. ``actors``: how many (default: one per GPU of the cluster for a
+    ``warp-cuda`` backend, or ``auto`` where the cluster has GPUs; else one per CPU).
     ``writers``: writers per actor (default: its CPUs); ``memory_budget``: per actor.
     ``devices`` is the local engine's: Ray places the actors, so it must stay None. ``total``
-    is not needed: the driver counts the faces before fitting.
+    is not needed: the driver counts the faces before fitting. The Summary has ``startup``
+    too: ``first_block_s`` (from the call to the first block an actor finished) and
+    ``actor_init_s`` (each actor's ``__init__``), None before any block ran.
     """
     ray = import_ray()
     if devices is not None:
@@ -134,7 +197,7 @@ def run(
     if actors is not None and actors < 1:
         raise ConfigError(f"--actors must be >= 1, got {actors}")
     pool_kind(pool)  # checks the name
-    started = time.perf_counter()
+    started, wall = time.perf_counter(), time.time()
     config = config or FitConfig()
     options = options or OutputOptions()
     directory = Path(directory)
@@ -154,13 +217,14 @@ def run(
     )
     per_chunk = faces_per_chunk(options, chunk, memory_budget, 1)
     summary = Summary(directory, backends=[label])
-    driver = _Driver(options, summary, store)
+    summary.startup = {"first_block_s": None, "actor_init_s": None}
+    driver = _Driver(options, summary, store, wall)
     with manifest.Manifest(directory) as rows:
         blocks = driver.read(faces, rows, finished, per_chunk)
         bar = Progress(progress, summary.total + sum(len(b) for b in blocks))
         bar.update(summary)
         if blocks and driver.output_error is None:
-            with _connected(ray, address, quiet=progress is False):
+            with _connected(ray, address, quiet=progress is False) as client:
                 plan = _plan(ray, backend, actors, writers, pool)
                 plan.actors = min(plan.actors, len(blocks))  # more would idle
                 many = "s" if plan.actors > 1 else ""
@@ -176,133 +240,164 @@ def run(
                     pool=plan.pool,
                     per_chunk=per_chunk,
                     store=store_options,
+                    max_input_bytes=getattr(faces, "max_input_bytes", DEFAULT_MAX_BYTES),
                 )
-                driver.fit(ray, blocks, fitter, plan, rows, bar)
+                tables = [_table(block) for block in blocks]
+                blocks.clear()  # the driver keeps no copy
+                work = _Work(tables, fitter, plan, quiet=progress is False)
+                driver.fit(ray, work, client, rows, bar)
         bar.close(summary)
     return dispatch.finish_run(directory, options, store, driver, summary, started)
+
+
+@dataclasses.dataclass
+class _Work:
+    """What the Dataset is made of: the blocks (Arrow tables), BlockFitter's arguments, the
+    actor plan."""
+
+    tables: list
+    fitter: dict
+    plan: SimpleNamespace
+    quiet: bool
+
+
+@dataclasses.dataclass
+class _Seen:
+    """The driver's knowledge of a face to send: whether it is finished (and the landmarks'
+    fingerprint its row has), and, for a face of a shard whose record has the block's ids, the
+    record's fingerprint and failure reason for its slot."""
+
+    finished: bool = False
+    done_print: str | None = None
+    stored: bool = False
+    stored_print: str | None = None
+    stored_reason: str | None = None
 
 
 class _Driver:
     """The driver's side of a run: reads and names the faces, records the actors' rows and
     (with a store) grows its arrays over each written shard and records it."""
 
-    def __init__(self, options: OutputOptions, summary: Summary, store: StoreWriter | None):
-        self.options, self.summary, self.store = options, summary, store
+    def __init__(self, options, summary: Summary, store: StoreWriter | None, wall: float):
+        self.options, self.summary, self.store, self.wall = options, summary, store, wall
         self.output_error: dispatch.OutputError | None = None
         self.interrupted = False
         self.recorded: set[str] = set()
         self.shards: set[int] = set()  # recorded in this run
-        self.sink = None if store is None else ShardSink(store, 1, False, None, lambda: False)
+        self.sink = SimpleNamespace(total=None)  # the store's face count (finish_run's)
         self.read_all = False  # the input was read to its end
         self.done: dict[str, str | None] = {}
-        self.blocks: list[list[Face]] = []
-        self.pending: list[Face] = []
-        self.key: int | None = None
+        self.blocks: list[list] = []
+        self.pending: list = []  # (Face, where its landmarks are, _Seen)
+        self.shard: list = []  # the store shard being gathered
+        self.count = 0  # faces given store slots
         self.per_chunk = 1
+        self.inits: dict[str, float] = {}
 
-    def read(self, faces, rows, finished, per_chunk) -> list[list[Face]]:
+    def read(self, faces, rows, finished, per_chunk) -> list[list]:
         """Name every face as the local engine does; records the rows of faces that need no
-        fitting (skipped, unreadable, duplicates) and returns the others in blocks: of
-        ``per_chunk`` faces, or with a store each store shard to write whole (its faces in
-        input order, unreadable ones included: they keep their slots)."""
+        actor (unreadable ones without a store, duplicates) and returns the others in blocks:
+        of ``per_chunk`` faces, or with a store each store shard (its faces in input order,
+        unreadable ones included: they keep their slots)."""
         seen: dict[str, str] = {}
         stems = FileStems(self.options, finished)
         self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
         self.per_chunk = per_chunk
-        for face in faces:
+        for face, where in _entries(faces):
             face = name_face(face, seen, stems)
             if isinstance(face, dict):  # a duplicate id
                 found = [face]
-            elif self.sink is None:
-                found = self._take(face)
+            elif self.store is None:
+                found = self._take(face, where)
             else:
-                seats = self.sink.admit(face, face.id, face.fingerprint)
-                found = [row for seat in seats for row in self._seat(seat)]
+                found = self._slot(face, where)
             if not all(self._record_row(row, rows) for row in found):
                 return []
-        if self.sink is not None:
-            found = [row for seat in self.sink.end() for row in self._seat(seat)]
-            self.sink.close()
-            if not all(self._record_row(row, rows) for row in found):
-                return []
+        if self.store is not None:
+            self._end_shard()
+            self.sink.total = self.count
             self.read_all = True
         if self.pending:
             self.blocks.append(self.pending)
         return self.blocks
 
-    def _take(self, face: Face) -> list[dict]:
-        """A face to fit for its files: skipped when done, failed when unreadable."""
-        if is_done(face, self.done):
-            return [{"id": face.id, "status": "skipped"}]
-        if face.problem:
+    def _take(self, face: Face, where) -> list[dict]:
+        """A face to fit for its files: skipped when done (the actor compares the landmarks),
+        failed when unreadable."""
+        finished, done_print = face.id in self.done, self.done.get(face.id)
+        if face.problem or where is None:
+            if finished and done_print is None:  # is_done, without landmarks
+                return [{"id": face.id, "status": "skipped"}]
             return [{"id": face.id, "status": "failed", "reason": face.problem}]
-        self._add(face, None)
-        return []
-
-    def _seat(self, seat) -> list[dict]:
-        """A face as the store admitted it, taken as the local engine takes it: a face of a
-        shard to write goes to that shard's block; a recorded shard's faces are skipped
-        (failures reported again), or fitted for the files they lack (``index`` -1: no shard)."""
-        face = dataclasses.replace(seat.item, index=seat.index)
-        if not seat.stored:
-            self.done.pop(face.id, None)  # its shard is written anew
-            self._add(face, seat.index // self.store.faces)
-            return []
-        if seat.reason is not None:
-            return [{"id": face.id, "status": "failed", "reason": seat.reason}]
-        if not self.options.files or is_done(face, self.done):
+        if finished and done_print is None:  # a row from before fingerprints: done
             return [{"id": face.id, "status": "skipped"}]
-        return self._take(dataclasses.replace(face, index=-1))
-
-    def _add(self, face: Face, key: int | None) -> None:
-        """Add a face to the block of ``key`` (a shard, or None: blocks of ``per_chunk``)."""
-        full = key is None and len(self.pending) == self.per_chunk
-        if self.pending and (key != self.key or full):
+        if len(self.pending) == self.per_chunk:
             self.blocks.append(self.pending)
             self.pending = []
-        self.key = key
-        self.pending.append(face)
+        self.pending.append((face, where, _Seen(finished, done_print)))
+        return []
 
-    def fit(self, ray, blocks, fitter: dict, plan: SimpleNamespace, rows, bar: Progress) -> None:
+    def _slot(self, face: Face, where) -> list[dict]:
+        """A face given its store slot (input order); a full shard becomes a block."""
+        face = dataclasses.replace(face, index=self.count)
+        self.count += 1
+        self.shard.append((face, where))
+        if len(self.shard) == self.store.faces:
+            self._end_shard()
+        return []
+
+    def _end_shard(self) -> None:
+        """The gathered shard as a block: with its record when the record has the same ids
+        (the actor then compares the landmarks' fingerprints, ShardSink's rule), else to write
+        anew (its faces are fitted even where done, as locally)."""
+        if not self.shard:
+            return
+        faces, self.shard = self.shard, []
+        number = faces[0][0].index // self.store.faces
+        record = self.store.records.get(number)
+        ids = [face.id for face, _ in faces]
+        stored = record is not None and record["ids"] == ids
+        if record is not None and not stored:
+            self.store.stale = True
+        block = []
+        for slot, (face, where) in enumerate(faces):
+            seen = _Seen()
+            if stored:
+                prints = record.get("fingerprints")
+                seen = _Seen(
+                    face.id in self.done,
+                    self.done.get(face.id),
+                    True,
+                    prints[slot] if prints else None,
+                    record.get("failed", {}).get(str(slot)),
+                )
+            block.append((face, where, seen))
+        self.blocks.append(block)
+
+    def fit(self, ray, work: _Work, client: bool, rows, bar: Progress) -> None:
         """Fit the blocks on the actors; record each face's first row as it comes. Faces of
         blocks that ended without rows (the run stopped) stay without rows: a rerun does them."""
-        from ray.data import ActorPoolStrategy
-
-        dataset = ray.data.from_arrow([_table(block) for block in blocks])
-        with warnings.catch_warnings():  # Ray 2.61 deprecates these for named ones it lacks yet
-            warnings.filterwarnings("ignore", "`ray_remote_args` is deprecated")
-            fitted = dataset.map_batches(
-                BlockFitter,
-                fn_constructor_kwargs=fitter,
-                batch_size=None if self.store else max(len(b) for b in blocks),  # a shard whole
-                batch_format="pyarrow",
-                compute=ActorPoolStrategy(
-                    size=plan.actors,
-                    max_concurrent_calls_per_actor=plan.calls_per_actor,
-                ),
-                num_cpus=plan.cpus,
-                num_gpus=plan.gpus,
-                max_restarts=-1,  # a dead actor is replaced,
-                max_task_retries=BLOCK_RETRIES,  # and its block retried, this many times
-            )
+        batches = _remote_batches(ray, work) if client else _batches(ray, work)
         try:
-            for batch in fitted.iter_batches(batch_size=None, batch_format="pyarrow"):
+            for batch in batches:
+                died = next((m for m in batch.column("died").to_pylist() if m), None)
+                if died is not None:
+                    raise WorkerDied(died)
                 if not self._record_block(batch, rows):
                     break
                 bar.update(self.summary)
         except KeyboardInterrupt:
             self.interrupted = True
-        except ray.exceptions.RayActorError as exc:
-            raise WorkerDied(
-                f"a block's Ray worker died {BLOCK_RETRIES + 1} times ({exc}); the rows so far "
-                "are kept and a rerun resumes: if a face crashes its backend, fit that block "
-                "with --engine local to see which"
-            ) from exc
+        finally:
+            batches.close()
 
     def _record_block(self, batch, rows) -> bool:
         """Record a block's new rows (ids seen before are a retried block's: dropped), then,
         the arrays grown over them, its new shards; False when the run must stop (the disk is
         full, the manifest or the shard records cannot be written)."""
+        self._timings(batch)
+        if any(batch.column("stale").to_pylist()):
+            self.store.stale = True
         records = [json.loads(r) for r in batch.column("record").to_pylist() if r]
         records = [r for r in records if r["shard"] not in self.shards]
         written = Written([])
@@ -313,6 +408,9 @@ class _Driver:
             if row["id"] in self.recorded:
                 continue
             self.recorded.add(row["id"])
+            if row["status"] == "skipped":
+                self.summary.skipped += 1
+                continue
             written.lines.append(line)
             if row["status"] == "ok":
                 written.shares.append(row["rmse_rel"])
@@ -343,6 +441,17 @@ class _Driver:
             return False
         return True
 
+    def _timings(self, batch) -> None:
+        """The actors' start-up: the first block finished (from the run's start), each actor's
+        ``__init__`` time."""
+        startup = self.summary.startup
+        first = min(batch.column("finished_at").to_pylist()) - self.wall
+        if startup["first_block_s"] is None or first < startup["first_block_s"]:
+            startup["first_block_s"] = first
+        actors = batch.column("actor").to_pylist()
+        self.inits.update(zip(actors, batch.column("init_s").to_pylist(), strict=True))
+        startup["actor_init_s"] = sorted(self.inits.values())
+
     def _record_row(self, row: dict, rows) -> bool:
         if row["status"] == "skipped":
             self.summary.skipped += 1
@@ -356,62 +465,162 @@ class _Driver:
         return True
 
 
-def _table(faces: list[Face]):
-    """A block of faces as an Arrow table; ``landmarks``: each face's (L, 3) float64 values as
-    a list (one buffer for the block)."""
+def _batches(ray, work: _Work) -> Iterator:
+    """The fitted blocks' rows as Arrow tables, as Ray Data gives them (the Dataset runs in
+    this process)."""
+    from ray.data import ActorPoolStrategy
+
+    plan = work.plan
+    attempts = ray.remote(num_cpus=0)(_Attempts).remote()
+    dataset = ray.data.from_arrow(work.tables)
+    # Ray Data replaces a dead actor and reruns its task without bound (its defaults since
+    # max_restarts / max_task_retries became ray_remote_args, deprecated in 2.61): BlockFitter
+    # counts a block's tries in ``attempts`` and ends it after BLOCK_RETRIES reruns
+    fitted = dataset.map_batches(
+        BlockFitter,
+        fn_constructor_kwargs={**work.fitter, "attempts": attempts},
+        batch_size=None if work.fitter["store"] else max(len(t) for t in work.tables),
+        batch_format="pyarrow",
+        compute=ActorPoolStrategy(
+            size=plan.actors, max_concurrent_calls_per_actor=plan.calls_per_actor
+        ),
+        num_cpus=plan.cpus,
+        num_gpus=plan.gpus,
+    )
+    try:
+        with _data_context(work.quiet):
+            yield from fitted.iter_batches(batch_size=None, batch_format="pyarrow")
+    finally:
+        ray.kill(attempts)
+
+
+def _remote_batches(ray, work: _Work) -> Iterator:
+    """``_batches`` run in a ``_Runner`` actor on the cluster (for a driver connected through
+    Ray Client, whose process cannot run Ray Data's executor), handed back as they come."""
+    runner = ray.remote(num_cpus=0, max_restarts=0)(_Runner).remote()
+    try:
+        ray.get(runner.start.remote(work))
+        while True:
+            for kind, item in ray.get(runner.take.remote()):
+                if kind == "end":
+                    return
+                if kind == "error":
+                    raise RuntimeError(f"the Ray Data run on the cluster failed: {item}")
+                yield item
+    finally:
+        ray.kill(runner)
+
+
+class _Runner:
+    """Runs ``_batches`` on a thread of its actor; ``take`` hands back what has come."""
+
+    def __init__(self):
+        self.out: queue.Queue = queue.Queue(maxsize=16)
+
+    def start(self, work: _Work) -> None:
+        import ray
+
+        def pump() -> None:
+            try:
+                for batch in _batches(ray, work):
+                    self.out.put(("batch", batch))
+                self.out.put(("end", None))
+            except BaseException as exc:  # noqa: BLE001 (handed to the driver)
+                self.out.put(("error", f"{type(exc).__name__}: {exc}"))
+
+        threading.Thread(target=pump, name="ray-data", daemon=True).start()
+
+    def take(self, wait: float = 1.0) -> list[tuple[str, object]]:
+        items = []
+        with contextlib.suppress(queue.Empty):
+            items.append(self.out.get(timeout=wait))
+            while len(items) < 8:
+                items.append(self.out.get_nowait())
+        return items
+
+
+class _Attempts:
+    """How many times each block has been started (a dead worker's block is started again)."""
+
+    def __init__(self):
+        self.counts: dict[str, int] = {}
+
+    def start(self, key: str) -> int:
+        self.counts[key] = self.counts.get(key, 0) + 1
+        return self.counts[key]
+
+
+_COLUMNS = ["id", "stem", "fingerprint", "source", "photo", "index", "problem"]
+
+
+def _table(block: list):
+    """A block of (face, where, _Seen) as an Arrow table: the faces' names and places, where
+    their landmarks are (``path`` and ``position``, or ``landmarks``: each face's (L, 3)
+    float64 values as a list, empty for one read in the actor), what the driver knows."""
     import pyarrow as pa
 
+    faces = [face for face, _, _ in block]
+    paths = [w[0] if isinstance(w, tuple) else None for _, w, _ in block]
+    positions = [w[1] if isinstance(w, tuple) else -1 for _, w, _ in block]
     arrays = [
-        np.zeros(0) if f.landmarks is None else np.ascontiguousarray(f.landmarks, np.float64)
-        for f in faces
+        np.ascontiguousarray(w, np.float64).ravel()
+        if w is not None and not isinstance(w, tuple)
+        else np.zeros(0)
+        for _, w, _ in block
     ]
-    arrays = [a.ravel() for a in arrays]
     offsets = np.cumsum([0, *(a.size for a in arrays)], dtype=np.int64)
+    seen = [s for _, _, s in block]
     return pa.table(
         {
             "id": [f.id for f in faces],
             "stem": [f.stem for f in faces],
-            "fingerprint": [f.fingerprint for f in faces],
+            "fingerprint": pa.array([f.fingerprint for f in faces], pa.string()),
             "source": [f.source for f in faces],
-            "photo": [str(f.photo) if f.photo is not None else None for f in faces],
+            "photo": pa.array([str(f.photo) if f.photo else None for f in faces], pa.string()),
             "index": pa.array([f.index for f in faces], pa.int64()),
             "problem": pa.array([f.problem for f in faces], pa.string()),
+            "path": pa.array(paths, pa.string()),
+            "position": pa.array(positions, pa.int64()),
             "landmarks": pa.LargeListArray.from_arrays(offsets, np.concatenate(arrays)),
+            **{
+                name: pa.array([getattr(s, name) for s in seen], kind)
+                for name, kind in (
+                    ("finished", pa.bool_()),
+                    ("done_print", pa.string()),
+                    ("stored", pa.bool_()),
+                    ("stored_print", pa.string()),
+                    ("stored_reason", pa.string()),
+                )
+            },
         }
     )
 
 
-def _faces(table) -> list[Face]:
-    landmarks = table.column("landmarks").combine_chunks()
-    values, offsets = landmarks.values.to_numpy(), landmarks.offsets.to_numpy()
-    names = ["id", "stem", "fingerprint", "source", "photo", "index", "problem"]
-    columns = table.select(names).to_pydict()
-    return [
-        Face(
-            face_id,
-            values[start:end].reshape(-1, 3) if problem is None else None,
-            problem=problem,
-            photo=Path(photo) if photo is not None else None,
-            stem=stem,
-            source=source,
-            fingerprint=sums,
-            index=index,
-        )
-        for face_id, stem, sums, source, photo, index, problem, start, end in zip(
-            *(columns[name] for name in names), offsets[:-1], offsets[1:], strict=True
-        )
-    ]
-
-
 class BlockFitter:
-    """A Ray Data actor: its backend and writer pool, made once; called with a block of faces
-    (an Arrow table of ``_table``), it checks, fits, evaluates and writes them (atomic files;
-    with a store, each shard of the block whole) and returns their manifest lines (``line``),
-    the records of the shards written (``record``) and, when the disk filled, ``disk_full``."""
+    """A Ray Data actor: its backend and writer pool, made once; called with a block (an Arrow
+    table of ``_table``), it reads the faces' landmarks, takes their fingerprints, skips what
+    is done, checks, fits, evaluates and writes the others (atomic files; with a store, each
+    shard of the block whole) and returns their manifest lines (``line``, ``skipped`` ones
+    included), the records of the shards written (``record``), when the disk filled
+    ``disk_full``, ``stale`` (a recorded shard whose landmarks changed), ``died`` (the block's
+    worker died too often: the run stops) and its timings (``actor``, ``init_s``,
+    ``finished_at``)."""
 
     def __init__(
-        self, directory, config, options, backend, writer, writers, pool, per_chunk, store
+        self,
+        directory,
+        config,
+        options,
+        backend,
+        writer,
+        writers,
+        pool,
+        per_chunk,
+        store,
+        max_input_bytes=DEFAULT_MAX_BYTES,
+        attempts=None,
     ):
+        began = time.perf_counter()
         self.directory, self.config, self.options = Path(directory), config, options
         self.engine = get_backend(backend)
         self.writers = make_writers(pool, writers, self.directory, options, writer)
@@ -419,31 +628,144 @@ class BlockFitter:
         self.store = (
             None if store is None else ShardFiles(self.directory / STORE_NAME, config, store)
         )
+        self.max_input_bytes, self.attempts = max_input_bytes, attempts
         self.threads = writers
         self.encoding = ThreadPoolExecutor(writers, "encode")  # a shard's maps, as locally
         self.stop = threading.Event()
         self.computing = threading.Lock()
         self.local = threading.local()  # a staging per calling thread (calls may overlap)
         self.stagings: list[dispatch._Staging] = []
+        self.reading = threading.Lock()
+        self.file: tuple[str, object, str | None] | None = None  # the last file read
+        self.name = f"{os.uname().nodename}:{os.getpid()}"
+        self.init_s = time.perf_counter() - began
 
-    def __call__(self, block) -> dict[str, list[str]]:
-        lines, records, full = [], [], ""
-        for shard, faces in itertools.groupby(_faces(block), self._shard_of):
-            written, record, full = self._block(list(faces), shard)
-            lines += written
-            records += [record] if record else []
-            if full:
-                self.writers.halt()
-                break
+    def __call__(self, block) -> dict[str, list]:
+        died = self._tried_too_often(block)
+        lines, records, full, stale = [], [], "", False
+        if not died:
+            for shard, items in itertools.groupby(self._items(block), self._shard_of):
+                written, record, full, changed = self._shard_block(list(items), shard)
+                lines += written
+                records += [record] if record else []
+                stale = stale or changed
+                if full:
+                    self.writers.halt()
+                    break
         rows = max(len(lines), len(records), 1)
         return {
             "line": lines + [""] * (rows - len(lines)),
             "record": records + [""] * (rows - len(records)),
             "disk_full": [full] * rows,
+            "stale": [stale] * rows,
+            "died": [died] * rows,
+            "actor": [self.name] * rows,
+            "init_s": [self.init_s] * rows,
+            "finished_at": [time.time()] * rows,
         }
 
-    def _shard_of(self, face: Face) -> int | None:
+    def _tried_too_often(self, block) -> str:
+        """Why the block must not run again (its worker died on every try), else ""."""
+        if self.attempts is None or not len(block):
+            return ""
+        import ray
+
+        key = block.column("id")[0].as_py()
+        tries = ray.get(self.attempts.start.remote(key))
+        if tries <= BLOCK_RETRIES + 1:
+            return ""
+        return (
+            f"the Ray worker of the block from face {key!r} died {BLOCK_RETRIES + 1} times; the "
+            "rows so far are kept and a rerun resumes: if a face crashes its backend, fit that "
+            "block with --engine local to see which"
+        )
+
+    def _items(self, block) -> list[tuple[Face, _Seen]]:
+        """The block's faces with their landmarks (read from their files here) and
+        fingerprints, and what the driver knew of each."""
+        landmarks = block.column("landmarks").combine_chunks()
+        values, offsets = landmarks.values.to_numpy(), landmarks.offsets.to_numpy()
+        names = [*_COLUMNS, "path", "position"]
+        extra = [f.name for f in dataclasses.fields(_Seen)]
+        columns = block.select(names + extra).to_pydict()
+        items = []
+        for k in range(len(offsets) - 1):
+            row = {name: columns[name][k] for name in names}
+            problem, points = row["problem"], None
+            if problem is None and row["path"] is not None:
+                points, problem = self._read(row["path"], row["position"], row["id"])
+            elif problem is None:
+                points = values[offsets[k] : offsets[k + 1]].reshape(-1, 3)
+            face = Face(
+                row["id"],
+                points,
+                problem=problem,
+                photo=Path(row["photo"]) if row["photo"] is not None else None,
+                stem=row["stem"],
+                source=row["source"],
+                fingerprint=fingerprint(points) if points is not None else None,
+                index=row["index"],
+            )
+            items.append((face, _Seen(*(columns[name][k] for name in extra))))
+        return items
+
+    def _read(self, path: str, position: int, face_id: str) -> tuple[np.ndarray | None, str]:
+        """Face ``position`` of the landmark file ``path`` (the last file read is kept: a
+        block's faces come from one or a few files), or why it cannot be read."""
+        with self.reading:
+            if self.file is None or self.file[0] != path:
+                self.file = None  # the last one freed first
+                try:
+                    self.file = (path, read(path, max_bytes=self.max_input_bytes), None)
+                except LandmarkFileError as exc:
+                    self.file = (path, None, str(exc))
+            _, batch, problem = self.file
+        if batch is None:
+            return None, problem
+        if position >= len(batch.ids) or batch.ids[position] != face_id:
+            return None, (
+                f"{path} changed during the run: its face {position} is not {face_id!r} any "
+                "more; rerun"
+            )
+        return np.asarray(batch.landmarks[position], np.float64), None
+
+    def _shard_of(self, item: tuple[Face, _Seen]) -> int | None:
+        face = item[0]
         return face.index // self.store.faces if self.store and face.index >= 0 else None
+
+    def _shard_block(self, items, shard: int | None) -> tuple[list[str], str, str, bool]:
+        """A block's faces of one shard (or of none): the lines of faces already done (a
+        finished face with the same landmarks; a recorded shard whose landmarks match its
+        record, ShardSink's rule: its failures reported again, its faces' files made where
+        missing), then ``_block`` for the others; also whether a recorded shard changed."""
+        if shard is None:
+            skipped, todo = [], []
+            for face, seen in items:
+                done = seen.finished and is_done(face, _done(face, seen))
+                (skipped if done else todo).append(face)
+            lines, record, full = self._block(todo, None)
+            return [*map(_skipped, skipped), *lines], record, full, False
+        stored = items[0][1].stored
+        if stored and all(s.stored_print in (None, f.fingerprint) for f, s in items):
+            lines, todo = [], []
+            for face, seen in items:
+                if seen.stored_reason is not None:
+                    reason = seen.stored_reason
+                    lines.append(
+                        manifest.line({"id": face.id, "status": "failed", "reason": reason})
+                    )
+                elif not self.options.files or (seen.finished and is_done(face, _done(face, seen))):
+                    lines.append(_skipped(face))
+                elif face.problem:
+                    lines.append(
+                        manifest.line({"id": face.id, "status": "failed", "reason": face.problem})
+                    )
+                else:
+                    todo.append(dataclasses.replace(face, index=-1))
+            written, _, full = self._block(todo, None)
+            return lines + written, "", full, False
+        written, record, full = self._block([f for f, _ in items], shard)
+        return written, record, full, stored  # a stored shard that changed: rewritten
 
     def _block(self, faces: list[Face], shard: int | None) -> tuple[list[str], str, str]:
         """Fit and write faces (all of ``shard``, or of no shard: None); returns their lines,
@@ -576,13 +898,20 @@ def _plan(ray, backend: str, actors: int | None, writers: int | None, pool: str)
     )
 
 
-@contextlib.contextmanager
-def _connected(ray, address: str | None, quiet: bool) -> Iterator[None]:
-    """Ray for the run: the one of this process if initialised, else a local instance
-    (``address`` None, stopped at the end) or the cluster at ``address``. Ray Data's progress
-    bars are off (the run has its own); ``quiet`` silences Ray's logs too."""
-    from ray.data import DataContext
+def _done(face: Face, seen: _Seen) -> dict[str, str | None]:
+    """``is_done``'s finished faces, for one face the driver found finished."""
+    return {face.id: seen.done_print}
 
+
+def _skipped(face: Face) -> str:
+    return manifest.line({"id": face.id, "status": "skipped"})
+
+
+@contextlib.contextmanager
+def _connected(ray, address: str | None, quiet: bool) -> Iterator[bool]:
+    """Ray for the run: the one of this process if initialised, else a local instance
+    (``address`` None, stopped at the end) or the cluster at ``address``; gives whether this
+    process is a Ray Client (``ray://``). ``quiet`` silences Ray's logs."""
     started = not ray.is_initialized()
     if started:
         level = logging.ERROR if quiet else logging.WARNING
@@ -591,19 +920,46 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[None]:
             os.environ["RAY_BACKEND_LOG_LEVEL"] = "fatal"
         # Ray's C++ logger announces the level it read from the environment, on descriptor 2
         announce = "Set ray log level from environment variable"
+        client = address is not None and address.startswith("ray://")
         try:
             with dropping_native_stderr(announce) if quiet else contextlib.nullcontext():
                 ray.init(
                     address="local" if address is None else address,
                     log_to_driver=not quiet,
                     logging_level=level,
-                    include_dashboard=False,
+                    **({} if client else {"include_dashboard": False}),
                 )
+        except ConnectionError as exc:
+            raise ConfigError(
+                f"--ray-address {address}: cannot join the Ray cluster ({exc})"
+            ) from None
         finally:
             if saved_level is None:
                 os.environ.pop("RAY_BACKEND_LOG_LEVEL", None)
             else:
                 os.environ["RAY_BACKEND_LOG_LEVEL"] = saved_level
+    try:
+        yield _is_client(ray)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _is_client(ray) -> bool:
+    """Whether this process reaches Ray through Ray Client (``ray://``)."""
+    try:
+        from ray.util.client import ray as client
+    except ImportError:  # pragma: no cover (part of Ray)
+        return False
+    return client.is_connected()
+
+
+@contextlib.contextmanager
+def _data_context(quiet: bool) -> Iterator[None]:
+    """Ray Data's progress bars off while the Dataset runs (the run has its own); ``quiet``
+    silences its logs too."""
+    from ray.data import DataContext
+
     context = DataContext.get_current()
     saved = {
         "enable_progress_bars": context.enable_progress_bars,
@@ -622,8 +978,6 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[None]:
             setattr(context, name, value)
         data_log.setLevel(data_level)
         bars_log.removeFilter(_no_bars_notice)
-        if started:
-            ray.shutdown()
 
 
 _BARS_LOGGER = "ray.data._internal.progress"
