@@ -183,8 +183,9 @@ def run(
     ``writers``: writers per actor (default: its CPUs); ``memory_budget``: per actor.
     ``devices`` is the local engine's: Ray places the actors, so it must stay None. ``total``
     is not needed: the driver counts the faces before fitting. The Summary has ``startup``
-    too: ``first_block_s`` (from the call to the first block an actor finished) and
-    ``actor_init_s`` (each actor's ``__init__``), None before any block ran.
+    too: ``first_block_s`` (from the call to the first block an actor finished),
+    ``actor_born_s`` (from the call to each actor's ``__init__``) and ``actor_init_s`` (how
+    long each ``__init__`` took), None before any block ran.
     """
     ray = import_ray()
     if devices is not None:
@@ -217,7 +218,7 @@ def run(
     )
     per_chunk = faces_per_chunk(options, chunk, memory_budget, 1)
     summary = Summary(directory, backends=[label])
-    summary.startup = {"first_block_s": None, "actor_init_s": None}
+    summary.startup = {"first_block_s": None, "actor_init_s": None, "actor_born_s": None}
     driver = _Driver(options, summary, store, wall)
     with manifest.Manifest(directory) as rows:
         blocks = driver.read(faces, rows, finished, per_chunk)
@@ -304,8 +305,12 @@ class _Driver:
         self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
         self.per_chunk = per_chunk
         for face, where in _entries(faces):
-            face = name_face(face, seen, stems)
-            if isinstance(face, dict):  # a duplicate id
+            if face.id in seen:  # a duplicate id: name_face's failed row
+                face = name_face(face, seen, stems)
+            else:  # name_face without a fingerprint (the actor takes it), in one step
+                seen[face.id] = face.source
+                face = Face(face.id, None, face.problem, face.photo, stems(face.id), face.source)
+            if isinstance(face, dict):
                 found = [face]
             elif self.store is None:
                 found = self._take(face, where)
@@ -449,8 +454,10 @@ class _Driver:
         if startup["first_block_s"] is None or first < startup["first_block_s"]:
             startup["first_block_s"] = first
         actors = batch.column("actor").to_pylist()
-        self.inits.update(zip(actors, batch.column("init_s").to_pylist(), strict=True))
-        startup["actor_init_s"] = sorted(self.inits.values())
+        inits, born = batch.column("init_s").to_pylist(), batch.column("born_at").to_pylist()
+        self.inits.update(zip(actors, zip(inits, born, strict=True), strict=True))
+        startup["actor_init_s"] = sorted(init for init, _ in self.inits.values())
+        startup["actor_born_s"] = sorted(at - self.wall for _, at in self.inits.values())
 
     def _record_row(self, row: dict, rows) -> bool:
         if row["status"] == "skipped":
@@ -604,7 +611,7 @@ class BlockFitter:
     included), the records of the shards written (``record``), when the disk filled
     ``disk_full``, ``stale`` (a recorded shard whose landmarks changed), ``died`` (the block's
     worker died too often: the run stops) and its timings (``actor``, ``init_s``,
-    ``finished_at``)."""
+    ``born_at``, ``finished_at``)."""
 
     def __init__(
         self,
@@ -620,7 +627,7 @@ class BlockFitter:
         max_input_bytes=DEFAULT_MAX_BYTES,
         attempts=None,
     ):
-        began = time.perf_counter()
+        began, self.born = time.perf_counter(), time.time()
         self.directory, self.config, self.options = Path(directory), config, options
         self.engine = get_backend(backend)
         self.writers = make_writers(pool, writers, self.directory, options, writer)
@@ -661,6 +668,7 @@ class BlockFitter:
             "died": [died] * rows,
             "actor": [self.name] * rows,
             "init_s": [self.init_s] * rows,
+            "born_at": [self.born] * rows,
             "finished_at": [time.time()] * rows,
         }
 
