@@ -344,7 +344,9 @@ class _Driver:
 
     def _slot(self, face: Face, where) -> list[dict]:
         """A face given its store slot (input order); a full shard becomes a block."""
-        face = dataclasses.replace(face, index=self.count)
+        face = Face(
+            face.id, None, face.problem, face.photo, face.stem, face.source, None, self.count
+        )
         self.count += 1
         self.shard.append((face, where))
         if len(self.shard) == self.store.faces:
@@ -393,6 +395,10 @@ class _Driver:
                 bar.update(self.summary)
         except KeyboardInterrupt:
             self.interrupted = True
+        except ray.exceptions.RayActorError as exc:  # an actor Ray could not replace
+            raise WorkerDied(
+                f"a Ray actor died for good ({exc}); the rows so far are kept and a rerun resumes"
+            ) from exc
         finally:
             batches.close()
 
