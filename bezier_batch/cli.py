@@ -369,8 +369,9 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     run_group.add_argument(
         "--ray-address",
         metavar="ADDR",
-        help="with --engine ray: auto (the cluster this node belongs to, `ray start`) or "
-        "ray://HOST:10001; default: start a local Ray instance sized to this machine",
+        help="with --engine ray: auto (the cluster this node belongs to: RAY_ADDRESS, else "
+        "`ray start`'s) or ray://HOST:10001 (Ray Client, from outside the cluster); default: "
+        "start a local Ray instance sized to this machine",
     )
     run_group.add_argument(
         "--actors",
