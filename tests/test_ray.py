@@ -445,7 +445,7 @@ def head():
         with contextlib.suppress(ProcessLookupError):
             os.killpg(process.pid, signal.SIGTERM)  # `ray start --block` ends what it started
         try:
-            process.wait(20)
+            process.wait(5)
         except subprocess.TimeoutExpired:
             pass
         with contextlib.suppress(ProcessLookupError):
