@@ -369,8 +369,9 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     run_group.add_argument(
         "--ray-address",
         metavar="ADDR",
-        help="with --engine ray: auto (the cluster this node belongs to, `ray start`) or "
-        "ray://HOST:10001; default: start a local Ray instance sized to this machine",
+        help="with --engine ray: auto (the cluster this node belongs to: RAY_ADDRESS, else "
+        "`ray start`'s) or ray://HOST:10001 (Ray Client, from outside the cluster); default: "
+        "start a local Ray instance sized to this machine",
     )
     run_group.add_argument(
         "--actors",
@@ -599,16 +600,17 @@ def _fit(args: argparse.Namespace) -> int:
     )
     if args.engine == "local" and (args.ray_address or args.actors):
         raise ConfigError("--ray-address and --actors need --engine ray")
+    inputs = dict(output=args.output, max_input_bytes=args.max_input_bytes)
     if args.engine == "ray":
         from .engines import ray_engine
 
         engine = functools.partial(ray_engine.run, address=args.ray_address, actors=args.actors)
+        faces = ray_engine.FileInputs(args.inputs, args.images, **inputs)  # read in the actors
     else:
         engine = run
+        faces = faces_from_files(args.inputs, args.images, **inputs)
     summary = engine(
-        faces_from_files(
-            args.inputs, args.images, output=args.output, max_input_bytes=args.max_input_bytes
-        ),
+        faces,
         args.output,
         config,
         options,
