@@ -18,52 +18,16 @@ wp.set_module_options({"enable_backward": False})
 FLOAT32_CONDITION = 1e4
 
 
-@functools.cache
-def fit_kernels(p: int, q: int) -> SimpleNamespace:
-    """``fit_patches``, ``fit_shared`` and the latter's ``Column`` type (C float64) for degree
-    (p, q), compiled once per process in one module per degree."""
+def _solver(p: int, q: int, module: str) -> SimpleNamespace:
+    """The float64 (C, C) and float32 packed-triangle Cholesky helpers of degree (p, q) as
+    functions of ``module``: multiply, solve, condition (float64) and their *32 twins."""
     P, Q = p + 1, q + 1
     C = P * Q
-    # the triangular loops take constant bounds (an unrolled loop's variable is one, i + 1 is
-    # not), so that they unroll too and their vectors stay in registers
     LAST = C - 1
-    NS, NT = 2 * p + 1, 2 * q + 1  # moments: Bernstein degree 2p x 2q
-    Moments = wp.types.vector(length=NS * NT, dtype=wp.float64)
-    PowS = wp.types.vector(length=NS, dtype=wp.float64)
-    PowT = wp.types.vector(length=NT, dtype=wp.float64)
     Coeffs = wp.types.vector(length=C, dtype=wp.float64)
-    Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
     System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
-    Column = wp.types.vector(length=C, dtype=wp.float64)
     Coeffs32 = wp.types.vector(length=C, dtype=float)
     Packed32 = wp.types.vector(length=C * (C + 1) // 2, dtype=float)
-    module = f"bezier_batch_warp_fit_p{p}_q{q}"
-    # unroll the moment loops (2p + 1 <= 17) and the system up to bicubic size; larger nets loop
-    UNROLLED = 17
-    wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
-
-    # binomials and Gram factors as closure constants, not wp.static() of a loop variable:
-    # a static that needs an unrolled loop's index is resolved by running the whole code
-    # generation whenever the module's hash is computed, i.e. on every process start
-    def binomials(n: int):
-        return wp.types.vector(length=n + 1, dtype=wp.float64)(
-            *[float(math.comb(n, a)) for a in range(n + 1)]
-        )
-
-    BINOMIAL_P, BINOMIAL_Q = binomials(p), binomials(q)
-    BINOMIAL_2P, BINOMIAL_2Q = binomials(2 * p), binomials(2 * q)
-    # A's moment factor c_ik c_jl = C(p, i) C(p, k) C(q, j) C(q, l) / (C(2p, i + k) C(2q, j + l))
-    GRAM_FACTOR = System(
-        *[
-            math.comb(p, r // Q)
-            * math.comb(p, c // Q)
-            * math.comb(q, r % Q)
-            * math.comb(q, c % Q)
-            / (math.comb(2 * p, r // Q + c // Q) * math.comb(2 * q, r % Q + c % Q))
-            for r in range(C)
-            for c in range(C)
-        ]
-    )
 
     @wp.func(module=module, inline=True)
     def multiply(chol: System, x: Coeffs) -> Coeffs:
@@ -172,6 +136,66 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
         for _ in range(iterations):
             low = wp.normalize(solve32(tri, inverse, low))
         return wp.dot(top, multiply32(tri, top)) * wp.dot(low, solve32(tri, inverse, low))
+
+    return SimpleNamespace(
+        multiply=multiply,
+        solve=solve,
+        condition=condition,
+        multiply32=multiply32,
+        solve32=solve32,
+        condition32=condition32,
+    )
+
+
+@functools.cache
+def fit_kernels(p: int, q: int) -> SimpleNamespace:
+    """``fit_patches``, ``fit_shared`` and the latter's ``Column`` type (C float64) for degree
+    (p, q), compiled once per process in one module per degree."""
+    P, Q = p + 1, q + 1
+    C = P * Q
+    # the triangular loops take constant bounds (an unrolled loop's variable is one, i + 1 is
+    # not), so that they unroll too and their vectors stay in registers
+    LAST = C - 1
+    NS, NT = 2 * p + 1, 2 * q + 1  # moments: Bernstein degree 2p x 2q
+    Moments = wp.types.vector(length=NS * NT, dtype=wp.float64)
+    PowS = wp.types.vector(length=NS, dtype=wp.float64)
+    PowT = wp.types.vector(length=NT, dtype=wp.float64)
+    Coeffs = wp.types.vector(length=C, dtype=wp.float64)
+    Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
+    System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
+    Column = wp.types.vector(length=C, dtype=wp.float64)
+    Coeffs32 = wp.types.vector(length=C, dtype=float)
+    Packed32 = wp.types.vector(length=C * (C + 1) // 2, dtype=float)
+    module = f"bezier_batch_warp_fit_p{p}_q{q}"
+    # unroll the moment loops (2p + 1 <= 17) and the system up to bicubic size; larger nets loop
+    UNROLLED = 17
+    wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
+
+    # binomials and Gram factors as closure constants, not wp.static() of a loop variable:
+    # a static that needs an unrolled loop's index is resolved by running the whole code
+    # generation whenever the module's hash is computed, i.e. on every process start
+    def binomials(n: int):
+        return wp.types.vector(length=n + 1, dtype=wp.float64)(
+            *[float(math.comb(n, a)) for a in range(n + 1)]
+        )
+
+    BINOMIAL_P, BINOMIAL_Q = binomials(p), binomials(q)
+    BINOMIAL_2P, BINOMIAL_2Q = binomials(2 * p), binomials(2 * q)
+    # A's moment factor c_ik c_jl = C(p, i) C(p, k) C(q, j) C(q, l) / (C(2p, i + k) C(2q, j + l))
+    GRAM_FACTOR = System(
+        *[
+            math.comb(p, r // Q)
+            * math.comb(p, c // Q)
+            * math.comb(q, r % Q)
+            * math.comb(q, c % Q)
+            / (math.comb(2 * p, r // Q + c // Q) * math.comb(2 * q, r % Q + c % Q))
+            for r in range(C)
+            for c in range(C)
+        ]
+    )
+
+    solver = _solver(p, q, module)
+    condition, condition32 = solver.condition, solver.condition32
 
     @wp.kernel(name="fit_patches", module=module)
     def fit_patches(
@@ -341,3 +365,435 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
             out_nets[f, k, c] = wp.vec3(float(acc[c, 0]), float(acc[c, 1]), float(acc[c, 2]))
 
     return SimpleNamespace(fit_patches=fit_patches, fit_shared=fit_shared, Column=Column)
+
+
+# -- v5 per-face fit: candidates per batch, assembly in shared-memory tiles, float32 solve ------
+
+#: faces a ``mark_candidates`` thread scans for one landmark (their uv's bounding box is tested)
+CANDIDATE_RUN = 64
+#: target threads of an ``assemble_patches`` block: faces_per_block = max(1, this // K)
+ASSEMBLE_THREADS = 64
+#: shared-memory bytes of one block's landmarks (uv 8 + weight 4 + xyz 12 bytes a landmark)
+ASSEMBLE_SHARED = 48 * 1024
+LANDMARK_BYTES = 24
+
+
+@wp.kernel(module="bezier_batch_warp_fit_candidates")
+def mark_candidates(
+    uv: wp.array2d(dtype=wp.vec2),
+    weights: wp.array2d(dtype=float),
+    windows: wp.array(dtype=wp.vec4d),
+    run: int,
+    out_flags: wp.array2d(dtype=wp.int32),
+):
+    """Flag (K, L) = 1 where landmark m may fall in patch k's window on some face of the batch:
+    thread (r, m) takes faces [r run, (r + 1) run), the bounding box of their (u, v) of landmark
+    m (nonzero weights only), and flags every window that box meets (a superset of the windows
+    that hold the point on some face; ``assemble_patches`` tests each face exactly)."""
+    r, m = wp.tid()
+    faces = uv.shape[0]
+    lo = r * run
+    hi = wp.min(lo + run, faces)
+    u_lo = float(2.0)  # noqa: UP018 (dynamic variables)
+    u_hi = float(-1.0)  # noqa: UP018
+    v_lo = float(2.0)  # noqa: UP018
+    v_hi = float(-1.0)  # noqa: UP018
+    for f in range(lo, hi):
+        if weights[f, m] != 0.0:
+            x = uv[f, m]
+            u_lo = wp.min(u_lo, x[0])
+            u_hi = wp.max(u_hi, x[0])
+            v_lo = wp.min(v_lo, x[1])
+            v_hi = wp.max(v_hi, x[1])
+    if u_lo <= u_hi:
+        margin = wp.float64(1e-9)
+        for k in range(windows.shape[0]):
+            win = windows[k]
+            if (
+                wp.float64(u_hi) >= win[0] - margin
+                and wp.float64(u_lo) <= win[1] + margin
+                and wp.float64(v_hi) >= win[2] - margin
+                and wp.float64(v_lo) <= win[3] + margin
+            ):
+                out_flags[k, m] = 1
+
+
+@wp.kernel(module="bezier_batch_warp_fit_candidates")
+def list_candidates(
+    flags: wp.array2d(dtype=wp.int32),
+    out_members: wp.array2d(dtype=wp.int32),
+    out_count: wp.array(dtype=wp.int32),
+):
+    """Patch k's candidates (K, L): the flagged landmarks in ascending order, and their count."""
+    k = wp.tid()
+    n = int(0)  # noqa: UP018 (a dynamic variable)
+    for m in range(flags.shape[1]):
+        if flags[k, m] != 0:
+            out_members[k, n] = m
+            n += 1
+    out_count[k] = n
+
+
+@functools.cache
+def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
+    """``assemble_patches`` for degree (p, q), blocks of ``faces_per_block`` faces of at most
+    ``landmarks`` landmarks (tile shapes are compile-time constants), one module each."""
+    P, Q = p + 1, q + 1
+    C = P * Q
+    NS, NT = 2 * p + 1, 2 * q + 1
+    FB, LT = faces_per_block, landmarks
+    Moments = wp.types.vector(length=NS * NT, dtype=wp.float64)
+    Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
+    PowS = wp.types.vector(length=NS, dtype=wp.float64)
+    PowT = wp.types.vector(length=NT, dtype=wp.float64)
+    module = f"bezier_batch_warp_fit_assemble_p{p}_q{q}_b{FB}_l{LT}"
+    wp.set_module_options({"enable_backward": False, "max_unroll": 17}, module=module)
+
+    def binomials(n: int):
+        return wp.types.vector(length=n + 1, dtype=wp.float64)(
+            *[float(math.comb(n, a)) for a in range(n + 1)]
+        )
+
+    BINOMIAL_P, BINOMIAL_Q = binomials(p), binomials(q)
+    BINOMIAL_2P, BINOMIAL_2Q = binomials(2 * p), binomials(2 * q)
+
+    @wp.kernel(name="assemble_patches", module=module)
+    def assemble_patches(
+        uv: wp.array2d(dtype=wp.vec2),
+        points: wp.array2d(dtype=wp.vec3),
+        weights: wp.array2d(dtype=float),
+        windows: wp.array(dtype=wp.vec4d),
+        members: wp.array2d(dtype=wp.int32),
+        member_count: wp.array(dtype=wp.int32),
+        out_moments: wp.array2d(dtype=wp.float64),
+        out_rhs: wp.array2d(dtype=wp.float64),
+        out_total: wp.array(dtype=wp.float64),
+        out_counts: wp.array2d(dtype=wp.int32),
+    ):
+        """Float64 moments and right-hand sides of every (face, patch) of a block of FB faces.
+
+        The block loads its faces' uv, weights and points (FB, LT) once into shared memory
+        (``wp.tile_load``); then item (face fi, patch k) = fi K + k of the block, one a thread
+        on GPUs (block_dim = FB K) and all of them in turn on the CPU (block_dim 1), runs over
+        patch k's candidates (``list_candidates``) twice: the moments w B^2p_a(s) B^2q_b(t)
+        (NS NT of them), then the right-hand sides w b^p_i(s) b^q_j(t) X (C x 3), so that only
+        one set of accumulators is live. Writes, for n = f K + k, out_moments (NS NT, F K),
+        out_rhs (3 C, F K) with row 3 c + d, out_total (F,) the face's weight sum, out_counts
+        (F, K) the landmarks of positive weight in the window.
+        """
+        block, lane = wp.tid()
+        faces = uv.shape[0]
+        patches = windows.shape[0]
+        f0 = block * FB
+        tile_uv = wp.tile_load(uv, shape=(FB, LT), offset=(f0, 0), storage="shared")
+        tile_w = wp.tile_load(weights, shape=(FB, LT), offset=(f0, 0), storage="shared")
+        tile_x = wp.tile_load(points, shape=(FB, LT), offset=(f0, 0), storage="shared")
+        one = wp.float64(1.0)
+        zero = wp.float64(0.0)
+        for item in range(lane, FB * patches, wp.block_dim()):
+            fi = item // patches
+            k = item - fi * patches
+            f = f0 + fi
+            if f < faces:
+                n_out = f * patches + k
+                win = windows[k]
+                scale_u = one / (win[1] - win[0])
+                scale_v = one / (win[3] - win[2])
+                candidates = member_count[k]
+                if k == 0:
+                    total = wp.float64(0.0)
+                    for m in range(uv.shape[1]):
+                        total += wp.float64(tile_w[fi, m])
+                    out_total[f] = total
+                # pass 1: moments and the count
+                moments = Moments()
+                count = int(0)  # noqa: UP018 (a dynamic variable)
+                for n in range(candidates):
+                    m = members[k, n]
+                    w = wp.float64(tile_w[fi, m])
+                    x = tile_uv[fi, m]
+                    s = (wp.float64(x[0]) - win[0]) * scale_u
+                    t = (wp.float64(x[1]) - win[2]) * scale_v
+                    if s >= zero and s <= one and t >= zero and t <= one and w != zero:
+                        if w > zero:
+                            count += 1
+                        ps = PowS()
+                        qs = PowS()
+                        pt = PowT()
+                        qt = PowT()
+                        ps[0] = one
+                        qs[0] = one
+                        pt[0] = one
+                        qt[0] = one
+                        for a in range(1, NS):
+                            ps[a] = ps[a - 1] * s
+                            qs[a] = qs[a - 1] * (one - s)
+                        for b in range(1, NT):
+                            pt[b] = pt[b - 1] * t
+                            qt[b] = qt[b - 1] * (one - t)
+                        for a in range(NS):
+                            wu = w * BINOMIAL_2P[a] * ps[a] * qs[NS - 1 - a]
+                            for b in range(NT):
+                                wv = BINOMIAL_2Q[b] * pt[b] * qt[NT - 1 - b]
+                                moments[a * NT + b] += wu * wv
+                for j in range(NS * NT):
+                    out_moments[j, n_out] = moments[j]
+                out_counts[f, k] = count
+                # pass 2: right-hand sides
+                rhs = Rhs()
+                for n in range(candidates):
+                    m = members[k, n]
+                    w = wp.float64(tile_w[fi, m])
+                    x = tile_uv[fi, m]
+                    s = (wp.float64(x[0]) - win[0]) * scale_u
+                    t = (wp.float64(x[1]) - win[2]) * scale_v
+                    if s >= zero and s <= one and t >= zero and t <= one and w != zero:
+                        ps = PowS()
+                        qs = PowS()
+                        pt = PowT()
+                        qt = PowT()
+                        ps[0] = one
+                        qs[0] = one
+                        pt[0] = one
+                        qt[0] = one
+                        for a in range(1, P):
+                            ps[a] = ps[a - 1] * s
+                            qs[a] = qs[a - 1] * (one - s)
+                        for b in range(1, Q):
+                            pt[b] = pt[b - 1] * t
+                            qt[b] = qt[b - 1] * (one - t)
+                        y = tile_x[fi, m]
+                        wx = w * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
+                        for i in range(P):
+                            wxi = BINOMIAL_P[i] * ps[i] * qs[p - i] * wx
+                            for j in range(Q):
+                                bj = BINOMIAL_Q[j] * pt[j] * qt[q - j]
+                                for d in range(3):
+                                    rhs[i * Q + j, d] += bj * wxi[d]
+                for c in range(C):
+                    for d in range(3):
+                        out_rhs[c * 3 + d, n_out] = rhs[c, d]
+
+    return assemble_patches
+
+
+@functools.cache
+def solve_kernels(p: int, q: int) -> SimpleNamespace:
+    """``solve_patches`` (float32 packed Cholesky, one refinement step with a float64
+    residual) and ``solve_fallback`` (float64, for the patches the first one flags) for degree
+    (p, q), from the moments of ``assemble_patches``; one module per degree."""
+    P, Q = p + 1, q + 1
+    C = P * Q
+    NT = 2 * q + 1
+    Coeffs = wp.types.vector(length=C, dtype=wp.float64)
+    Rhs = wp.types.matrix(shape=(C, 3), dtype=wp.float64)
+    System = wp.types.matrix(shape=(C, C), dtype=wp.float64)
+    Coeffs32 = wp.types.vector(length=C, dtype=float)
+    Packed32 = wp.types.vector(length=C * (C + 1) // 2, dtype=float)
+    LAST = C - 1
+    module = f"bezier_batch_warp_fit_solve_p{p}_q{q}"
+    UNROLLED = 17
+    wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
+    solver = _solver(p, q, module)
+    condition, condition32, solve32 = solver.condition, solver.condition32, solver.solve32
+    GRAM_FACTOR = System(
+        *[
+            math.comb(p, r // Q)
+            * math.comb(p, c // Q)
+            * math.comb(q, r % Q)
+            * math.comb(q, c % Q)
+            / (math.comb(2 * p, r // Q + c // Q) * math.comb(2 * q, r % Q + c % Q))
+            for r in range(C)
+            for c in range(C)
+        ]
+    )
+
+    @wp.func(module=module, inline=True)
+    def entry(
+        moments: wp.array2d(dtype=wp.float64),
+        gram: wp.array(dtype=wp.vec3d),
+        n: int,
+        n_ref: wp.float64,
+        row: int,
+        col: int,
+    ) -> wp.float64:
+        """A[row, col] of item n from the table (the large nets' path)."""
+        g = gram[row * C + col]
+        return g[0] * moments[int(g[1]), n] + n_ref * g[2]
+
+    @wp.kernel(name="solve_patches", module=module)
+    def solve_patches(
+        moments: wp.array2d(dtype=wp.float64),
+        rhs: wp.array2d(dtype=wp.float64),
+        totals: wp.array(dtype=wp.float64),
+        windows: wp.array(dtype=wp.vec4d),
+        gram: wp.array(dtype=wp.vec3d),
+        iterations: int,
+        out_nets: wp.array3d(dtype=float),
+        out_cond: wp.array2d(dtype=float),
+        out_fallback: wp.array2d(dtype=wp.int32),
+    ):
+        """Nets of item n = f K + k from its moments: A (float64 sums, ``fit_patches``'s
+        formula) rounded to a float32 packed triangle, its Cholesky factor in float32, the
+        condition estimate ``condition32``; where that is < FLOAT32_CONDITION, each coordinate
+        x = A32^-1 b, then x += A32^-1 (b - A x) with the residual in float64 from the float64
+        moments. Otherwise (or a pivot <= 0) flags out_fallback[f, k] = 1 for
+        ``solve_fallback``. out_nets (F, K, 3 C) float, entry 3 c + d."""
+        n = wp.tid()
+        patches = windows.shape[0]
+        f = n // patches
+        k = n - f * patches
+        win = windows[k]
+        n_ref = totals[f] * (win[1] - win[0]) * (win[3] - win[2])
+        tri = Packed32()
+        if wp.static(C <= UNROLLED):
+            for i in range(P):
+                for j in range(Q):
+                    for kk in range(P):
+                        for ll in range(Q):
+                            row = i * Q + j
+                            col = kk * Q + ll
+                            if col <= row:
+                                tri[row * (row + 1) // 2 + col] = float(
+                                    GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll, n]
+                                    + n_ref * gram[row * C + col][2]
+                                )
+        else:
+            for row in range(C):
+                for col in range(row + 1):
+                    tri[row * (row + 1) // 2 + col] = float(
+                        entry(moments, gram, n, n_ref, row, col)
+                    )
+        # in-place float32 Cholesky factor and the reciprocal of its diagonal
+        tiny = 1e-30
+        bad = int(0)  # noqa: UP018 (a dynamic variable)
+        inverse = Coeffs32()
+        for j in range(C):
+            jj = j * (j + 1) // 2
+            diag = tri[jj + j]
+            for kk in range(j):
+                diag -= tri[jj + kk] * tri[jj + kk]
+            if not (diag > tiny):
+                bad = 1
+            diag = wp.sqrt(wp.max(diag, tiny))
+            tri[jj + j] = diag
+            inverse[j] = 1.0 / diag
+            for i in range(j, C):
+                if i > j:
+                    ii = i * (i + 1) // 2
+                    acc = tri[ii + j]
+                    for kk in range(j):
+                        acc -= tri[ii + kk] * tri[jj + kk]
+                    tri[ii + j] = acc * inverse[j]
+        cond = condition32(tri, inverse, iterations)
+        if bad != 0 or not (cond < wp.static(FLOAT32_CONDITION)):
+            out_fallback[f, k] = 1
+            return
+        out_fallback[f, k] = 0
+        out_cond[f, k] = cond
+        for d in range(3):
+            b = Coeffs32()
+            for c in range(C):
+                b[c] = float(rhs[c * 3 + d, n])
+            x = solve32(tri, inverse, b)
+            residual = Coeffs32()
+            if wp.static(C <= UNROLLED):
+                for i in range(P):
+                    for j in range(Q):
+                        row = i * Q + j
+                        res = wp.float64(rhs[row * 3 + d, n])
+                        for kk in range(P):
+                            for ll in range(Q):
+                                col = kk * Q + ll
+                                a = (
+                                    GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll, n]
+                                    + n_ref * gram[row * C + col][2]
+                                )
+                                res -= a * wp.float64(x[col])
+                        residual[row] = float(res)
+            else:
+                for row in range(C):
+                    res = wp.float64(rhs[row * 3 + d, n])
+                    for col in range(C):
+                        res -= entry(moments, gram, n, n_ref, row, col) * wp.float64(x[col])
+                    residual[row] = float(res)
+            x = x + solve32(tri, inverse, residual)
+            for c in range(C):
+                out_nets[f, k, c * 3 + d] = x[c]
+
+    @wp.kernel(name="solve_fallback", module=module)
+    def solve_fallback(
+        moments: wp.array2d(dtype=wp.float64),
+        rhs: wp.array2d(dtype=wp.float64),
+        totals: wp.array(dtype=wp.float64),
+        windows: wp.array(dtype=wp.vec4d),
+        gram: wp.array(dtype=wp.vec3d),
+        iterations: int,
+        fallback: wp.array2d(dtype=wp.int32),
+        out_nets: wp.array3d(dtype=float),
+        out_cond: wp.array2d(dtype=float),
+    ):
+        """The flagged items of ``solve_patches`` in float64: A, its Cholesky factor, the
+        three solves and the float64 ``condition`` estimate (``fit_patches``'s arithmetic);
+        every other item returns at once."""
+        n = wp.tid()
+        patches = windows.shape[0]
+        f = n // patches
+        k = n - f * patches
+        if fallback[f, k] == 0:
+            return
+        win = windows[k]
+        n_ref = totals[f] * (win[1] - win[0]) * (win[3] - win[2])
+        one = wp.float64(1.0)
+        system = System()
+        if wp.static(C <= UNROLLED):
+            for i in range(P):
+                for j in range(Q):
+                    for kk in range(P):
+                        for ll in range(Q):
+                            row = i * Q + j
+                            col = kk * Q + ll
+                            system[row, col] = (
+                                GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll, n]
+                                + n_ref * gram[row * C + col][2]
+                            )
+        else:
+            for row in range(C):
+                for col in range(C):
+                    system[row, col] = entry(moments, gram, n, n_ref, row, col)
+        b = Rhs()
+        for c in range(C):
+            for d in range(3):
+                b[c, d] = rhs[c * 3 + d, n]
+        tiny = wp.float64(1e-300)
+        inverse = Coeffs()
+        for j in range(C):
+            diag = system[j, j]
+            for kk in range(j):
+                diag -= system[j, kk] * system[j, kk]
+            diag = wp.sqrt(wp.max(diag, tiny))
+            system[j, j] = diag
+            inverse[j] = one / diag
+            for i in range(j, C):
+                if i > j:
+                    acc = system[i, j]
+                    for kk in range(j):
+                        acc -= system[i, kk] * system[j, kk]
+                    system[i, j] = acc * inverse[j]
+        for i in range(C):
+            xyz = b[i]
+            for kk in range(i):
+                xyz -= system[i, kk] * b[kk]
+            b[i] = xyz * inverse[i]
+        for i in range(LAST, -1, -1):
+            xyz = b[i]
+            for kk in range(i, C):
+                if kk > i:
+                    xyz -= system[kk, i] * b[kk]
+            xyz = xyz * inverse[i]
+            b[i] = xyz
+            for d in range(3):
+                out_nets[f, k, i * 3 + d] = float(xyz[d])
+        out_cond[f, k] = float(condition(system, inverse, iterations))
+
+    return SimpleNamespace(solve_patches=solve_patches, solve_fallback=solve_fallback)

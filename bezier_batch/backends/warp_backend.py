@@ -37,6 +37,8 @@ CU_MEMHOSTREGISTER_PORTABLE = 1
 COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
 ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
+FIT_SCRATCH_BYTES = 1 << 29  # float64 moments in flight between assemble_patches and the solves
+FIT_MAX_LANDMARKS = 2048  # per-face fits of more landmarks a face take fit_patches (v3)
 GPU_ROWS = 4  # rows per GPU evaluate thread (one column each: a warp's stores stay coalesced)
 # multiply-adds of one CPU depth matmul: OpenBLAS runs calls this small on the calling thread;
 # larger ones went multi-threaded and, called from two threads at once, 2-4x slower
@@ -243,10 +245,14 @@ class WarpBackend:
     ``evaluation`` picks the dense-grid kernels: "auto" (depth and mask by BLAS and runs on the
     CPU, else "tiles"), "tiles" (v4: ``evaluate_tiles_*``, dense products in registers, 16-byte
     stores) or "grid" (v3: ``evaluate_grid_*``, the previous kernels, kept for the benchmark's
-    side-by-side figures).
+    side-by-side figures). ``fitting`` picks the per-face fit the same way.
     """
 
     evaluation = "auto"
+    #: the per-face fit: "staged" (v5: candidates, assemble_patches in shared-memory tiles,
+    #: solve_patches in float32 with a float64 fallback) or "thread" (v3: fit_patches, one
+    #: thread per (patch, face); kept for the benchmark's side-by-side figures)
+    fitting = "staged"
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -416,7 +422,15 @@ class WarpBackend:
         )
 
     def fit_arrays(self, uv, points, config: FitConfig, weights) -> DeviceNets:
-        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L)."""
+        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L): the
+        staged kernels (v5) unless ``fitting == "thread"`` or L exceeds what a block's shared
+        memory holds (then ``fit_patches``, v3)."""
+        if self.fitting == "thread" or uv.shape[1] > FIT_MAX_LANDMARKS:
+            return self._fit_thread(uv, points, config, weights)
+        return self._fit_staged(uv, points, config, weights)
+
+    def _fit_thread(self, uv, points, config: FitConfig, weights) -> DeviceNets:
+        """v3: ``fit_patches``, one thread per (patch, face) over all landmarks."""
         wp = self.wp
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
@@ -443,6 +457,90 @@ class WarpBackend:
             )
 
         self._split(kernel, faces, run)
+        return DeviceNets(nets, counts, cond)
+
+    def _fit_staged(self, uv, points, config: FitConfig, weights) -> DeviceNets:
+        """v5: candidates per patch for the batch (``mark_candidates``, ``list_candidates``),
+        then per chunk of faces ``assemble_patches`` (float64 moments and right-hand sides,
+        each block's faces staged in shared memory), ``solve_patches`` (float32 Cholesky plus
+        one float64-residual refinement) and ``solve_fallback`` (float64, the patches whose
+        condition estimate is >= 1e4)."""
+        wp = self.wp
+        fit = self.kernels_fit
+        faces, count = uv.shape
+        k, c = config.layout.count, config.coefficients
+        p, q = config.degree
+        moments_count = (2 * p + 1) * (2 * q + 1)
+        windows, gram = self._fit_constants(config)
+        nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
+        counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
+        cond = wp.empty((faces, k), dtype=float, device=self.device)
+        if faces == 0:
+            return DeviceNets(nets, counts, cond)
+        flat = wp.array(ptr=nets.ptr, dtype=float, shape=(faces, k, 3 * c), device=self.device)
+        flags = wp.zeros((k, count), dtype=wp.int32, device=self.device)
+        members = wp.empty((k, count), dtype=wp.int32, device=self.device)
+        member_count = wp.empty(k, dtype=wp.int32, device=self.device)
+        run = fit.CANDIDATE_RUN
+        wp.launch(
+            fit.mark_candidates,
+            dim=(-(-faces // run), count),
+            inputs=[uv, weights, windows, run],
+            outputs=[flags],
+            device=self.device,
+        )
+        wp.launch(
+            fit.list_candidates,
+            dim=k,
+            inputs=[flags],
+            outputs=[members, member_count],
+            device=self.device,
+        )
+        tile = -(-count // 32) * 32
+        per_block = max(
+            1, min(fit.ASSEMBLE_THREADS // k, fit.ASSEMBLE_SHARED // (tile * fit.LANDMARK_BYTES))
+        )
+        assemble = fit.assemble_kernel(p, q, per_block, tile)
+        solve = fit.solve_kernels(p, q)
+        item_bytes = 8 * (moments_count + 3 * c) + 4
+        chunk = max(per_block, FIT_SCRATCH_BYTES // (k * item_bytes) // per_block * per_block)
+
+        def run_range(lo: int, hi: int) -> None:
+            size = min(chunk, hi - lo)
+            moments = wp.empty((moments_count, size * k), dtype=wp.float64, device=self.device)
+            rhs = wp.empty((3 * c, size * k), dtype=wp.float64, device=self.device)
+            totals = wp.empty(size, dtype=wp.float64, device=self.device)
+            fallback = wp.empty((size, k), dtype=wp.int32, device=self.device)
+            for a in range(lo, hi, size):
+                b = min(hi, a + size)
+                wp.launch_tiled(
+                    assemble,
+                    dim=[-(-(b - a) // per_block)],
+                    inputs=[uv[a:b], points[a:b], weights[a:b], windows, members, member_count],
+                    outputs=[moments, rhs, totals, counts[a:b]],
+                    block_dim=per_block * k,
+                    device=self.device,
+                )
+                common = [moments, rhs, totals, windows, gram, COND_ITERATIONS]
+                wp.launch(
+                    solve.solve_patches,
+                    dim=(b - a) * k,
+                    inputs=common,
+                    outputs=[flat[a:b], cond[a:b], fallback],
+                    device=self.device,
+                )
+                wp.launch(
+                    solve.solve_fallback,
+                    dim=(b - a) * k,
+                    inputs=[*common, fallback],
+                    outputs=[flat[a:b], cond[a:b]],
+                    device=self.device,
+                )
+
+        if self.device.is_cpu:  # compile before the threads
+            for kernel in (assemble, solve.solve_patches):
+                wp.load_module(kernel.module, device=self.device)
+        self._split(solve.solve_patches, faces, run_range)
         return DeviceNets(nets, counts, cond)
 
     def shared_operator(
