@@ -2,7 +2,8 @@
 
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
-- fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation;
+- fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; for bbox on
+  Warp also the previous kernel (v3, ``fitting = "thread"``) beside the staged one (v5);
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
   beside its share of the write floor (bytes written / the copy rate of the same run), and the
   previous kernels (v3, ``evaluation = "grid"``) beside the current ones, same run;
@@ -176,6 +177,13 @@ def bench_fit(
                     backend.fit_shared_arrays(shared, points_dev, config)  # noqa: B023
 
             row["device_faces_per_s"] = faces / median_time(run, backend, repeats)
+            if param == "bbox" and hasattr(backend, "fitting"):
+                # the previous per-face kernel (v3: fit_patches), same run, same buffers
+                backend.fitting = "thread"
+                try:
+                    row["device_faces_per_s_v3"] = faces / median_time(run, backend, repeats)
+                finally:
+                    backend.fitting = "staged"
         results[param] = row
     return results
 
@@ -351,7 +359,8 @@ def print_table(report: dict, sizes) -> None:
         for param, row in entry["fit"].items():
             print(
                 f"{'':<16}{'fit ' + param:<22}{rate(row['host_faces_per_s']):>14}"
-                f"{rate(row.get('device_faces_per_s')):>16}"
+                f"{rate(row.get('device_faces_per_s')):>16}{'':>23}"
+                f"{rate(row.get('device_faces_per_s_v3')):>12}"
             )
         for key, row in entry["evaluate"].items():
             floor = row.get("device_floor_share", row.get("host_floor_share"))

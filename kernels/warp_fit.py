@@ -16,6 +16,10 @@ wp.set_module_options({"enable_backward": False})
 
 #: condition numbers below this are estimated in float32 (relative error ~1e-7 x cond)
 FLOAT32_CONDITION = 1e4
+#: Lanczos steps of the staged fit's condition estimate: of A (its largest eigenvalue) and of
+#: A^-1 (its smallest); on the test systems >= 0.8 of numpy's cond (power + inverse iteration
+#: at 6 + 10 steps: >= 0.7)
+LANCZOS_TOP, LANCZOS_LOW = 4, 6
 
 
 def _solver(p: int, q: int, module: str) -> SimpleNamespace:
@@ -137,6 +141,81 @@ def _solver(p: int, q: int, module: str) -> SimpleNamespace:
             low = wp.normalize(solve32(tri, inverse, low))
         return wp.dot(top, multiply32(tri, top)) * wp.dot(low, solve32(tri, inverse, low))
 
+    def largest_ritz(apply, steps: int):
+        """The largest Ritz value of ``steps`` Lanczos steps of ``apply`` (product32 or
+        solve32) from a start vector, float32: the largest eigenvalue of the tridiagonal
+        (alpha, beta) by bisection on Sturm counts, its lower end returned (a lower bound of
+        the operator's largest eigenvalue). A step whose new direction is under 1e-5 of its
+        alpha ends the recurrence (an invariant subspace: nets smaller than ``steps``)."""
+        Tri = wp.types.vector(length=steps, dtype=float)
+
+        @wp.func(module=module, inline=True)
+        def ritz(tri: Packed32, inverse: Coeffs32, start: Coeffs32) -> float:
+            alpha = Tri()
+            beta = Tri()
+            v = wp.normalize(start)
+            prev = Coeffs32()
+            b = float(0.0)  # noqa: UP018 (a dynamic variable)
+            live = float(1.0)  # noqa: UP018 (a dynamic variable)
+            for j in range(steps):
+                w = apply(tri, inverse, v)
+                a = wp.dot(w, v)
+                w = w - a * v - b * prev
+                alpha[j] = a * live
+                b = wp.length(w)
+                if not (b > 1e-5 * wp.abs(a)):
+                    live = 0.0
+                b = b * live
+                beta[j] = b
+                if live > 0.0:
+                    prev = v
+                    v = w / b
+            lo = alpha[0]
+            hi = alpha[0] + beta[0]
+            for j in range(1, steps):
+                lo = wp.max(lo, alpha[j])
+                hi = wp.max(hi, alpha[j] + beta[j - 1] + beta[j])
+            for _ in range(24):  # the interval halves: 24 steps reach float32's resolution
+                mid = 0.5 * (lo + hi)
+                d = alpha[0] - mid
+                below = int(0)  # noqa: UP018 (a dynamic variable)
+                if d < 0.0:
+                    below += 1
+                for j in range(1, steps):
+                    if d == 0.0:
+                        d = -1e-30
+                    d = alpha[j] - mid - beta[j - 1] * beta[j - 1] / d
+                    if d < 0.0:
+                        below += 1
+                if below == steps:  # every eigenvalue of T under mid
+                    hi = mid
+                else:
+                    lo = mid
+            return lo
+
+        return ritz
+
+    @wp.func(module=module, inline=True)
+    def product32(tri: Packed32, inverse: Coeffs32, x: Coeffs32) -> Coeffs32:
+        """``multiply32`` with ``solve32``'s arguments."""
+        return multiply32(tri, x)
+
+    top_ritz = largest_ritz(product32, LANCZOS_TOP)
+    low_ritz = largest_ritz(solve32, LANCZOS_LOW)
+
+    @wp.func(module=module, inline=True)
+    def lanczos32(tri: Packed32, inverse: Coeffs32) -> float:
+        """lambda_max / lambda_min of L L^T from LANCZOS_TOP Lanczos steps of L L^T and
+        LANCZOS_LOW of its inverse, float32, from ``condition``'s smooth and oscillating
+        starts: a lower bound of the condition number, at 8-10 products instead of 18."""
+        top = Coeffs32()
+        low = Coeffs32()
+        for i in range(P):
+            for j in range(Q):
+                top[i * Q + j] = 1.5 if (i + j) % 2 == 0 else 0.5
+                low[i * Q + j] = 1.5 if (i + j) % 2 == 0 else -0.5
+        return top_ritz(tri, inverse, top) * low_ritz(tri, inverse, low)
+
     return SimpleNamespace(
         multiply=multiply,
         solve=solve,
@@ -144,6 +223,7 @@ def _solver(p: int, q: int, module: str) -> SimpleNamespace:
         multiply32=multiply32,
         solve32=solve32,
         condition32=condition32,
+        lanczos32=lanczos32,
     )
 
 
@@ -434,6 +514,23 @@ def list_candidates(
     out_count[k] = n
 
 
+@wp.kernel(module="bezier_batch_warp_fit_candidates")
+def order_patches(count: wp.array(dtype=wp.int32), out_order: wp.array(dtype=wp.int32)):
+    """The patches by descending candidate count (one thread; stable): ``assemble_patches``
+    gives a warp's lanes patches of similar loop lengths."""
+    patches = count.shape[0]
+    for slot in range(patches):
+        out_order[slot] = slot
+    for slot in range(1, patches):
+        k = out_order[slot]
+        at = slot
+        for _ in range(slot):
+            if count[out_order[at - 1]] < count[k]:
+                out_order[at] = out_order[at - 1]
+                at -= 1
+        out_order[at] = k
+
+
 @functools.cache
 def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
     """``assemble_patches`` for degree (p, q), blocks of ``faces_per_block`` faces of at most
@@ -465,6 +562,7 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
         windows: wp.array(dtype=wp.vec4d),
         members: wp.array2d(dtype=wp.int32),
         member_count: wp.array(dtype=wp.int32),
+        order: wp.array(dtype=wp.int32),
         out_moments: wp.array2d(dtype=wp.float64),
         out_rhs: wp.array2d(dtype=wp.float64),
         out_total: wp.array(dtype=wp.float64),
@@ -473,8 +571,10 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
         """Float64 moments and right-hand sides of every (face, patch) of a block of FB faces.
 
         The block loads its faces' uv, weights and points (FB, LT) once into shared memory
-        (``wp.tile_load``); then item (face fi, patch k) = fi K + k of the block, one a thread
-        on GPUs (block_dim = FB K) and all of them in turn on the CPU (block_dim 1), runs over
+        (``wp.tile_load``); then item (face fi, patch k = order[slot]) = slot FB + fi of the
+        block (a warp's lanes: a few patches of similar candidate counts, ``order_patches``),
+        one a thread on GPUs (block_dim = FB K) and all of them in turn on the CPU (block_dim
+        1), runs over
         patch k's candidates (``list_candidates``) twice: the moments w B^2p_a(s) B^2q_b(t)
         (NS NT of them), then the right-hand sides w b^p_i(s) b^q_j(t) X (C x 3), so that only
         one set of accumulators is live. Writes, for n = f K + k, out_moments (NS NT, F K),
@@ -491,8 +591,9 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
         one = wp.float64(1.0)
         zero = wp.float64(0.0)
         for item in range(lane, FB * patches, wp.block_dim()):
-            fi = item // patches
-            k = item - fi * patches
+            slot = item // FB
+            fi = item - slot * FB
+            k = order[slot]
             f = f0 + fi
             if f < faces:
                 n_out = f * patches + k
@@ -579,9 +680,10 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
 
 @functools.cache
 def solve_kernels(p: int, q: int) -> SimpleNamespace:
-    """``solve_patches`` (float32 packed Cholesky, one refinement step with a float64
-    residual) and ``solve_fallback`` (float64, for the patches the first one flags) for degree
-    (p, q), from the moments of ``assemble_patches``; one module per degree."""
+    """``solve_patches`` (float32 packed Cholesky and condition estimate), ``refine_patches``
+    (the solves, one refinement step with a float64 residual) and ``solve_fallback`` (float64,
+    for the patches the first one flags) for degree (p, q), from the moments of
+    ``assemble_patches``; one module per degree."""
     P, Q = p + 1, q + 1
     C = P * Q
     NT = 2 * q + 1
@@ -591,20 +693,26 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
     Coeffs32 = wp.types.vector(length=C, dtype=float)
     Packed32 = wp.types.vector(length=C * (C + 1) // 2, dtype=float)
     LAST = C - 1
+    TRIANGLE = C * (C + 1) // 2
     module = f"bezier_batch_warp_fit_solve_p{p}_q{q}"
     UNROLLED = 17
     wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
     solver = _solver(p, q, module)
-    condition, condition32, solve32 = solver.condition, solver.condition32, solver.solve32
-    GRAM_FACTOR = System(
+    condition, lanczos32 = solver.condition, solver.lanczos32
+    # A's moment factor c_ik c_jl per axis, FACTOR_U[i P + k] FACTOR_V[j Q + l]: two small
+    # constant vectors fold into the unrolled code; one (C, C) matrix stayed a 2 KB local array
+    FACTOR_U = wp.types.vector(length=P * P, dtype=wp.float64)(
         *[
-            math.comb(p, r // Q)
-            * math.comb(p, c // Q)
-            * math.comb(q, r % Q)
-            * math.comb(q, c % Q)
-            / (math.comb(2 * p, r // Q + c // Q) * math.comb(2 * q, r % Q + c % Q))
-            for r in range(C)
-            for c in range(C)
+            math.comb(p, i) * math.comb(p, k) / math.comb(2 * p, i + k)
+            for i in range(P)
+            for k in range(P)
+        ]
+    )
+    FACTOR_V = wp.types.vector(length=Q * Q, dtype=wp.float64)(
+        *[
+            math.comb(q, j) * math.comb(q, m) / math.comb(2 * q, j + m)
+            for j in range(Q)
+            for m in range(Q)
         ]
     )
 
@@ -629,16 +737,16 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
         windows: wp.array(dtype=wp.vec4d),
         gram: wp.array(dtype=wp.vec3d),
         iterations: int,
-        out_nets: wp.array3d(dtype=float),
+        out_factor: wp.array2d(dtype=float),
         out_cond: wp.array2d(dtype=float),
         out_fallback: wp.array2d(dtype=wp.int32),
     ):
         """Nets of item n = f K + k from its moments: A (float64 sums, ``fit_patches``'s
         formula) rounded to a float32 packed triangle, its Cholesky factor in float32, the
-        condition estimate ``condition32``; where that is < FLOAT32_CONDITION, each coordinate
-        x = A32^-1 b, then x += A32^-1 (b - A x) with the residual in float64 from the float64
-        moments. Otherwise (or a pivot <= 0) flags out_fallback[f, k] = 1 for
-        ``solve_fallback``. out_nets (F, K, 3 C) float, entry 3 c + d."""
+        condition estimate ``lanczos32``; where that is < FLOAT32_CONDITION, writes the factor
+        to out_factor (TRIANGLE + C, N): the packed triangle, then 1 / its diagonal, for
+        ``refine_patches``. Otherwise (or a pivot <= 0) flags out_fallback[f, k] = 1 for
+        ``solve_fallback``."""
         n = wp.tid()
         patches = windows.shape[0]
         f = n // patches
@@ -655,7 +763,9 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
                             col = kk * Q + ll
                             if col <= row:
                                 tri[row * (row + 1) // 2 + col] = float(
-                                    GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll, n]
+                                    FACTOR_U[i * P + kk]
+                                    * FACTOR_V[j * Q + ll]
+                                    * moments[(i + kk) * NT + j + ll, n]
                                     + n_ref * gram[row * C + col][2]
                                 )
         else:
@@ -685,41 +795,90 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
                     for kk in range(j):
                         acc -= tri[ii + kk] * tri[jj + kk]
                     tri[ii + j] = acc * inverse[j]
-        cond = condition32(tri, inverse, iterations)
+        cond = lanczos32(tri, inverse)
         if bad != 0 or not (cond < wp.static(FLOAT32_CONDITION)):
             out_fallback[f, k] = 1
             return
         out_fallback[f, k] = 0
         out_cond[f, k] = cond
-        for d in range(3):
-            b = Coeffs32()
-            for c in range(C):
-                b[c] = float(rhs[c * 3 + d, n])
-            x = solve32(tri, inverse, b)
-            residual = Coeffs32()
-            if wp.static(C <= UNROLLED):
-                for i in range(P):
-                    for j in range(Q):
-                        row = i * Q + j
-                        res = wp.float64(rhs[row * 3 + d, n])
-                        for kk in range(P):
-                            for ll in range(Q):
-                                col = kk * Q + ll
-                                a = (
-                                    GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll, n]
-                                    + n_ref * gram[row * C + col][2]
-                                )
-                                res -= a * wp.float64(x[col])
-                        residual[row] = float(res)
-            else:
-                for row in range(C):
+        for e in range(TRIANGLE):
+            out_factor[e, n] = tri[e]
+        for c in range(C):
+            out_factor[TRIANGLE + c, n] = inverse[c]
+
+    @wp.func(module=module, inline=True)
+    def solve_stored(factor: wp.array2d(dtype=float), n: int, b: Coeffs32) -> Coeffs32:
+        """``solve32`` on item n's factor in ``factor`` (TRIANGLE + C, N), read as it goes."""
+        y = Coeffs32()
+        for i in range(C):
+            acc = b[i]
+            for k in range(i):
+                acc -= factor[i * (i + 1) // 2 + k, n] * y[k]
+            y[i] = acc * factor[TRIANGLE + i, n]
+        x = Coeffs32()
+        for i in range(LAST, -1, -1):
+            acc = y[i]
+            for k in range(i, C):
+                if k > i:
+                    acc -= factor[k * (k + 1) // 2 + i, n] * x[k]
+            x[i] = acc * factor[TRIANGLE + i, n]
+        return x
+
+    @wp.kernel(name="refine_patches", module=module)
+    def refine_patches(
+        moments: wp.array2d(dtype=wp.float64),
+        rhs: wp.array2d(dtype=wp.float64),
+        totals: wp.array(dtype=wp.float64),
+        windows: wp.array(dtype=wp.vec4d),
+        gram: wp.array(dtype=wp.vec3d),
+        factor: wp.array2d(dtype=float),
+        fallback: wp.array2d(dtype=wp.int32),
+        out_nets: wp.array3d(dtype=float),
+    ):
+        """Coordinate d of item n (thread d N + n) of the items ``solve_patches`` factored:
+        x = A32^-1 b, then x += A32^-1 (b - A x) with the residual in float64 from the float64
+        moments; the factor is read from ``factor`` as the substitutions go."""
+        tid = wp.tid()
+        items = factor.shape[1]
+        d = tid // items
+        n = tid - d * items
+        patches = windows.shape[0]
+        f = n // patches
+        k = n - f * patches
+        if fallback[f, k] != 0:
+            return
+        win = windows[k]
+        n_ref = totals[f] * (win[1] - win[0]) * (win[3] - win[2])
+        b = Coeffs32()
+        for c in range(C):
+            b[c] = float(rhs[c * 3 + d, n])
+        x = solve_stored(factor, n, b)
+        residual = Coeffs32()
+        if wp.static(C <= UNROLLED):
+            for i in range(P):
+                for j in range(Q):
+                    row = i * Q + j
                     res = wp.float64(rhs[row * 3 + d, n])
-                    for col in range(C):
-                        res -= entry(moments, gram, n, n_ref, row, col) * wp.float64(x[col])
+                    for kk in range(P):
+                        for ll in range(Q):
+                            col = kk * Q + ll
+                            a = (
+                                FACTOR_U[i * P + kk]
+                                * FACTOR_V[j * Q + ll]
+                                * moments[(i + kk) * NT + j + ll, n]
+                                + n_ref * gram[row * C + col][2]
+                            )
+                            res -= a * wp.float64(x[col])
                     residual[row] = float(res)
-            x = x + solve32(tri, inverse, residual)
-            for c in range(C):
-                out_nets[f, k, c * 3 + d] = x[c]
+        else:
+            for row in range(C):
+                res = wp.float64(rhs[row * 3 + d, n])
+                for col in range(C):
+                    res -= entry(moments, gram, n, n_ref, row, col) * wp.float64(x[col])
+                residual[row] = float(res)
+        x = x + solve_stored(factor, n, residual)
+        for c in range(C):
+            out_nets[f, k, c * 3 + d] = x[c]
 
     @wp.kernel(name="solve_fallback", module=module)
     def solve_fallback(
@@ -754,7 +913,9 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
                             row = i * Q + j
                             col = kk * Q + ll
                             system[row, col] = (
-                                GRAM_FACTOR[row, col] * moments[(i + kk) * NT + j + ll, n]
+                                FACTOR_U[i * P + kk]
+                                * FACTOR_V[j * Q + ll]
+                                * moments[(i + kk) * NT + j + ll, n]
                                 + n_ref * gram[row * C + col][2]
                             )
         else:
@@ -796,4 +957,9 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
                 out_nets[f, k, i * 3 + d] = float(xyz[d])
         out_cond[f, k] = float(condition(system, inverse, iterations))
 
-    return SimpleNamespace(solve_patches=solve_patches, solve_fallback=solve_fallback)
+    return SimpleNamespace(
+        solve_patches=solve_patches,
+        refine_patches=refine_patches,
+        solve_fallback=solve_fallback,
+        factor_size=TRIANGLE + C,
+    )

@@ -251,3 +251,80 @@ def test_cpu_depth_and_mask_match_the_reference(
                 cpu.evaluate_async(nets, grid, channels, out)()
                 want = ref.evaluate(nets, grid, channels)
                 assert_maps_close(out, want, nets, grid, channels, EVAL_TOL)
+
+
+# (degree, patches, faces): the staged per-face fit's edges: one face, batches that are no
+# multiple of a block's faces (4 for 16 patches), layouts 1 x 1 and 8 x 8, degrees 1 to 5
+# and mixed (2, 4)
+FIT_CASES = [
+    ((3, 3), (4, 4), 1),
+    ((3, 3), (4, 4), 7),
+    ((1, 1), (1, 1), 5),
+    ((2, 2), (8, 8), 3),
+    ((4, 4), (2, 3), 2),
+    ((5, 5), (2, 2), 3),
+    ((2, 4), (4, 4), 6),
+]
+
+
+def staged_and_thread(backend, monkeypatch, faces, config, weights=None):
+    """bb.fit of ``faces`` with the staged kernels (v5) and with fit_patches (v3)."""
+    monkeypatch.setattr(backend, "fitting", "staged")
+    staged = bb.fit(faces, config, backend=backend, weights=weights)
+    monkeypatch.setattr(backend, "fitting", "thread")
+    thread = bb.fit(faces, config, backend=backend, weights=weights)
+    monkeypatch.setattr(backend, "fitting", "staged")
+    return staged, thread
+
+
+def assert_nets_close(got, want, tol):
+    """Nets within ``tol`` of each face's coordinate range; counts equal; cond estimates in
+    the parity tests' bounds."""
+    np.testing.assert_array_equal(got.counts, want.counts)
+    span = np.ptp(want.nets.reshape(want.faces, -1, 3), axis=1)[:, None, None, None]
+    error = (np.abs(got.nets - want.nets) / span).max()
+    assert error <= tol, f"nets differ by {error:.2e} of the range"
+    assert np.all(got.cond <= want.cond * (1 + 1e-3))
+    assert np.all(got.cond >= 0.5 * want.cond)
+
+
+@pytest.mark.parametrize("case", FIT_CASES, ids=lambda c: f"p{c[0]}-k{c[1]}-f{c[2]}")
+def test_staged_fit_matches_the_reference(dense, monkeypatch, case, real_face):
+    degree, patches, count = case
+    faces = np.concatenate([synthetic_faces(count - 1, seed=count), real_face[None]])
+    config = bb.FitConfig(degree=degree, patches=patches)
+    want = bb.fit(faces, config, backend="numpy")
+    staged, thread = staged_and_thread(dense, monkeypatch, faces, config)
+    assert_nets_close(staged.nets, want.nets, EVAL_TOL)
+    assert_nets_close(thread.nets, want.nets, EVAL_TOL)
+
+
+def test_staged_fit_takes_the_float64_fallback_in_paper_mode(dense, monkeypatch, real_face):
+    """Paper mode: patches whose condition is far above FLOAT32_CONDITION (so their estimate,
+    >= half of it, is too) are solved by solve_fallback in float64, within 1e-4 of range."""
+    faces = np.concatenate([synthetic_faces(4, seed=11), real_face[None]])
+    config = bb.FitConfig.paper()
+    want = bb.fit(faces, config, backend="numpy")
+    assert (want.nets.cond >= 2 * dense.kernels_fit.FLOAT32_CONDITION).mean() > 0.25
+    assert (want.nets.cond < 0.5 * dense.kernels_fit.FLOAT32_CONDITION).any()  # both paths
+    staged, _ = staged_and_thread(dense, monkeypatch, faces, config)
+    assert_nets_close(staged.nets, want.nets, 1e-4)
+
+
+def test_staged_fit_of_empty_and_sparse_patches(dense, monkeypatch, real_face):
+    """A patch with no candidate on any face (every landmark of its window weighted 0) and
+    patches with one to three landmarks: the regularised nets of the reference, as fit_patches
+    gives them."""
+    faces = np.concatenate([synthetic_faces(5, seed=5), real_face[None]])
+    config = bb.FitConfig(patches=(4, 4))
+    uv = bb.fit(faces, config, backend="numpy").uv
+    weights = np.ones(uv.shape[:2])
+    weights[(uv[..., 0] < 0.45) & (uv[..., 1] < 0.45)] = 0.0  # patch 0's window and more
+    few = np.flatnonzero((uv[-1, :, 0] > 0.68) & (uv[-1, :, 1] > 0.68))
+    weights[:, few[3:]] = 0.0  # the top-right corner keeps at most 3 landmarks
+    weights[:-1, few[:3]] = 0.0  # on the last face only
+    want = bb.fit(faces, config, backend="numpy", weights=weights)
+    assert want.nets.counts[:, 0].max() == 0 and 0 < want.nets.counts[-1, -1] <= 3
+    staged, thread = staged_and_thread(dense, monkeypatch, faces, config, weights)
+    assert_nets_close(staged.nets, want.nets, EVAL_TOL)
+    np.testing.assert_allclose(staged.nets.nets, thread.nets.nets, rtol=0, atol=1e-5)

@@ -462,8 +462,9 @@ class WarpBackend:
     def _fit_staged(self, uv, points, config: FitConfig, weights) -> DeviceNets:
         """v5: candidates per patch for the batch (``mark_candidates``, ``list_candidates``),
         then per chunk of faces ``assemble_patches`` (float64 moments and right-hand sides,
-        each block's faces staged in shared memory), ``solve_patches`` (float32 Cholesky plus
-        one float64-residual refinement) and ``solve_fallback`` (float64, the patches whose
+        each block's faces staged in shared memory), ``solve_patches`` (float32 Cholesky and
+        condition estimate), ``refine_patches`` (a thread per coordinate: the solve plus one
+        float64-residual refinement) and ``solve_fallback`` (float64, the patches whose
         condition estimate is >= 1e4)."""
         wp = self.wp
         fit = self.kernels_fit
@@ -496,13 +497,21 @@ class WarpBackend:
             outputs=[members, member_count],
             device=self.device,
         )
+        order = wp.empty(k, dtype=wp.int32, device=self.device)
+        wp.launch(
+            fit.order_patches,
+            dim=1,
+            inputs=[member_count],
+            outputs=[order],
+            device=self.device,
+        )
         tile = -(-count // 32) * 32
         per_block = max(
             1, min(fit.ASSEMBLE_THREADS // k, fit.ASSEMBLE_SHARED // (tile * fit.LANDMARK_BYTES))
         )
         assemble = fit.assemble_kernel(p, q, per_block, tile)
         solve = fit.solve_kernels(p, q)
-        item_bytes = 8 * (moments_count + 3 * c) + 4
+        item_bytes = 8 * (moments_count + 3 * c) + 4 * (c * (c + 3) // 2 + 1)
         chunk = max(per_block, FIT_SCRATCH_BYTES // (k * item_bytes) // per_block * per_block)
 
         def run_range(lo: int, hi: int) -> None:
@@ -511,28 +520,44 @@ class WarpBackend:
             rhs = wp.empty((3 * c, size * k), dtype=wp.float64, device=self.device)
             totals = wp.empty(size, dtype=wp.float64, device=self.device)
             fallback = wp.empty((size, k), dtype=wp.int32, device=self.device)
+            factor = wp.empty((solve.factor_size, size * k), dtype=float, device=self.device)
             for a in range(lo, hi, size):
                 b = min(hi, a + size)
                 wp.launch_tiled(
                     assemble,
                     dim=[-(-(b - a) // per_block)],
-                    inputs=[uv[a:b], points[a:b], weights[a:b], windows, members, member_count],
+                    inputs=[
+                        uv[a:b],
+                        points[a:b],
+                        weights[a:b],
+                        windows,
+                        members,
+                        member_count,
+                        order,
+                    ],
                     outputs=[moments, rhs, totals, counts[a:b]],
                     block_dim=per_block * k,
                     device=self.device,
                 )
-                common = [moments, rhs, totals, windows, gram, COND_ITERATIONS]
+                common = [moments, rhs, totals, windows, gram]
                 wp.launch(
                     solve.solve_patches,
                     dim=(b - a) * k,
-                    inputs=common,
-                    outputs=[flat[a:b], cond[a:b], fallback],
+                    inputs=[*common, COND_ITERATIONS],
+                    outputs=[factor, cond[a:b], fallback],
+                    device=self.device,
+                )
+                wp.launch(
+                    solve.refine_patches,
+                    dim=3 * (b - a) * k,
+                    inputs=[*common, factor[:, : (b - a) * k], fallback],
+                    outputs=[flat[a:b]],
                     device=self.device,
                 )
                 wp.launch(
                     solve.solve_fallback,
                     dim=(b - a) * k,
-                    inputs=[*common, fallback],
+                    inputs=[*common, COND_ITERATIONS, fallback],
                     outputs=[flat[a:b], cond[a:b]],
                     device=self.device,
                 )
