@@ -1,9 +1,15 @@
 """Warp kernels that fit the patches' control nets (reference.fit).
 
-``fit_patches`` (per-face parameterisation) and ``fit_shared`` (one parameterisation for all
-faces: a precomputed float64 operator applied to each face) are specialised per degree (p, q):
-their loops unroll and their accumulators stay in registers. Shapes: F faces, L landmarks,
-K patches, C = (p + 1) * (q + 1) coefficients, c = i * (q + 1) + j.
+``fit_patches`` (per-face parameterisation, v3: one thread per (patch, face) over all
+landmarks) and ``fit_shared`` (one parameterisation for all faces: a precomputed float64
+operator applied to each face) are specialised per degree (p, q): their loops unroll and their
+accumulators stay in registers. The staged per-face fit (v5, the default) runs
+``mark_candidates`` / ``list_candidates`` / ``order_patches`` (each patch's candidate landmarks
+for the batch), ``assemble_patches`` (float64 moments from shared-memory tiles of a block's
+faces), ``solve_patches`` (float32 Cholesky, Lanczos condition estimate), ``refine_patches``
+(solve plus one float64-residual refinement) and ``solve_fallback`` (float64, condition
+estimates >= FLOAT32_CONDITION). Shapes: F faces, L landmarks, K patches, C = (p + 1) * (q + 1)
+coefficients, c = i * (q + 1) + j.
 """
 
 import functools
@@ -854,28 +860,27 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
             b[c] = float(rhs[c * 3 + d, n])
         x = solve_stored(factor, n, b)
         residual = Coeffs32()
-        if wp.static(C <= UNROLLED):
-            for i in range(P):
-                for j in range(Q):
-                    row = i * Q + j
-                    res = wp.float64(rhs[row * 3 + d, n])
-                    for kk in range(P):
-                        for ll in range(Q):
-                            col = kk * Q + ll
-                            a = (
-                                FACTOR_U[i * P + kk]
-                                * FACTOR_V[j * Q + ll]
-                                * moments[(i + kk) * NT + j + ll, n]
-                                + n_ref * gram[row * C + col][2]
-                            )
-                            res -= a * wp.float64(x[col])
-                    residual[row] = float(res)
-        else:
-            for row in range(C):
-                res = wp.float64(rhs[row * 3 + d, n])
+        # rows in a rolled loop (a runtime bound): unrolled, the compiler hoisted the 256
+        # entries' loads and spilled (255 registers, 3 KB of stack on sm_90; rolled: 320 B)
+        rows = factor.shape[0] * 0 + C
+        for row in range(rows):
+            i = row // Q
+            j = row - i * Q
+            res = wp.float64(rhs[row * 3 + d, n])
+            if wp.static(C <= UNROLLED):
+                for kk in range(P):
+                    for ll in range(Q):
+                        a = (
+                            FACTOR_U[i * P + kk]
+                            * FACTOR_V[j * Q + ll]
+                            * moments[(i + kk) * NT + j + ll, n]
+                            + n_ref * gram[row * C + kk * Q + ll][2]
+                        )
+                        res -= a * wp.float64(x[kk * Q + ll])
+            else:
                 for col in range(C):
                     res -= entry(moments, gram, n, n_ref, row, col) * wp.float64(x[col])
-                residual[row] = float(res)
+            residual[row] = float(res)
         x = x + solve_stored(factor, n, residual)
         for c in range(C):
             out_nets[f, k, c * 3 + d] = x[c]

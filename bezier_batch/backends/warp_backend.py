@@ -13,11 +13,13 @@ vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import hashlib
 import math
 import os
+import threading
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -39,6 +41,11 @@ ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one eval
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
 FIT_SCRATCH_BYTES = 1 << 29  # float64 moments in flight between assemble_patches and the solves
 FIT_MAX_LANDMARKS = 2048  # per-face fits of more landmarks a face take fit_patches (v3)
+# Warp's CPU tiles keep their "shared memory" behind one static pointer (tile.h: not
+# thread_local on x86), so CPU launches of tile kernels from two threads at once corrupt each
+# other (seen: segfaults with the face split); they take turns under this lock
+_CPU_TILES = threading.Lock()
+CPU_FIT_CHUNK = 128  # faces per assemble_patches launch on the CPU
 GPU_ROWS = 4  # rows per GPU evaluate thread (one column each: a warp's stores stay coalesced)
 # multiply-adds of one CPU depth matmul: OpenBLAS runs calls this small on the calling thread;
 # larger ones went multi-threaded and, called from two threads at once, 2-4x slower
@@ -513,6 +520,8 @@ class WarpBackend:
         solve = fit.solve_kernels(p, q)
         item_bytes = 8 * (moments_count + 3 * c) + 4 * (c * (c + 3) // 2 + 1)
         chunk = max(per_block, FIT_SCRATCH_BYTES // (k * item_bytes) // per_block * per_block)
+        if self.device.is_cpu:  # short turns under _CPU_TILES: one core solves, one assembles
+            chunk = min(chunk, CPU_FIT_CHUNK // per_block * per_block)
 
         def run_range(lo: int, hi: int) -> None:
             size = min(chunk, hi - lo)
@@ -523,22 +532,23 @@ class WarpBackend:
             factor = wp.empty((solve.factor_size, size * k), dtype=float, device=self.device)
             for a in range(lo, hi, size):
                 b = min(hi, a + size)
-                wp.launch_tiled(
-                    assemble,
-                    dim=[-(-(b - a) // per_block)],
-                    inputs=[
-                        uv[a:b],
-                        points[a:b],
-                        weights[a:b],
-                        windows,
-                        members,
-                        member_count,
-                        order,
-                    ],
-                    outputs=[moments, rhs, totals, counts[a:b]],
-                    block_dim=per_block * k,
-                    device=self.device,
-                )
+                with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
+                    wp.launch_tiled(
+                        assemble,
+                        dim=[-(-(b - a) // per_block)],
+                        inputs=[
+                            uv[a:b],
+                            points[a:b],
+                            weights[a:b],
+                            windows,
+                            members,
+                            member_count,
+                            order,
+                        ],
+                        outputs=[moments, rhs, totals, counts[a:b]],
+                        block_dim=per_block * k,
+                        device=self.device,
+                    )
                 common = [moments, rhs, totals, windows, gram]
                 wp.launch(
                     solve.solve_patches,
