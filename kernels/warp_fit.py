@@ -569,6 +569,7 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
         members: wp.array2d(dtype=wp.int32),
         member_count: wp.array(dtype=wp.int32),
         order: wp.array(dtype=wp.int32),
+        out_inside: wp.array2d(dtype=wp.int32),
         out_moments: wp.array2d(dtype=wp.float64),
         out_rhs: wp.array2d(dtype=wp.float64),
         out_total: wp.array(dtype=wp.float64),
@@ -580,12 +581,13 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
         (``wp.tile_load``); then item (face fi, patch k = order[slot]) = slot FB + fi of the
         block (a warp's lanes: a few patches of similar candidate counts, ``order_patches``),
         one a thread on GPUs (block_dim = FB K) and all of them in turn on the CPU (block_dim
-        1), runs over
-        patch k's candidates (``list_candidates``) twice: the moments w B^2p_a(s) B^2q_b(t)
-        (NS NT of them), then the right-hand sides w b^p_i(s) b^q_j(t) X (C x 3), so that only
-        one set of accumulators is live. Writes, for n = f K + k, out_moments (NS NT, F K),
-        out_rhs (3 C, F K) with row 3 c + d, out_total (F,) the face's weight sum, out_counts
-        (F, K) the landmarks of positive weight in the window.
+        1), tests patch k's candidates (``list_candidates``) on its face and keeps those in the
+        window in out_inside (F K, L), then runs over them twice: the moments
+        w B^2p_a(s) B^2q_b(t) (NS NT of them), then the right-hand sides w b^p_i(s) b^q_j(t) X
+        (C x 3), so that only one set of accumulators is live and a warp's lanes loop over
+        their face's own points, not the batch's union. Writes, for n = f K + k, out_moments
+        (NS NT, F K), out_rhs (3 C, F K) with row 3 c + d, out_total (F,) the face's weight
+        sum, out_counts (F, K) the landmarks of positive weight in the window.
         """
         block, lane = wp.tid()
         faces = uv.shape[0]
@@ -612,8 +614,8 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
                     for m in range(uv.shape[1]):
                         total += wp.float64(tile_w[fi, m])
                     out_total[f] = total
-                # pass 1: moments and the count
-                moments = Moments()
+                # pass 0: this face's candidates inside the window, to out_inside[n_out]
+                inside = int(0)  # noqa: UP018 (a dynamic variable)
                 count = int(0)  # noqa: UP018 (a dynamic variable)
                 for n in range(candidates):
                     m = members[k, n]
@@ -624,59 +626,68 @@ def assemble_kernel(p: int, q: int, faces_per_block: int, landmarks: int):
                     if s >= zero and s <= one and t >= zero and t <= one and w != zero:
                         if w > zero:
                             count += 1
-                        ps = PowS()
-                        qs = PowS()
-                        pt = PowT()
-                        qt = PowT()
-                        ps[0] = one
-                        qs[0] = one
-                        pt[0] = one
-                        qt[0] = one
-                        for a in range(1, NS):
-                            ps[a] = ps[a - 1] * s
-                            qs[a] = qs[a - 1] * (one - s)
-                        for b in range(1, NT):
-                            pt[b] = pt[b - 1] * t
-                            qt[b] = qt[b - 1] * (one - t)
-                        for a in range(NS):
-                            wu = w * BINOMIAL_2P[a] * ps[a] * qs[NS - 1 - a]
-                            for b in range(NT):
-                                wv = BINOMIAL_2Q[b] * pt[b] * qt[NT - 1 - b]
-                                moments[a * NT + b] += wu * wv
+                        out_inside[n_out, inside] = m
+                        inside += 1
+                # pass 1: moments
+                moments = Moments()
+                for n in range(inside):
+                    m = out_inside[n_out, n]
+                    w = wp.float64(tile_w[fi, m])
+                    x = tile_uv[fi, m]
+                    s = (wp.float64(x[0]) - win[0]) * scale_u
+                    t = (wp.float64(x[1]) - win[2]) * scale_v
+                    ps = PowS()
+                    qs = PowS()
+                    pt = PowT()
+                    qt = PowT()
+                    ps[0] = one
+                    qs[0] = one
+                    pt[0] = one
+                    qt[0] = one
+                    for a in range(1, NS):
+                        ps[a] = ps[a - 1] * s
+                        qs[a] = qs[a - 1] * (one - s)
+                    for b in range(1, NT):
+                        pt[b] = pt[b - 1] * t
+                        qt[b] = qt[b - 1] * (one - t)
+                    for a in range(NS):
+                        wu = w * BINOMIAL_2P[a] * ps[a] * qs[NS - 1 - a]
+                        for b in range(NT):
+                            wv = BINOMIAL_2Q[b] * pt[b] * qt[NT - 1 - b]
+                            moments[a * NT + b] += wu * wv
                 for j in range(NS * NT):
                     out_moments[j, n_out] = moments[j]
                 out_counts[f, k] = count
                 # pass 2: right-hand sides
                 rhs = Rhs()
-                for n in range(candidates):
-                    m = members[k, n]
+                for n in range(inside):
+                    m = out_inside[n_out, n]
                     w = wp.float64(tile_w[fi, m])
                     x = tile_uv[fi, m]
                     s = (wp.float64(x[0]) - win[0]) * scale_u
                     t = (wp.float64(x[1]) - win[2]) * scale_v
-                    if s >= zero and s <= one and t >= zero and t <= one and w != zero:
-                        ps = PowS()
-                        qs = PowS()
-                        pt = PowT()
-                        qt = PowT()
-                        ps[0] = one
-                        qs[0] = one
-                        pt[0] = one
-                        qt[0] = one
-                        for a in range(1, P):
-                            ps[a] = ps[a - 1] * s
-                            qs[a] = qs[a - 1] * (one - s)
-                        for b in range(1, Q):
-                            pt[b] = pt[b - 1] * t
-                            qt[b] = qt[b - 1] * (one - t)
-                        y = tile_x[fi, m]
-                        wx = w * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
-                        for i in range(P):
-                            wxi = BINOMIAL_P[i] * ps[i] * qs[p - i] * wx
-                            for j in range(Q):
-                                bj = BINOMIAL_Q[j] * pt[j] * qt[q - j]
-                                for d in range(3):
-                                    rhs[i * Q + j, d] += bj * wxi[d]
+                    ps = PowS()
+                    qs = PowS()
+                    pt = PowT()
+                    qt = PowT()
+                    ps[0] = one
+                    qs[0] = one
+                    pt[0] = one
+                    qt[0] = one
+                    for a in range(1, P):
+                        ps[a] = ps[a - 1] * s
+                        qs[a] = qs[a - 1] * (one - s)
+                    for b in range(1, Q):
+                        pt[b] = pt[b - 1] * t
+                        qt[b] = qt[b - 1] * (one - t)
+                    y = tile_x[fi, m]
+                    wx = w * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
+                    for i in range(P):
+                        wxi = BINOMIAL_P[i] * ps[i] * qs[p - i] * wx
+                        for j in range(Q):
+                            bj = BINOMIAL_Q[j] * pt[j] * qt[q - j]
+                            for d in range(3):
+                                rhs[i * Q + j, d] += bj * wxi[d]
                 for c in range(C):
                     for d in range(3):
                         out_rhs[c * 3 + d, n_out] = rhs[c, d]

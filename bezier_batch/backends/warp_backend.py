@@ -39,7 +39,7 @@ CU_MEMHOSTREGISTER_PORTABLE = 1
 COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
 ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
-FIT_SCRATCH_BYTES = 1 << 29  # float64 moments in flight between assemble_patches and the solves
+FIT_SCRATCH_BYTES = 1 << 30  # scratch of the staged fit's chunk (moments, lists, factors)
 FIT_MAX_LANDMARKS = 2048  # per-face fits of more landmarks a face take fit_patches (v3)
 # Warp's CPU tiles keep their "shared memory" behind one static pointer (tile.h: not
 # thread_local on x86), so CPU launches of tile kernels from two threads at once corrupt each
@@ -518,7 +518,7 @@ class WarpBackend:
         )
         assemble = fit.assemble_kernel(p, q, per_block, tile)
         solve = fit.solve_kernels(p, q)
-        item_bytes = 8 * (moments_count + 3 * c) + 4 * (c * (c + 3) // 2 + 1)
+        item_bytes = 8 * (moments_count + 3 * c) + 4 * (c * (c + 3) // 2 + 1 + count)
         chunk = max(per_block, FIT_SCRATCH_BYTES // (k * item_bytes) // per_block * per_block)
         if self.device.is_cpu:  # short turns under _CPU_TILES: one core solves, one assembles
             chunk = min(chunk, CPU_FIT_CHUNK // per_block * per_block)
@@ -530,6 +530,7 @@ class WarpBackend:
             totals = wp.empty(size, dtype=wp.float64, device=self.device)
             fallback = wp.empty((size, k), dtype=wp.int32, device=self.device)
             factor = wp.empty((solve.factor_size, size * k), dtype=float, device=self.device)
+            inside = wp.empty((size * k, count), dtype=wp.int32, device=self.device)
             for a in range(lo, hi, size):
                 b = min(hi, a + size)
                 with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
@@ -545,7 +546,7 @@ class WarpBackend:
                             member_count,
                             order,
                         ],
-                        outputs=[moments, rhs, totals, counts[a:b]],
+                        outputs=[inside, moments, rhs, totals, counts[a:b]],
                         block_dim=per_block * k,
                         device=self.device,
                     )
