@@ -852,13 +852,13 @@ def solve_kernels(p: int, q: int) -> SimpleNamespace:
         fallback: wp.array2d(dtype=wp.int32),
         out_nets: wp.array3d(dtype=float),
     ):
-        """Coordinate d of item n (thread d N + n) of the items ``solve_patches`` factored:
+        """Coordinate d of item n (thread 3 n + d: a warp's lanes share their items' factor
+        reads) of the items ``solve_patches`` factored:
         x = A32^-1 b, then x += A32^-1 (b - A x) with the residual in float64 from the float64
         moments; the factor is read from ``factor`` as the substitutions go."""
         tid = wp.tid()
-        items = factor.shape[1]
-        d = tid // items
-        n = tid - d * items
+        n = tid // 3
+        d = tid - n * 3
         patches = windows.shape[0]
         f = n // patches
         k = n - f * patches
