@@ -3,7 +3,7 @@
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
 - fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; for bbox on
-  Warp also the previous kernel (v3, ``fitting = "thread"``) beside the staged one (v5);
+  Warp also the previous kernel (v3, ``fitting = "thread"``) beside the staged one (v9);
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
   beside its share of the write floor (bytes written / the copy rate of the same run), and the
   previous kernels (v3, ``evaluation = "grid"``) beside the current ones, same run;

@@ -3,7 +3,7 @@
 ``fit_patches`` (per-face parameterisation, v3: one thread per (patch, face) over all
 landmarks) and ``fit_shared`` (one parameterisation for all faces: a precomputed float64
 operator applied to each face) are specialised per degree (p, q): their loops unroll and their
-accumulators stay in registers. The staged per-face fit (v5, the default) runs
+accumulators stay in registers. The staged per-face fit (v9, the default) runs
 ``mark_candidates`` / ``list_candidates`` / ``order_patches`` (each patch's candidate landmarks
 for the batch), ``assemble_patches`` (float64 moments from shared-memory tiles of a block's
 faces), ``solve_patches`` (float32 Cholesky, Lanczos condition estimate), ``refine_patches``
@@ -453,7 +453,7 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
     return SimpleNamespace(fit_patches=fit_patches, fit_shared=fit_shared, Column=Column)
 
 
-# -- v5 per-face fit: candidates per batch, assembly in shared-memory tiles, float32 solve ------
+# -- v9 per-face fit: candidates per batch, assembly in shared-memory tiles, float32 solve ------
 
 #: faces a ``mark_candidates`` thread scans for one landmark (their uv's bounding box is tested)
 CANDIDATE_RUN = 64

@@ -75,6 +75,9 @@ def test_kernel_hashes_need_no_code_generation(cpu):
     code (a wp.static() of a loop variable would make it, seconds for the fit kernels)."""
     for kernel in (
         cpu.kernels_fit.fit_kernels(3, 3).fit_patches,
+        cpu.kernels_fit.assemble_kernel(3, 3, 4, 480),
+        cpu.kernels_fit.solve_kernels(3, 3).solve_patches,
+        cpu.kernels_fit.mark_candidates,
         cpu.kernels_eval.point_kernels(3, 3).evaluate_points,
         cpu.kernels_eval.eval_kernels(3, 3).evaluate_grid_3,
         cpu.kernels_eval.tiles_kernels()[3, 8],
@@ -268,7 +271,7 @@ FIT_CASES = [
 
 
 def staged_and_thread(backend, monkeypatch, faces, config, weights=None):
-    """bb.fit of ``faces`` with the staged kernels (v5) and with fit_patches (v3)."""
+    """bb.fit of ``faces`` with the staged kernels (v9) and with fit_patches (v3)."""
     monkeypatch.setattr(backend, "fitting", "staged")
     staged = bb.fit(faces, config, backend=backend, weights=weights)
     monkeypatch.setattr(backend, "fitting", "thread")

@@ -256,7 +256,7 @@ class WarpBackend:
     """
 
     evaluation = "auto"
-    #: the per-face fit: "staged" (v5: candidates, assemble_patches in shared-memory tiles,
+    #: the per-face fit: "staged" (v9: candidates, assemble_patches in shared-memory tiles,
     #: solve_patches in float32 with a float64 fallback) or "thread" (v3: fit_patches, one
     #: thread per (patch, face); kept for the benchmark's side-by-side figures)
     fitting = "staged"
@@ -430,7 +430,7 @@ class WarpBackend:
 
     def fit_arrays(self, uv, points, config: FitConfig, weights) -> DeviceNets:
         """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L): the
-        staged kernels (v5) unless ``fitting == "thread"`` or L exceeds what a block's shared
+        staged kernels (v9) unless ``fitting == "thread"`` or L exceeds what a block's shared
         memory holds (then ``fit_patches``, v3)."""
         if self.fitting == "thread" or uv.shape[1] > FIT_MAX_LANDMARKS:
             return self._fit_thread(uv, points, config, weights)
@@ -467,7 +467,7 @@ class WarpBackend:
         return DeviceNets(nets, counts, cond)
 
     def _fit_staged(self, uv, points, config: FitConfig, weights) -> DeviceNets:
-        """v5: candidates per patch for the batch (``mark_candidates``, ``list_candidates``),
+        """v9: candidates per patch for the batch (``mark_candidates``, ``list_candidates``),
         then per chunk of faces ``assemble_patches`` (float64 moments and right-hand sides,
         each block's faces staged in shared memory), ``solve_patches`` (float32 Cholesky and
         condition estimate), ``refine_patches`` (a thread per coordinate: the solve plus one
