@@ -13,11 +13,13 @@ vec3 with C = (p + 1) (q + 1), c = i (q + 1) + j; maps (F, H, W, channels) float
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import hashlib
 import math
 import os
+import threading
 import weakref
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +39,13 @@ CU_MEMHOSTREGISTER_PORTABLE = 1
 COND_ITERATIONS = 10  # inverse iterations of the condition-number estimate (and 6 power)
 ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one evaluate launch
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
+FIT_SCRATCH_BYTES = 1 << 30  # scratch of the staged fit's chunk (moments, lists, factors)
+FIT_MAX_LANDMARKS = 2048  # per-face fits of more landmarks a face take fit_patches (v3)
+# Warp's CPU tiles keep their "shared memory" behind one static pointer (tile.h: not
+# thread_local on x86), so CPU launches of tile kernels from two threads at once corrupt each
+# other (seen: segfaults with the face split); they take turns under this lock
+_CPU_TILES = threading.Lock()
+CPU_FIT_CHUNK = 128  # faces per assemble_patches launch on the CPU
 GPU_ROWS = 4  # rows per GPU evaluate thread (one column each: a warp's stores stay coalesced)
 # multiply-adds of one CPU depth matmul: OpenBLAS runs calls this small on the calling thread;
 # larger ones went multi-threaded and, called from two threads at once, 2-4x slower
@@ -261,9 +270,14 @@ class WarpBackend:
     depth alone as one tiled FP32 product a block, other channels by "tiles"), "tiles" (v4:
     ``evaluate_tiles_*``, dense products in registers, 16-byte stores) or "grid" (v3:
     ``evaluate_grid_*``), the previous kernels kept for the benchmark's side-by-side figures.
+    ``fitting`` picks the per-face fit the same way.
     """
 
     evaluation = "auto"
+    #: the per-face fit: "staged" (v9: candidates, assemble_patches in shared-memory tiles,
+    #: solve_patches in float32 with a float64 fallback) or "thread" (v3: fit_patches, one
+    #: thread per (patch, face); kept for the benchmark's side-by-side figures)
+    fitting = "staged"
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -433,7 +447,15 @@ class WarpBackend:
         )
 
     def fit_arrays(self, uv, points, config: FitConfig, weights) -> DeviceNets:
-        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L)."""
+        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L): the
+        staged kernels (v9) unless ``fitting == "thread"`` or L exceeds what a block's shared
+        memory holds (then ``fit_patches``, v3)."""
+        if self.fitting == "thread" or uv.shape[1] > FIT_MAX_LANDMARKS:
+            return self._fit_thread(uv, points, config, weights)
+        return self._fit_staged(uv, points, config, weights)
+
+    def _fit_thread(self, uv, points, config: FitConfig, weights) -> DeviceNets:
+        """v3: ``fit_patches``, one thread per (patch, face) over all landmarks."""
         wp = self.wp
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
@@ -460,6 +482,119 @@ class WarpBackend:
             )
 
         self._split(kernel, faces, run)
+        return DeviceNets(nets, counts, cond)
+
+    def _fit_staged(self, uv, points, config: FitConfig, weights) -> DeviceNets:
+        """v9: candidates per patch for the batch (``mark_candidates``, ``list_candidates``),
+        then per chunk of faces ``assemble_patches`` (float64 moments and right-hand sides,
+        each block's faces staged in shared memory), ``solve_patches`` (float32 Cholesky and
+        condition estimate), ``refine_patches`` (a thread per coordinate: the solve plus one
+        float64-residual refinement) and ``solve_fallback`` (float64, the patches whose
+        condition estimate is >= 1e4)."""
+        wp = self.wp
+        fit = self.kernels_fit
+        faces, count = uv.shape
+        k, c = config.layout.count, config.coefficients
+        p, q = config.degree
+        moments_count = (2 * p + 1) * (2 * q + 1)
+        windows, gram = self._fit_constants(config)
+        nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
+        counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
+        cond = wp.empty((faces, k), dtype=float, device=self.device)
+        if faces == 0:
+            return DeviceNets(nets, counts, cond)
+        flat = wp.array(ptr=nets.ptr, dtype=float, shape=(faces, k, 3 * c), device=self.device)
+        flags = wp.zeros((k, count), dtype=wp.int32, device=self.device)
+        members = wp.empty((k, count), dtype=wp.int32, device=self.device)
+        member_count = wp.empty(k, dtype=wp.int32, device=self.device)
+        run = fit.CANDIDATE_RUN
+        wp.launch(
+            fit.mark_candidates,
+            dim=(-(-faces // run), count),
+            inputs=[uv, weights, windows, run],
+            outputs=[flags],
+            device=self.device,
+        )
+        wp.launch(
+            fit.list_candidates,
+            dim=k,
+            inputs=[flags],
+            outputs=[members, member_count],
+            device=self.device,
+        )
+        order = wp.empty(k, dtype=wp.int32, device=self.device)
+        wp.launch(
+            fit.order_patches,
+            dim=1,
+            inputs=[member_count],
+            outputs=[order],
+            device=self.device,
+        )
+        tile = -(-count // 32) * 32
+        per_block = max(
+            1, min(fit.ASSEMBLE_THREADS // k, fit.ASSEMBLE_SHARED // (tile * fit.LANDMARK_BYTES))
+        )
+        assemble = fit.assemble_kernel(p, q, per_block, tile)
+        solve = fit.solve_kernels(p, q)
+        item_bytes = 8 * (moments_count + 3 * c) + 4 * (c * (c + 3) // 2 + 1 + count)
+        chunk = max(per_block, FIT_SCRATCH_BYTES // (k * item_bytes) // per_block * per_block)
+        if self.device.is_cpu:  # short turns under _CPU_TILES: one core solves, one assembles
+            chunk = min(chunk, CPU_FIT_CHUNK // per_block * per_block)
+
+        def run_range(lo: int, hi: int) -> None:
+            size = min(chunk, hi - lo)
+            moments = wp.empty((moments_count, size * k), dtype=wp.float64, device=self.device)
+            rhs = wp.empty((3 * c, size * k), dtype=wp.float64, device=self.device)
+            totals = wp.empty(size, dtype=wp.float64, device=self.device)
+            fallback = wp.empty((size, k), dtype=wp.int32, device=self.device)
+            factor = wp.empty((solve.factor_size, size * k), dtype=float, device=self.device)
+            inside = wp.empty((size * k, count), dtype=wp.int32, device=self.device)
+            for a in range(lo, hi, size):
+                b = min(hi, a + size)
+                with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
+                    wp.launch_tiled(
+                        assemble,
+                        dim=[-(-(b - a) // per_block)],
+                        inputs=[
+                            uv[a:b],
+                            points[a:b],
+                            weights[a:b],
+                            windows,
+                            members,
+                            member_count,
+                            order,
+                        ],
+                        outputs=[inside, moments, rhs, totals, counts[a:b]],
+                        block_dim=per_block * k,
+                        device=self.device,
+                    )
+                common = [moments, rhs, totals, windows, gram]
+                wp.launch(
+                    solve.solve_patches,
+                    dim=(b - a) * k,
+                    inputs=[*common, COND_ITERATIONS],
+                    outputs=[factor, cond[a:b], fallback],
+                    device=self.device,
+                )
+                wp.launch(
+                    solve.refine_patches,
+                    dim=3 * (b - a) * k,
+                    inputs=[*common, factor[:, : (b - a) * k], fallback],
+                    outputs=[flat[a:b]],
+                    device=self.device,
+                )
+                wp.launch(
+                    solve.solve_fallback,
+                    dim=(b - a) * k,
+                    inputs=[*common, COND_ITERATIONS, fallback],
+                    outputs=[flat[a:b], cond[a:b]],
+                    device=self.device,
+                )
+
+        if self.device.is_cpu:  # compile before the threads
+            for kernel in (assemble, solve.solve_patches):
+                wp.load_module(kernel.module, device=self.device)
+        self._split(solve.solve_patches, faces, run_range)
         return DeviceNets(nets, counts, cond)
 
     def shared_operator(
@@ -621,14 +756,15 @@ class WarpBackend:
                     depth_maps = wp.array(
                         ptr=out[f0].ptr, dtype=float, shape=(n, height, width), device=self.device
                     )
-                    wp.launch_tiled(
-                        grid_kernel,
-                        dim=(n, *tiles),
-                        inputs=[tables.v_dense, z, tables.u_dense],
-                        outputs=[depth_maps],
-                        block_dim=self.kernels_eval.PRODUCT_BLOCK,
-                        device=self.device,
-                    )
+                    with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
+                        wp.launch_tiled(
+                            grid_kernel,
+                            dim=(n, *tiles),
+                            inputs=[tables.v_dense, z, tables.u_dense],
+                            outputs=[depth_maps],
+                            block_dim=self.kernels_eval.PRODUCT_BLOCK,
+                            device=self.device,
+                        )
                     continue
                 size = n * height * cols
                 if scratch["size"] < size:
