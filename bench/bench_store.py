@@ -3,7 +3,7 @@
     python bench/bench_store.py [--faces 2000] [--nets-faces 20000] [--backend auto]
         [--grid 256] [--dtype half] [--channels depth,mask] [--codecs lz4,zstd,none]
         [--writers N] [--pool auto] [--dir DIR] [--dd-mib 1024] [--repeats 1] [--table]
-        [--json bench/results/NAME.json]
+        [--nets-only] [--host] [--json bench/results/NAME.json]
 
 In one run, in one folder (``--dir``, default a temporary folder: give one on the disk you mean
 to measure), each measurement starting on a settled disk (the previous outputs deleted,
@@ -12,7 +12,11 @@ to measure), each measurement starting on a settled disk (the previous outputs d
 - **exr**: ``bezier-batch fit faces.npy --outputs exr`` (zip, the default codec): a file a face;
 - **store**: the same faces into ``OUT/faces.zarr`` (``--outputs zarr``), for each ``--codecs``;
 - **nets only**: ``--outputs zarr --channels none`` on ``--nets-faces`` faces: faces/s and the
-  bytes/s written, beside **dd**: the disk's own sequential write rate (``dd conv=fdatasync``).
+  bytes/s written, beside **dd**: the disk's own sequential write rate (``dd conv=fdatasync``);
+- **nets only, host** (``--host``): the same run on a backend that computes nothing (zero nets,
+  zero residuals), so the rate and the CPU seconds a face are the host's work alone: what a GPU
+  leaves to the host. ``--nets-only`` runs the nets-only cases alone (no maps, no dd);
+  ``--nets-only --backend host-only`` the host's work alone.
 
 After a warm-up run of each case (backend start, kernel loads), rates are faces over the whole
 ``dispatch.run`` call (reading the .npy, fitting, evaluating,
@@ -36,6 +40,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 import bezier_batch as bb
 from bezier_batch import dispatch
 from bezier_batch.io import store as store_io
@@ -58,21 +64,44 @@ def settle(directory: Path) -> None:
     os.sync()
 
 
-def timed_run(source: Path, out: Path, options: OutputOptions, args) -> dict:
-    """One ``dispatch.run`` of the .npy ``source`` into ``out``: faces/s, bytes, seconds."""
+class HostOnly:
+    """A backend that computes nothing (zero nets, zero surface): a run on it measures the
+    host's work alone."""
+
+    name = "host-only"
+
+    def fit(self, uv, points, config, weights=None):
+        from bezier_batch.reference import ControlNets
+
+        faces, patches = points.shape[0], config.layout.count
+        p, q = config.degree
+        nets = np.zeros((faces, patches, p + 1, q + 1, 3), np.float32)
+        return ControlNets(config, nets, np.full((faces, patches), 16), np.ones((faces, patches)))
+
+    def evaluate(self, nets, grid, channels):
+        raise NotImplementedError("host-only: nets only")
+
+    def evaluate_points(self, nets, uv):
+        return np.zeros((nets.faces, uv.shape[-2], 3))
+
+
+def timed_run(source: Path, out: Path, options: OutputOptions, args, backend=None) -> dict:
+    """One ``dispatch.run`` of the .npy ``source`` into ``out``: faces/s, bytes, seconds, and
+    the process's CPU seconds a face (every thread)."""
     faces = dispatch.count_faces([source])
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     summary = dispatch.run(
         dispatch.faces_from_files([source]),
         out,
         options=options,
-        backend=args.backend,
+        backend=backend or args.backend,
         writers=args.writers,
         pool=args.pool,
         progress=False,
         overwrite=True,
     )
     call = time.perf_counter() - started
+    cpu = time.process_time() - cpu
     os.sync()
     synced = time.perf_counter() - started
     assert summary.ok == faces, (summary.ok, summary.failed)
@@ -85,6 +114,7 @@ def timed_run(source: Path, out: Path, options: OutputOptions, args) -> dict:
         "bytes": size,
         "bytes_per_face": size / faces,
         "bytes_per_s": size / call,
+        "cpu_us_per_face": cpu / faces * 1e6,
     }
 
 
@@ -146,12 +176,81 @@ def codec_table(backend: str) -> list[dict]:
     return rows
 
 
+#: Blosc configurations of the maps' inner chunks measured by ``--sweep``: (label, compressor,
+#: level, shuffle of the float maps, shuffle of the uint8 mask); typesize is the dtype's.
+SWEEP = (
+    ("lz4-5 shuffle (lz4 before)", "lz4", 5, "shuffle", "bitshuffle"),
+    ("lz4-5 bitshuffle", "lz4", 5, "bitshuffle", "bitshuffle"),
+    ("lz4-1 shuffle", "lz4", 1, "shuffle", "bitshuffle"),
+    ("lz4-9 shuffle", "lz4", 9, "shuffle", "bitshuffle"),
+    ("lz4-5 shuffle, mask noshuffle", "lz4", 5, "shuffle", "noshuffle"),
+    ("lz4-5 shuffle, mask shuffle", "lz4", 5, "shuffle", "shuffle"),
+    ("blosclz-5 shuffle", "blosclz", 5, "shuffle", "bitshuffle"),
+    ("zstd-1 shuffle (zstd before)", "zstd", 1, "shuffle", "bitshuffle"),
+    ("zstd-1 bitshuffle", "zstd", 1, "bitshuffle", "bitshuffle"),
+    ("zstd-3 shuffle", "zstd", 3, "shuffle", "bitshuffle"),
+    ("zstd-1 shuffle, mask noshuffle", "zstd", 1, "shuffle", "noshuffle"),
+)
+
+
+def codec_sweep(backend: str, grids=TABLE_GRIDS) -> list[dict]:
+    """Bytes a face and single-core encode faces/s of the maps' inner chunks (one a face, as
+    the store writes them) for each SWEEP configuration, per dtype x grid x channels, on the
+    maps of TABLE_FACES fitted synthetic faces (the fastest of TABLE_REPEATS encodes)."""
+    import numcodecs
+
+    numcodecs.blosc.use_threads = False  # one core, as on the store's encode threads
+    shuffles = {
+        "noshuffle": numcodecs.Blosc.NOSHUFFLE,
+        "shuffle": numcodecs.Blosc.SHUFFLE,
+        "bitshuffle": numcodecs.Blosc.BITSHUFFLE,
+    }
+    result = bb.fit(bb.synthetic_faces(TABLE_FACES, seed=7), backend=backend)
+    rows = []
+    for grid in grids:
+        maps = result.evaluate(grid, "all")
+        for channels in TABLE_CHANNELS:
+            for dtype, name in store_io.STORE_DTYPES.items():
+                arrays = [
+                    np.ascontiguousarray(maps[c].astype("uint8" if c == "mask" else name))
+                    for c in bb.parse_channels(channels)
+                ]
+                for label, cname, level, floats, mask in SWEEP:
+                    coders = [
+                        numcodecs.Blosc(
+                            cname, level, shuffles[mask if a.dtype == np.uint8 else floats]
+                        )
+                        for a in arrays
+                    ]
+                    seconds = []
+                    for _ in range(TABLE_REPEATS):
+                        started = time.perf_counter()
+                        size = sum(
+                            len(coder.encode(array[face]))
+                            for coder, array in zip(coders, arrays, strict=True)
+                            for face in range(TABLE_FACES)
+                        )
+                        seconds.append(time.perf_counter() - started)
+                    rows.append(
+                        {
+                            "grid": grid,
+                            "channels": channels,
+                            "dtype": dtype,
+                            "codec": label,
+                            "bytes_per_face": size / TABLE_FACES,
+                            "raw_bytes_per_face": sum(a[0].nbytes for a in arrays),
+                            "encode_faces_per_s_per_core": TABLE_FACES / min(seconds),
+                        }
+                    )
+    return rows
+
+
 def print_table(table: list[dict]) -> None:
     if table:
         print("\ncodec table: bytes a face of the map arrays, single-core encode faces/s")
     for row in table:
         print(
-            f"  {row['grid']:4d} {row['channels']:10s} {row['dtype']:5s} {row['codec']:5s} "
+            f"  {row['grid']:4d} {row['channels']:10s} {row['dtype']:5s} {row['codec']:30s} "
             f"{row['bytes_per_face'] / 1024:9.1f} KiB "
             f"(raw {row['raw_bytes_per_face'] / 1024:.0f}) "
             f"{row['encode_faces_per_s_per_core']:9.0f} faces/s"
@@ -174,10 +273,19 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--table", action="store_true")
     parser.add_argument("--table-only", action="store_true", help="the codec table alone")
+    parser.add_argument("--sweep", action="store_true", help="Blosc configurations alone")
+    parser.add_argument("--sweep-grids", default=",".join(map(str, TABLE_GRIDS)))
+    parser.add_argument("--nets-only", action="store_true", help="the nets-only cases alone")
+    parser.add_argument("--host", action="store_true", help="add nets only on a host-only backend")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    if args.table_only:
-        print_table(codec_table(args.backend))
+    if args.table_only or args.sweep:
+        grids = [int(g) for g in args.sweep_grids.split(",")]
+        table = codec_sweep(args.backend, grids) if args.sweep else codec_table(args.backend)
+        print_table(table)
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"codec_table": table}, indent=2))
         return
 
     root = Path(tempfile.mkdtemp(prefix="bench_store_", dir=args.dir))
@@ -187,43 +295,53 @@ def main() -> None:
         write_synthetic(nets_faces, args.nets_faces, seed=2)
         grid = bb.GridSpec(args.grid)
         maps = {"grid": grid, "dtype": args.dtype, "channels": args.channels}
-        cases = {"exr zip": (faces, OutputOptions(outputs=("exr",), compression="zip", **maps))}
-        for codec in args.codecs.split(","):
-            options = OutputOptions(outputs=("zarr",), store_codec=codec, **maps)
-            cases[f"store {codec}"] = (faces, options)
+        cases = {}
+        if not args.nets_only:
+            exr = OutputOptions(outputs=("exr",), compression="zip", **maps)
+            cases["exr zip"] = (faces, exr, None)
+            for codec in args.codecs.split(","):
+                options = OutputOptions(outputs=("zarr",), store_codec=codec, **maps)
+                cases[f"store {codec}"] = (faces, options, None)
         nets = OutputOptions(outputs=("zarr",), channels="none")
-        cases["nets only (store lz4)"] = (nets_faces, nets)
+        alone = HostOnly() if args.backend == "host-only" else None  # --nets-only alone
+        cases[f"nets only (store {nets.store_codec})"] = (nets_faces, nets, alone)
+        if args.host:
+            cases["nets only, host"] = (nets_faces, nets, HostOnly())
         warm = root / "warm.npy"
         write_synthetic(warm, 32, seed=3)
-        for _, options in cases.values():  # backend start, kernel loads, imports: not measured
-            timed_run(warm, root / "out", options, args)
+        for _, options, backend in cases.values():  # backend start, kernel loads: not measured
+            timed_run(warm, root / "out", options, args, backend)
         runs: dict[str, list[dict]] = {name: [] for name in cases}
         for repeat in range(args.repeats):
             order = list(cases) if repeat % 2 == 0 else list(reversed(cases))
             for name in order:
-                source, options = cases[name]
+                source, options, backend = cases[name]
                 settle(root / "out")
-                runs[name].append(timed_run(source, root / "out", options, args))
+                runs[name].append(timed_run(source, root / "out", options, args, backend))
         settle(root / "out")
-        disk = dd_rate(root, args.dd_mib)
+        disk = dd_rate(root, args.dd_mib) if not args.nets_only else float("nan")
         results = {name: median(r) for name, r in runs.items()}
         table = codec_table(args.backend) if args.table else []
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
-    engine = bb.get_backend(args.backend).name
-    exr_rate = results["exr zip"]["faces_per_s"]
+    engine = "host-only" if args.backend == "host-only" else bb.get_backend(args.backend).name
+    exr_rate = results["exr zip"]["faces_per_s"] if "exr zip" in results else float("nan")
     print(
         f"backend {engine}, {args.writers} writers ({args.pool}), {args.faces} faces at "
         f"{args.grid}^2 {args.dtype} {args.channels}; nets only: {args.nets_faces} faces; "
         f"median of {args.repeats}"
     )
-    print(f"{'':24s} {'faces/s':>10s} {'+sync':>10s} {'x exr':>6s} {'KiB/face':>9s} {'MB/s':>8s}")
+    print(
+        f"{'':24s} {'faces/s':>10s} {'+sync':>10s} {'x exr':>6s} {'KiB/face':>9s} {'MB/s':>8s} "
+        f"{'CPU us/face':>11s}"
+    )
     for name, r in results.items():
         ratio = r["faces_per_s"] / exr_rate if not name.startswith("nets") else float("nan")
         print(
             f"{name:24s} {r['faces_per_s']:10.1f} {r['faces_per_s_synced']:10.1f} "
-            f"{ratio:6.2f} {r['bytes_per_face'] / 1024:9.1f} {r['bytes_per_s'] / 1e6:8.1f}"
+            f"{ratio:6.2f} {r['bytes_per_face'] / 1024:9.1f} {r['bytes_per_s'] / 1e6:8.1f} "
+            f"{r['cpu_us_per_face']:11.1f}"
         )
     print(f"{'disk (dd conv=fdatasync)':24s} {'':10s} {'':10s} {'':6s} {'':9s} {disk / 1e6:8.1f}")
     print_table(table)

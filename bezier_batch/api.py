@@ -128,6 +128,13 @@ class FitResult:
     @cached_property
     def _metric_columns(self) -> dict[str, list]:
         """The metrics of every face, computed for all faces at once."""
+        columns = {name: np.asarray(v).tolist() for name, v in self.metric_arrays.items()}
+        return {**columns, "normalise": [self.config.normalise] * len(self)}
+
+    @cached_property
+    def metric_arrays(self) -> dict[str, np.ndarray]:
+        """``metric_columns`` of every face as arrays (name -> (F,) or (F, 16)), without the
+        ``normalise`` column (the config's, the same for every face)."""
         columns = {
             "rmse": self.rmse,
             "max_error": self.max_error,
@@ -141,8 +148,7 @@ class FitResult:
             columns["alignment"] = self.nets.alignment.reshape(len(self), 16)
         if self.nets.smoothness is not None:
             columns["smoothness"] = self.nets.smoothness
-        columns = {name: np.asarray(values).tolist() for name, values in columns.items()}
-        return {**columns, "normalise": [self.config.normalise] * len(self)}
+        return columns
 
 
 def split_channels(stacked: np.ndarray, channels: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -237,8 +243,8 @@ def fit_checked(
 ) -> FitResult:
     """``fit`` of (F, L, 3) float64 faces that have passed ``params.check_face`` (the
     dispatcher checks each face as it reads it)."""
-    points, centroid, scale = params.prepare(faces, config.normalise)
-    uv = params.parameterise(points, config, uv)
+    points, centroid, scale, lo, hi = params.prepare_bounded(faces, config.normalise)
+    uv = params.parameterise(points, config, uv, (lo, hi))
     if weights is not None:
         weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
     targets, alignment = surface.align(points, config, weights)
@@ -247,7 +253,9 @@ def fit_checked(
     squared = surface.landmark_residuals(engine, nets, uv, points, targets)
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
     errors = np.sqrt(squared[..., 0] + squared[..., 1] + squared[..., 2])
-    return FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors, weights)
+    result = FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors, weights)
+    result.__dict__["extent"] = (hi - lo).max(axis=1)  # the cached property: bounds known here
+    return result
 
 
 def fit_nets(

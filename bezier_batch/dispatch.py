@@ -24,7 +24,6 @@ compacted so that every face ends with exactly one row.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import errno
 import functools
 import hashlib
@@ -88,8 +87,33 @@ FINGERPRINT = "landmarks_blake2b"  # manifest field: the face's landmarks, to re
 
 def fingerprint(landmarks: np.ndarray) -> str:
     """32 hex digits of BLAKE2b over the landmarks as float64 (L, 3) in C order."""
-    data = np.ascontiguousarray(landmarks, np.float64).tobytes()
+    data = np.ascontiguousarray(landmarks, np.float64)  # hashed through the buffer, no copy
     return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
+READ_BLOCK = 1024  # faces of a file converted and fingerprinted together by the reader
+_hashers: list = []  # the pool that fingerprints blocks, made once (``fingerprints``)
+_hashers_lock = threading.Lock()
+
+
+def fingerprints(block: np.ndarray) -> list[str]:
+    """``fingerprint`` of each face of a C-contiguous float64 (F, L, 3) block, hashed on a few
+    threads (BLAKE2b runs without the GIL): the reader's largest cost a face otherwise."""
+    parts = min(len(block) // 64, os.cpu_count() or 1, 8)
+    if parts < 2:
+        return [fingerprint(face) for face in block]
+    with _hashers_lock:
+        if not _hashers:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _hashers.append(ThreadPoolExecutor(8, thread_name_prefix="fingerprint"))
+    pieces = np.array_split(block, parts)
+    return [sums for part in _hashers[0].map(fingerprints_of, pieces) for sums in part]
+
+
+def fingerprints_of(block: np.ndarray) -> list[str]:
+    """``fingerprint`` of each face of a C-contiguous float64 (F, L, 3) block, here."""
+    return [hashlib.blake2b(face, digest_size=16).hexdigest() for face in block]
 
 
 @dataclass(frozen=True)
@@ -177,11 +201,18 @@ def faces_from_files(
             yield Face(face_id, problem=reason, source=str(path))
         photos = image_paths(batch, images)
         several = len(batch.ids) > 1
-        for k, (face_id, landmarks, photo) in enumerate(
-            zip(batch.ids, batch.landmarks, photos, strict=True)
-        ):
-            source = f"{path}, face {k}" if several else str(path)
-            yield Face(face_id, np.asarray(landmarks, np.float64), photo=photo, source=source)
+        for start in range(0, len(batch.ids), READ_BLOCK):  # a block: one copy, hashed together
+            stop = start + READ_BLOCK
+            block = np.ascontiguousarray(batch.landmarks[start:stop], np.float64)
+            if isinstance(block, np.memmap):  # float64 in the file: a plain view, not a copy
+                block = np.array(block)
+            sums = fingerprints(block)
+            for k, (face_id, landmarks, photo, digest) in enumerate(
+                zip(batch.ids[start:stop], block, photos[start:stop], sums, strict=True),
+                start,
+            ):
+                source = f"{path}, face {k}" if several else str(path)
+                yield Face(face_id, landmarks, photo=photo, source=source, fingerprint=digest)
 
 
 def input_files(inputs: Iterable[str | Path], output: str | Path | None = None) -> list[Path]:
@@ -490,7 +521,7 @@ class _Pipeline:
         self.directory, self.config, self.options = directory, config, options
         self.engines, self.per_chunk, self.writer = engines, per_chunk, writer
         self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
-        self.stems = FileStems(options, finished)
+        self.stems = FileStems(options, finished) if options.files else None  # names files
         self.stop = threading.Event()
         self.output_error: OutputError | None = None
         self.interrupted = False
@@ -637,7 +668,7 @@ class _Pipeline:
             admitted = self.sink.end()
         faces = []
         for seat in admitted:
-            face = dataclasses.replace(seat.item, index=seat.index)
+            face = evolve(seat.item, index=seat.index)
             if not seat.stored:
                 self.done.pop(face.id, None)  # its shard is written anew
                 faces.append(face)
@@ -769,14 +800,18 @@ def store_values(
         "rmse_rel": result.rmse / result.extent,
         **{name: views[name] for name in options.channels},
     }
-    metrics = {**result.metric_columns(), FINGERPRINT: [f.fingerprint for f in faces]}
+    metrics = {
+        **result.metric_arrays,
+        "normalise": [result.config.normalise] * n,
+        FINGERPRINT: [f.fingerprint for f in faces],
+    }
     return values, metrics
 
 
-def name_face(face: Face, seen: dict[str, str], stems: FileStems) -> Face | dict:
+def name_face(face: Face, seen: dict[str, str], stems: FileStems | None) -> Face | dict:
     """A read face named for the run (its file stem and landmark fingerprint), or the failed
     row of a duplicate id. ``seen`` (id -> where it was read) and ``stems`` carry over from face
-    to face, in input order."""
+    to face, in input order; ``stems`` None: no files are written, the stem stays empty."""
     if face.id in seen:
         first, later = seen[face.id] or "an earlier input", face.source or "a later one"
         reason = (
@@ -785,8 +820,19 @@ def name_face(face: Face, seen: dict[str, str], stems: FileStems) -> Face | dict
         )
         return {"id": f"{face.id} (duplicate)", "status": "failed", "reason": reason}
     seen[face.id] = face.source
-    sums = fingerprint(face.landmarks) if face.landmarks is not None else None
-    return dataclasses.replace(face, stem=stems(face.id), fingerprint=sums)
+    sums = face.fingerprint
+    if sums is None and face.landmarks is not None:
+        sums = fingerprint(face.landmarks)
+    return evolve(face, stem=stems(face.id) if stems is not None else "", fingerprint=sums)
+
+
+def evolve(face: Face, **changes) -> Face:
+    """``dataclasses.replace(face, **changes)`` without running the frozen ``__init__`` again
+    (a field at a time through ``object.__setattr__``: several times slower, per face)."""
+    new = object.__new__(Face)
+    new.__dict__.update(face.__dict__)
+    new.__dict__.update(changes)
+    return new
 
 
 def is_done(face: Face, done: dict[str, str | None]) -> bool:

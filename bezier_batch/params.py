@@ -165,42 +165,74 @@ def bounds(points: np.ndarray, axes: int = 2) -> tuple[np.ndarray, np.ndarray]:
     return columns.min(axis=2), columns.max(axis=2)
 
 
+FLIP = np.array([1.0, -1.0, -1.0])  # image x right, y down, z away -> x right, y up, z toward
+
+
 def prepare(landmarks: np.ndarray, normalise: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flip, centre and normalise (F, L, 3) landmarks (L <= 468 kept from iris input).
 
     Returns (points (F, L, 3) float64, centroid (F, 3) in the flipped frame, scale (F,)) with
     points = (flip(landmarks) - centroid) / scale.
     """
+    return prepare_bounded(landmarks, normalise)[:3]
+
+
+def prepare_bounded(landmarks: np.ndarray, normalise: str):
+    """``prepare``, and the bounds of the prepared points' x and y: (points, centroid, scale,
+    lo (F, 2), hi (F, 2)), equal to ``bounds(points)`` (found from the landmarks' bounds: each
+    step of the preparation is monotone, so the extreme landmarks stay the extreme points).
+
+    Works on rows of the flattened (F, 3 L) array with tiled per-face factors: NumPy's loops
+    then run along whole faces, not along a last axis of 3 (several times slower), and give
+    the same values as the column-wise steps, operation for operation."""
     points = np.asarray(landmarks, np.float64)
     if points.shape[1] == IRIS_LANDMARKS:
         points = points[:, :MESH_LANDMARKS]
-    # a contiguous (F, 3, L) copy: NumPy's loops then run along the L landmarks, not along 3
-    columns = np.ascontiguousarray(np.moveaxis(points, -1, 1))
-    columns *= np.array([1.0, -1.0, -1.0])[:, None]
-    centroid = columns.mean(axis=2)
-    columns -= centroid[:, :, None]
+    faces, count = points.shape[:2]
+    columns = np.ascontiguousarray(np.moveaxis(points, -1, 1))  # (F, 3, L): fast reductions
+    centroid = columns.mean(axis=2) * FLIP  # the mean of the flipped: negation is exact
+    low, high = columns[:, :2].min(axis=2), columns[:, :2].max(axis=2)
+    lo = np.stack([low[:, 0], -high[:, 1]], axis=1) - centroid[:, :2]  # y flips: max -> min
+    hi = np.stack([high[:, 0], -low[:, 1]], axis=1) - centroid[:, :2]
     if normalise == "bbox":
-        extent = columns[:, :2].max(axis=2) - columns[:, :2].min(axis=2)
-        scale = extent.max(axis=1)
+        scale = (hi - lo).max(axis=1)
     elif normalise == "interocular":
         a, b = EYE_CORNERS
-        scale = np.linalg.norm(columns[:, :, a] - columns[:, :, b], axis=-1)
+        corners = points[:, [a, b]] * FLIP - centroid[:, None]
+        scale = np.linalg.norm(corners[:, 0] - corners[:, 1], axis=-1)
     else:
-        scale = np.ones(points.shape[0])
-    columns /= scale[:, None, None]
-    return np.ascontiguousarray(np.moveaxis(columns, 1, -1)), centroid, scale
+        scale = np.ones(faces)
+    flat = points.reshape(faces, count * 3) * np.tile(FLIP, count)
+    flat -= np.tile(centroid, count)
+    if normalise != "none":  # x / 1 is x
+        flat /= scale[:, None]
+    prepared = flat.reshape(faces, count, 3)
+    if normalise != "none":
+        if np.isfinite(scale).all() and (scale > 0).all():
+            lo, hi = lo / scale[:, None], hi / scale[:, None]
+        else:  # a degenerate scale: no longer monotone
+            lo, hi = bounds(prepared)
+    return prepared, centroid, scale, lo, hi
 
 
-def parameterise(points: np.ndarray, config: FitConfig, uv: np.ndarray | None = None) -> np.ndarray:
+def parameterise(
+    points: np.ndarray,
+    config: FitConfig,
+    uv: np.ndarray | None = None,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """(u, v) of each landmark: (F, L, 2) per face (``bbox``, ``given``) or (L, 2) shared.
 
-    ``bbox``: x, y normalised by each face's bounding box. ``canonical``: MediaPipe's canonical
-    UV of each landmark index, the same for every face. ``given``: ``uv`` as passed, (L, 2) or
-    (F, L, 2) in [0, 1].
+    ``bbox``: x, y normalised by each face's bounding box (``box``: (lo, hi) (F, 2) when known,
+    as ``bounds(points)``). ``canonical``: MediaPipe's canonical UV of each landmark index, the
+    same for every face. ``given``: ``uv`` as passed, (L, 2) or (F, L, 2) in [0, 1].
     """
     if config.param == "bbox":
         columns = np.ascontiguousarray(np.moveaxis(points[..., :2], -1, 1))  # (F, 2, L)
-        lo, hi = columns.min(axis=2, keepdims=True), columns.max(axis=2, keepdims=True)
+        if box is None:
+            lo, hi = columns.min(axis=2, keepdims=True), columns.max(axis=2, keepdims=True)
+        else:
+            lo, hi = box[0][:, :, None], box[1][:, :, None]
         return np.ascontiguousarray(np.moveaxis((columns - lo) / (hi - lo), 1, -1))
     if config.param == "canonical":
         return canonical_face().uv[: points.shape[1]].copy()

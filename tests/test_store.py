@@ -17,7 +17,15 @@ from bezier_batch import dispatch
 from bezier_batch.cli import main
 from bezier_batch.io import exr, manifest
 from bezier_batch.io.outputs import OutputOptions
-from bezier_batch.io.store import RECORDS, STORE_NAME, StoreError, read_records
+from bezier_batch.io.store import (
+    ID_BYTES,
+    RECORDS,
+    STORE_NAME,
+    StoreError,
+    decode_ids,
+    encode_ids,
+    read_records,
+)
 from bezier_batch.synth import write_synthetic
 
 ARRAYS = (
@@ -65,9 +73,10 @@ def test_every_array_reads_with_zarr_tensorstore_and_xarray(exr_and_store):
     for name in names:
         values = group[name][:]
         assert values.shape[0] == 20, name
-        if name == "ids":  # tensorstore has no Zarr v3 string type (docs/stores.md)
-            assert list(values) == [str(i) for i in range(20)]
-            continue
+        if name == "ids":  # zero-padded UTF-8 (tensorstore has no Zarr v3 string type)
+            assert values.dtype == np.uint8 and values.shape == (20, ID_BYTES)
+            texts = [bytes(row).rstrip(b"\0").decode() for row in values]
+            assert texts == [str(i) for i in range(20)] == bb.open_store(path).ids
         spec = {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(path / name)}}
         read = ts.open(spec, read=True).result().read().result()
         np.testing.assert_array_equal(read, values, err_msg=name)
@@ -217,7 +226,7 @@ def check_consistent(out: Path) -> None:
     rows = manifest.latest(out)
     for shard, record in read_records(path).items():
         first, count = record["first"], record["count"]
-        assert record["ids"] == list(group["ids"][first : first + count])
+        assert record["ids"] == decode_ids(group["ids"][first : first + count])
         assert (group["status"][first : first + count] == 1).all()
         assert np.isfinite(group["depth"][first : first + count]).all()
         assert all(rows[i]["status"] == "ok" for i in record["ids"]), shard
@@ -390,3 +399,60 @@ def test_a_canonical_store_decodes_the_full_surface_with_its_alignment(tmp_path)
         scale = np.ptp(want[name])
         np.testing.assert_allclose(got[name], want[name], rtol=0, atol=2e-6 * scale, err_msg=name)
     np.testing.assert_array_equal(got["mask"], want["mask"])
+
+
+def test_ids_are_zero_padded_utf8_and_long_ones_cut_at_a_character():
+    ids = ["", "a", "é face", "x" * ID_BYTES, "é" * ID_BYTES]
+    values = encode_ids(ids)
+    assert values.dtype == np.uint8 and values.shape == (5, ID_BYTES)
+    assert bytes(values[2]).rstrip(b"\0") == "é face".encode()
+    decoded = decode_ids(values)
+    assert decoded[:4] == ids[:4]
+    assert decoded[4] == "é" * (ID_BYTES // 2)  # two bytes a character: cut where one ends
+    assert decode_ids(np.array(["a", "b"], dtype=object)) == ["a", "b"]  # format 1: strings
+
+
+def test_manifest_rows_of_a_chunk_are_the_rows_made_one_at_a_time():
+    from bezier_batch.io.store import ok_line, ok_lines
+
+    count = 40
+    rng = np.random.default_rng(3)
+    rmse = rng.random(count)
+    rmse[[1, 2, 3]] = np.nan, np.inf, -np.inf
+    metrics = {
+        "rmse": rmse,
+        "max_error": rng.random(count).tolist(),
+        "rmse_rel": rng.random(count) * 1e-30,
+        "min_patch_landmarks": np.arange(count),
+        "max_patch_cond": [float("nan")] + (rng.random(count - 1) * 1e20).tolist(),
+        "alignment": np.r_[np.full((1, 16), np.nan), rng.random((count - 1, 16))],
+        "normalise": ["none"] * count,
+        "flag": [True, None] * (count // 2),
+        dispatch.FINGERPRINT: [f'é"\\%s{i}' for i in range(count)],
+    }
+    ids = [f'face "{i}" % é\n' for i in range(count)]
+    at = np.arange(0, count, 3)
+    made = ok_lines(ids, at, metrics)
+    for line, i in zip(made, at, strict=True):
+        one = {k: v[i].tolist() if isinstance(v, np.ndarray) else v[i] for k, v in metrics.items()}
+        alone = ok_line(ids[i], one)
+        assert line.rsplit('"t": ', 1)[0] == alone.rsplit('"t": ', 1)[0]
+        assert line.endswith("}\n") and json_keys(line) == json_keys(alone)
+
+
+def json_keys(line: str) -> list[str]:
+    import json
+
+    return list(json.loads(line))
+
+
+def test_the_reader_fingerprints_blocks_as_each_face_alone(tmp_path):
+    faces = bb.synthetic_faces(300, seed=5)
+    np.save(tmp_path / "faces.npy", faces.astype(np.float32))
+    read = list(dispatch.faces_from_files([tmp_path / "faces.npy"]))
+    assert [f.id for f in read] == [f"faces#{i}" for i in range(300)]
+    for face, landmarks in zip(read, faces.astype(np.float32), strict=True):
+        assert face.landmarks.dtype == np.float64 and not isinstance(face.landmarks, np.memmap)
+        np.testing.assert_array_equal(face.landmarks, landmarks)
+        assert face.fingerprint == dispatch.fingerprint(landmarks)
+    assert dispatch.fingerprints(faces) == [dispatch.fingerprint(f) for f in faces]

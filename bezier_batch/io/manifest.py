@@ -11,8 +11,11 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from json.encoder import encode_basestring_ascii
 from pathlib import Path
+
+import numpy as np
 
 NAME = "manifest.jsonl"
 
@@ -27,6 +30,52 @@ def line(row: dict) -> str:
     row = {"reason": None, "rmse": None, "max_error": None, "files": [], **row}
     row.setdefault("t", round(time.time(), 3))
     return json.dumps({k: _finite(v) for k, v in row.items()}) + "\n"
+
+
+def lines(fields: dict[str, object], count: int, shared: frozenset[str] = frozenset()) -> list[str]:
+    """``count`` rows as ``line`` makes them (the same text), from ``fields``: name -> a
+    column of ``count`` values (a sequence or a NumPy array), or for the names in ``shared``
+    one value of every row; in one pass (each value serialised by the JSON encoder's rules,
+    the rows formatted from one template), several times faster than ``line`` a row. ``t``
+    (now unless given) is shared by all rows."""
+    defaults = {"reason": None, "rmse": None, "max_error": None, "files": []}
+    every = {**defaults, **fields}
+    shared = shared | {name for name in defaults if name not in fields}
+    if "t" not in every:
+        every["t"], shared = round(time.time(), 3), shared | {"t"}
+    template, texts = [], []
+    for name, values in every.items():
+        key = encode_basestring_ascii(name).replace("%", "%%")
+        if name not in shared:
+            template.append(f"{key}: %s")
+            texts.append(_texts(values, count))
+        else:  # one value for every row
+            template.append(f"{key}: " + json.dumps(_finite(values)).replace("%", "%%"))
+    form = "{" + ", ".join(template) + "}\n"
+    return [form % row for row in zip(*texts, strict=True)] if texts else [form] * count
+
+
+def _texts(values: Sequence | np.ndarray, count: int) -> list[str]:
+    """The JSON text of each of ``count`` values, as ``line`` writes them (non-finite floats
+    null at the top level)."""
+    if len(values) != count:
+        raise ValueError(f"a column of {len(values)} values for {count} rows")
+    if isinstance(values, np.ndarray) and values.ndim == 1 and values.dtype.kind == "f":
+        texts = list(map(float.__repr__, values.astype(np.float64).tolist()))
+        for bad in np.flatnonzero(~np.isfinite(values)).tolist():
+            texts[bad] = "null"
+        return texts
+    if isinstance(values, np.ndarray):
+        values = values.tolist()
+    return [_text(value) for value in values]
+
+
+def _text(value) -> str:
+    if isinstance(value, float):
+        return float.__repr__(value) if math.isfinite(value) else "null"
+    if isinstance(value, str):
+        return encode_basestring_ascii(value)
+    return json.dumps(value)
 
 
 class Manifest:

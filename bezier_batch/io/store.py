@@ -2,7 +2,8 @@
 
 Layout (every array's first axis is the face, in input order; dimension names for xarray):
 
-- ``ids`` (F,) strings; ``status`` (F,) uint8: 0 not written, 1 ok, 2 failed;
+- ``ids`` (F, ID_BYTES) uint8: each face's id in UTF-8, zero-padded (every Zarr v3 reader has
+  uint8; tensorstore has no string type); ``status`` (F,) uint8: 0 not written, 1 ok, 2 failed;
 - ``nets`` (F, K, C, 3) float32, C = (p + 1)(q + 1), coefficient c = i (q + 1) + j;
   ``outline`` (F, B, 2) float64, the face region's polygon in (u, v) (the mask channel);
 - ``centroid`` (F, 3), ``scale``, ``rmse``, ``max_error``, ``rmse_rel`` (F,) float64;
@@ -45,7 +46,8 @@ from . import atomic, manifest
 STORE_NAME = "faces.zarr"
 RECORDS = "shards.jsonl"  # beside the store (a file inside it would trouble zarr's listing)
 FORMAT = "bezier-batch faces store"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: ids as zero-padded UTF-8 bytes (1: a Zarr string array, still read)
+ID_BYTES = 256  # bytes of UTF-8 a face id keeps in ``ids`` (a longer one is cut at a character)
 #: --store-codec -> (Blosc compressor name, level); both through the Zarr v3 core ``blosc``
 #: codec (byte shuffle for floats, bit shuffle for uint8), which every Zarr v3 reader has.
 STORE_CODECS = {"lz4": ("lz4", 5), "zstd": ("zstd", 1), "none": None}
@@ -124,7 +126,16 @@ def store_arrays(config: FitConfig, options: StoreOptions, faces: int = 0) -> li
     inner = math.gcd(faces, NETS_CHUNK) if faces else NETS_CHUNK
     h, w = options.grid.shape
     arrays = [
-        ArraySpec("ids", (), "str", ("face",), None, "", "face id"),
+        ArraySpec(
+            "ids",
+            (ID_BYTES,),
+            "uint8",
+            ("face", "id_byte"),
+            None,
+            0,
+            f"face id: UTF-8, zero-padded to {ID_BYTES} bytes (a longer id cut at a character); "
+            "bytes(row).rstrip(b'\\0').decode()",
+        ),
         ArraySpec("status", (), "uint8", ("face",), None, 0, "0 not written, 1 ok, 2 failed"),
         ArraySpec(
             "nets",
@@ -218,17 +229,43 @@ def store_attributes(config: FitConfig, options: StoreOptions, shard_faces: int)
 # -- encoding: shards exactly as the arrays' codec metadata says ---------------------------------
 
 
-def _compressor(codec: str, dtype: str):
-    """The numcodecs compressor of ``codec`` for ``dtype`` (None: no compression)."""
+def encode_ids(ids: Sequence[str]) -> np.ndarray:
+    """(n, ID_BYTES) uint8: each id's UTF-8, zero-padded; an id longer than ID_BYTES is cut at
+    the last whole character that fits."""
+    data = []
+    for face_id in ids:
+        raw = face_id.encode("utf-8")
+        if len(raw) > ID_BYTES:
+            raw = raw[:ID_BYTES].decode("utf-8", "ignore").encode("utf-8")
+        data.append(raw)
+    return np.array(data, dtype=f"S{ID_BYTES}").view(np.uint8).reshape(len(data), ID_BYTES)
+
+
+def decode_ids(values: np.ndarray) -> list[str]:
+    """The ids of an ``ids`` array: (n, W) zero-padded UTF-8 bytes, or (n,) strings (format 1)."""
+    values = np.asarray(values)
+    if values.ndim == 1:
+        return [str(i) for i in values]
+    rows = np.ascontiguousarray(values, np.uint8).view(f"S{values.shape[1]}").reshape(-1)
+    return [row.decode("utf-8") for row in rows.tolist()]
+
+
+def _shuffle(spec: ArraySpec) -> str:
+    """Blosc's shuffle of an array: none for the ids' text, bit shuffle for the uint8 mask, byte
+    shuffle for numbers of several bytes."""
+    if spec.name == "ids" or spec.dtype == "str":
+        return "noshuffle"
+    return "bitshuffle" if spec.dtype == "uint8" else "shuffle"
+
+
+def _compressor(codec: str, spec: ArraySpec):
+    """The numcodecs compressor of ``codec`` for the array ``spec`` (None: no compression)."""
     import numcodecs
 
     if STORE_CODECS[codec] is None:
         return None
     cname, level = STORE_CODECS[codec]
-    if dtype == "str":
-        shuffle = numcodecs.Blosc.NOSHUFFLE
-    else:
-        shuffle = numcodecs.Blosc.BITSHUFFLE if dtype == "uint8" else numcodecs.Blosc.SHUFFLE
+    shuffle = getattr(numcodecs.Blosc, _shuffle(spec).upper())
     return numcodecs.Blosc(cname=cname, clevel=level, shuffle=shuffle)
 
 
@@ -240,12 +277,8 @@ def _zarr_codecs(spec: ArraySpec, codec: str):
     if STORE_CODECS[codec] is None:
         return serializer, None
     cname, level = STORE_CODECS[codec]
-    if spec.dtype == "str":
-        shuffle, typesize = "noshuffle", 1
-    else:
-        shuffle = "bitshuffle" if spec.dtype == "uint8" else "shuffle"
-        typesize = np.dtype(spec.dtype).itemsize
-    blosc = BloscCodec(cname=cname, clevel=level, shuffle=shuffle, typesize=typesize)
+    typesize = 1 if spec.dtype == "str" else np.dtype(spec.dtype).itemsize
+    blosc = BloscCodec(cname=cname, clevel=level, shuffle=_shuffle(spec), typesize=typesize)
     return serializer, (blosc,)
 
 
@@ -255,7 +288,7 @@ class _Encoder:
 
     def __init__(self, spec: ArraySpec, codec: str):
         self.spec = spec
-        self.compress = _compressor(codec, spec.dtype)
+        self.compress = _compressor(codec, spec)
 
     def chunk(self, values: np.ndarray) -> bytes:
         if self.spec.dtype == "str":
@@ -397,7 +430,7 @@ class ShardFiles:
         """Write a gathered shard's files (``ids``, ``prints``: its faces' ids and landmark
         fingerprints), retrying transient errors; returns its record, or the message when the
         disk is full."""
-        state.buffers["ids"][: len(ids)] = ids
+        state.buffers["ids"][: len(ids)] = encode_ids(ids)
         record = {"shard": shard, "first": shard * self.faces, "count": len(ids), "ids": ids}
         record["fingerprints"] = prints
         for attempt in range(1, WRITE_ATTEMPTS + 1):
@@ -764,10 +797,17 @@ def ok_line(face_id: str, metrics: dict) -> str:
     return manifest.line({"id": face_id, "status": "ok", "reason": None, **metrics, "files": []})
 
 
-def ok_lines(ids: list[str], at: np.ndarray, metrics: dict[str, list]) -> list[str]:
-    """The manifest lines of faces ``at`` (``ids``, ``metrics`` columns) whose only output is
-    the store."""
-    return [ok_line(ids[i], {name: column[i] for name, column in metrics.items()}) for i in at]
+def ok_lines(ids: list[str], at: np.ndarray, metrics: dict[str, Sequence]) -> list[str]:
+    """The manifest lines of faces ``at`` (``ids``, ``metrics`` columns: lists or arrays) whose
+    only output is the store: ``ok_line`` of each, made in one pass (``manifest.lines``)."""
+    at = np.asarray(at, np.int64)
+    columns = {
+        name: column[at] if isinstance(column, np.ndarray) else [column[i] for i in at.tolist()]
+        for name, column in metrics.items()
+    }
+    fields = {"id": [ids[i] for i in at.tolist()], "status": "ok", "reason": None, **columns}
+    fields["files"] = []
+    return manifest.lines(fields, len(at), frozenset({"status", "reason", "files"}))
 
 
 # -- reading ------------------------------------------------------------------------------------
@@ -820,7 +860,7 @@ class FaceStore:
     @property
     def ids(self) -> list[str]:
         if self._ids is None:
-            self._ids = [str(i) for i in self.group["ids"][:]]
+            self._ids = decode_ids(self.group["ids"][:])
         return self._ids
 
     @property
