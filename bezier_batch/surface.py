@@ -10,17 +10,23 @@ canonical orientation and centred on t:
     D_m = R^T (X_m - t) - s C_m                    (the fit's targets)
     S(u) = R (s B(u) + D(u)) + t                    (the surface, prepared frame)
 
-with B(u) the canonical mesh's piecewise-linear interpolation in its UV triangles. So ``depth``
+with B(u) the canonical mesh's C1 interpolation in its UV triangles (``base_points``). So ``depth``
 is the displacement along the canonical face's depth axis (pose-free: the same pixel and the
 same direction on every face), ``position`` and ``normal`` are the full surface in the prepared
 frame, and nets + config + alignment reproduce every channel exactly. The fit is linear and acts
 on each coordinate alike, so fitting in the aligned frame gives the same surface as fitting
 X - (s R C + t) in the prepared frame.
 
-B outside the mesh (past the face oval) is continued along rays from the oval's centre: constant
-along each ray, so B stays continuous on all of [0, 1]^2. Base derivatives (for normals) are
-central differences of B at a fixed step ``STEP``: exact inside a triangle, the average of both
-sides within ``STEP`` of an edge, the same at any grid resolution.
+B is a reduced Hsieh-Clough-Tocher interpolant of the canonical mesh (matplotlib's
+``CubicTriInterpolator``, ``kind="min_E"``: cubic on each third of each UV triangle, vertex
+gradients that minimise its bending energy): it passes through the mesh's vertices (B(u_m) = C_m
+up to rounding, so the canonical face's own displacement is 0) and its gradient is continuous
+across triangle edges, so position = base + displacement is C1 wherever the displacement is
+(a piecewise-linear base left a gradient seam along every edge). B outside the mesh (past the
+face oval) is continued along rays from the oval's centre: constant along each ray, so B stays
+continuous on all of [0, 1]^2 (C1 inside the oval, where the mask is). Base derivatives (for
+normals) are the interpolant's analytic gradient inside the mesh, central differences at a fixed
+step ``STEP`` outside it.
 """
 
 from __future__ import annotations
@@ -109,11 +115,17 @@ def compose(alignment: np.ndarray, base: np.ndarray, displacement: np.ndarray) -
 
 @lru_cache(maxsize=1)
 def _mesh():
-    """The canonical UV mesh's triangle finder, vertices (468, 3) and the oval's ray table."""
-    from matplotlib.tri import Triangulation
+    """The canonical UV mesh's triangle finder, its C1 interpolants of x, y and z, vertices
+    (468, 3) and the oval's ray table."""
+    from matplotlib.tri import CubicTriInterpolator, Triangulation
 
     face = canonical_face()
-    finder = Triangulation(face.uv[:, 0], face.uv[:, 1], face.triangles).get_trifinder()
+    triangulation = Triangulation(face.uv[:, 0], face.uv[:, 1], face.triangles)
+    finder = triangulation.get_trifinder()
+    interpolants = tuple(
+        CubicTriInterpolator(triangulation, face.xyz[:, i].copy(), kind="min_E", trifinder=finder)
+        for i in range(3)
+    )
     oval = outline_indices()
     centre = face.uv[oval].mean(axis=0)
     angle = np.arctan2(*(face.uv[oval] - centre).T[::-1])
@@ -121,46 +133,65 @@ def _mesh():
     if not (np.all(turns > 0) or np.all(turns < 0)):
         raise AssertionError("the canonical face oval is not star-shaped about its centre")
     order = np.argsort(angle)
-    return finder, face, oval[order], centre, angle[order]
+    return finder, interpolants, face, oval[order], centre, angle[order]
+
+
+INWARD = 1e-9  # fraction of the way to the oval's centre that its crossing points are moved
+
+
+def _interpolate(uv: np.ndarray, gradient: bool = False) -> np.ndarray:
+    """(N, 3) values, or with ``gradient`` (N, 3, 2) d/du, d/dv, of the mesh's interpolants at
+    (N, 2) uv inside the mesh (NaN outside)."""
+    interpolants = _mesh()[1]
+    x, y = uv[:, 0], uv[:, 1]
+    if not gradient:
+        return np.stack([np.ma.filled(f(x, y), np.nan) for f in interpolants], axis=-1)
+    parts = [
+        np.stack([np.ma.filled(g, np.nan) for g in f.gradient(x, y)], -1) for f in interpolants
+    ]
+    return np.stack(parts, axis=-2)
+
+
+def _crossings(uv: np.ndarray) -> np.ndarray:
+    """(N, 2) where the rays from the oval's centre through (N, 2) uv outside the mesh cross
+    the oval, moved ``INWARD`` toward the centre so that they lie inside the mesh."""
+    _, _, face, oval, centre, angles = _mesh()
+    ray = uv - centre
+    theta = np.arctan2(ray[:, 1], ray[:, 0])
+    first = (np.searchsorted(angles, theta) - 1) % len(oval)  # edge first -> first + 1
+    p0, p1 = face.uv[oval[first]], face.uv[oval[(first + 1) % len(oval)]]
+    # the ray centre + r * ray meets p0 + f (p1 - p0): solve for f
+    e, g = p1 - p0, p0 - centre
+    cross = ray[:, 0] * e[:, 1] - ray[:, 1] * e[:, 0]
+    f = np.clip((g[:, 0] * ray[:, 1] - g[:, 1] * ray[:, 0]) / cross, 0.0, 1.0)
+    crossing = p0 + f[:, None] * e
+    return crossing + INWARD * (centre - crossing)
 
 
 def base_points(uv: np.ndarray) -> np.ndarray:
-    """B(u) (..., 3): the canonical mesh at (..., 2) uv, linear in each UV triangle, continued
-    past the face oval along rays from its centre."""
-    finder, face, oval, centre, angles = _mesh()
+    """B(u) (..., 3): the canonical mesh's C1 interpolant at (..., 2) uv (through its
+    vertices), continued past the face oval along rays from its centre."""
     flat = np.asarray(uv, np.float64).reshape(-1, 2)
-    out = np.empty((flat.shape[0], 3))
-    tri = finder(flat[:, 0], flat[:, 1])
-    inside = tri >= 0
-    corners = face.triangles[tri[inside]]  # (N, 3)
-    a, b, c = (face.uv[corners[:, i]] for i in range(3))
-    p = flat[inside]
-    det = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
-    lb = ((p - a)[:, 0] * (c - a)[:, 1] - (p - a)[:, 1] * (c - a)[:, 0]) / det
-    lc = ((b - a)[:, 0] * (p - a)[:, 1] - (b - a)[:, 1] * (p - a)[:, 0]) / det
-    xyz = face.xyz[corners]
-    out[inside] = (1 - lb - lc)[:, None] * xyz[:, 0] + lb[:, None] * xyz[:, 1]
-    out[inside] += lc[:, None] * xyz[:, 2]
-    if not inside.all():
-        ray = flat[~inside] - centre
-        theta = np.arctan2(ray[:, 1], ray[:, 0])
-        first = (np.searchsorted(angles, theta) - 1) % len(oval)  # edge first -> first + 1
-        p0, p1 = face.uv[oval[first]], face.uv[oval[(first + 1) % len(oval)]]
-        # the ray centre + r * ray meets p0 + f (p1 - p0): solve for f
-        e, g = p1 - p0, p0 - centre
-        cross = ray[:, 0] * e[:, 1] - ray[:, 1] * e[:, 0]
-        f = np.clip((g[:, 0] * ray[:, 1] - g[:, 1] * ray[:, 0]) / cross, 0.0, 1.0)
-        x0, x1 = face.xyz[oval[first]], face.xyz[oval[(first + 1) % len(oval)]]
-        out[~inside] = x0 + f[:, None] * (x1 - x0)
+    out = _interpolate(flat)
+    outside = np.isnan(out).any(axis=-1)
+    if outside.any():
+        out[outside] = _interpolate(_crossings(flat[outside]))
     return out.reshape(np.shape(uv)[:-1] + (3,))
 
 
 def base_derivatives(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(B_u, B_v), each (..., 3): central differences of ``base_points`` at step ``STEP``."""
-    du, dv = np.array([STEP, 0.0]), np.array([0.0, STEP])
-    b_u = (base_points(uv + du) - base_points(uv - du)) / (2 * STEP)
-    b_v = (base_points(uv + dv) - base_points(uv - dv)) / (2 * STEP)
-    return b_u, b_v
+    """(B_u, B_v), each (..., 3): the interpolant's gradient inside the mesh; outside it, central
+    differences of ``base_points`` at step ``STEP``."""
+    flat = np.asarray(uv, np.float64).reshape(-1, 2)
+    gradient = _interpolate(flat, gradient=True)  # (N, 3, 2)
+    outside = np.isnan(gradient).any(axis=(-1, -2))
+    if outside.any():
+        rest = flat[outside]
+        du, dv = np.array([STEP, 0.0]), np.array([0.0, STEP])
+        gradient[outside, :, 0] = (base_points(rest + du) - base_points(rest - du)) / (2 * STEP)
+        gradient[outside, :, 1] = (base_points(rest + dv) - base_points(rest - dv)) / (2 * STEP)
+    shape = np.shape(uv)[:-1] + (3,)
+    return gradient[..., 0].reshape(shape), gradient[..., 1].reshape(shape)
 
 
 def grid_points(grid: GridSpec) -> np.ndarray:

@@ -92,6 +92,50 @@ def test_base_interpolates_the_mesh_and_is_continuous():
     assert steps.max() < 200 * np.median(steps[steps > 0]) and steps.max() < 0.05
 
 
+def test_base_is_c1_across_the_mesh_edges():
+    """The base's gradient is continuous across every interior edge of the UV mesh (a
+    piecewise-linear base jumps there by a fair share of the gradient itself): stepping 1e-8
+    to either side of each edge's midpoint changes it by less than 1e-4 of its size."""
+    face = params.canonical_face()
+    tri = face.triangles
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    inner = unique[count == 2]  # shared by two triangles
+    a, b = face.uv[inner[:, 0]], face.uv[inner[:, 1]]
+    middle = (a + b) / 2
+    across = (b - a)[:, ::-1] * np.array([1.0, -1.0])
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    side = [np.stack(surface.base_derivatives(middle + e * 1e-8 * across), -1) for e in (1, -1)]
+    jump = np.linalg.norm(side[0] - side[1], axis=(-1, -2))
+    assert np.all(jump < 1e-4 * np.linalg.norm(side[0], axis=(-1, -2)))
+    # the gradient is that of base_points: central differences agree (at triangle centroids)
+    centroids = face.uv[tri].mean(axis=1)
+    du, dv = surface.base_derivatives(centroids)
+    for step, want in ((np.array([1e-6, 0.0]), du), (np.array([0.0, 1e-6]), dv)):
+        ahead, behind = surface.base_points(centroids + step), surface.base_points(centroids - step)
+        numeric = (ahead - behind) / 2e-6
+        np.testing.assert_allclose(want, numeric, atol=1e-4 * np.abs(want).max())
+
+
+def test_full_surface_has_no_gradient_seams(real_face):
+    """base + displacement along three lines inside the face, across many mesh triangles: the
+    largest second difference falls as h^2 (about 1/16 when h falls 4x), as a C1 surface's
+    does; a gradient seam (the piecewise-linear base's, at every edge) makes it fall as h
+    (about 1/4: measured 0.18-0.27 with that base)."""
+    result = bb.fit(real_face, CANONICAL)
+    for u0, v0, u1, v1 in (
+        (0.25, 0.45, 0.75, 0.45),
+        (0.35, 0.25, 0.35, 0.75),
+        (0.3, 0.35, 0.7, 0.65),
+    ):
+        largest = []
+        for count in (2001, 8001):
+            t = np.linspace(0.0, 1.0, count)[:, None]
+            points = result.evaluate_points(np.array([u0, v0]) + t * np.array([u1 - u0, v1 - v0]))
+            largest.append(np.linalg.norm(np.diff(points[0], 2, axis=0), axis=-1).max())
+        assert largest[1] / largest[0] < 0.1
+
+
 def test_full_surface_channels_are_the_composition(real_face):
     """position = R (s B + D) + t and depth = D_z, reproduced from nets + alignment alone."""
     result = bb.fit(real_face, CANONICAL)
