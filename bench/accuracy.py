@@ -1,6 +1,6 @@
 """Held-out accuracy of every fitting mode beside scipy's RBF interpolators, on one protocol.
 
-    python bench/accuracy.py [--synthetic 32] [--folds 5] [--out bench/results/cpu-accuracy-v2]
+    python bench/accuracy.py [--synthetic 32] [--folds 5] [--out bench/results/cpu-accuracy-v3]
 
 Protocol (issue 17): k folds of landmarks (one seeded permutation shared by all faces); each
 landmark is predicted by a fit that did not see it (its weight 0, as ``holdout_rmse``); its
@@ -136,7 +136,8 @@ def canonical_alone(points, fold):
 def summary(prediction, points, extent, calibration=None) -> dict:
     """Median relative 3-D and z errors over all (face, landmark) pairs, and the uncertainty's
     calibration: the share of depth errors within 2 sigma (the surface's sigma, and the
-    predictive one that adds the landmark noise) and Spearman's rho of sigma with |error|."""
+    predictive one that adds the landmark noise) and Spearman's rho of each sigma with |error|
+    (a held-out landmark's error is a new landmark's: the predictive sigma is its forecast)."""
     error = prediction - points
     row = {
         "error_3d": float(np.median(np.linalg.norm(error, axis=-1) / extent[:, None])),
@@ -148,6 +149,8 @@ def summary(prediction, points, extent, calibration=None) -> dict:
         row["within_2_sigma_predictive"] = float(np.mean(depth_error <= 2 * predictive))
         rho = spearmanr(sigma.ravel(), depth_error.ravel()).statistic
         row["spearman_sigma_error"] = float(rho)
+        rho = spearmanr(predictive.ravel(), depth_error.ravel()).statistic
+        row["spearman_predictive_error"] = float(rho)
     return row
 
 
@@ -178,14 +181,15 @@ def jump_ratio(face: np.ndarray, config: bb.FitConfig, skip_lips: bool = False) 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--folds", type=int, default=5)
-    parser.add_argument("--synthetic", type=int, default=32, help="synthetic faces (default 32)")
+    parser.add_argument(
+        "--synthetic", type=int, default=32, help="synthetic faces (default 32; 0: none)"
+    )
     parser.add_argument("--params", default="canonical,bbox")
     parser.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
     args = parser.parse_args()
-    sets = {
-        "astronaut (real)": bb.sample_faces()["astronaut"][None],
-        "synthetic": bb.synthetic_faces(args.synthetic, seed=17),
-    }
+    sets = {"astronaut (real)": bb.sample_faces()["astronaut"][None]}
+    if args.synthetic > 0:  # 0: the real face only
+        sets["synthetic"] = bb.synthetic_faces(args.synthetic, seed=17)
     rows = []
     started = time.perf_counter()
     for set_name, faces in sets.items():
@@ -234,7 +238,7 @@ def markdown(rows: list[dict]) -> str:
         out += [
             f"\n### {key[0]} faces, `{key[1]}` uv\n",
             "| mode | 3-D error | z error | jump ratio | off the lips | within 2σ (surface / "
-            "predictive) | Spearman σ, err |",
+            "predictive) | Spearman σ, err (surface / predictive) |",
             "| --- | --- | --- | --- | --- | --- | --- |",
         ]
         for r in rows:
@@ -249,7 +253,11 @@ def markdown(rows: list[dict]) -> str:
                 f"{r['within_2_sigma']:.1%} / {r['within_2_sigma_predictive']:.1%}"
                 if "within_2_sigma" in r
                 else "",
-                f"{r['spearman_sigma_error']:.2f}" if "spearman_sigma_error" in r else "",
+                " / ".join(
+                    f"{r[k]:.2f}"
+                    for k in ("spearman_sigma_error", "spearman_predictive_error")
+                    if k in r
+                ),
             ]
             out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"

@@ -234,6 +234,14 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "auto with --param canonical); auto: chosen per face by generalised cross-validation "
         "over 1e-6..1e-2, on the host (the choice goes into the manifest as 'smoothness')",
     )
+    method.add_argument(
+        "--penalty",
+        choices=("differences", "bending"),
+        default=defaults.penalty,
+        help="what --smoothness weighs: differences (second differences of each control net, "
+        "default) or bending (with --fit coupled: each patch's thin-plate bending energy in "
+        "closed form; auto then searches 1e-9..1e-5)",
+    )
     out = parser.add_argument_group("outputs")
     out.add_argument(
         "--outputs",
@@ -578,6 +586,7 @@ def _fit(args: argparse.Namespace) -> int:
         normalise=args.normalise,
         base=args.base or "auto",
         fit=args.fit,
+        penalty=args.penalty,
     )
     outputs = (
         ()

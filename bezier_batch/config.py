@@ -18,12 +18,14 @@ Param = Literal["bbox", "canonical", "given"]
 Normalise = Literal["none", "bbox", "interocular"]
 Base = Literal["canonical", "none"]
 Fit = Literal["patch", "coupled"]
+Penalty = Literal["differences", "bending"]
 
 BLENDS = ("smooth", "gaussian")
 PARAMS = ("bbox", "canonical", "given")
 NORMALISES = ("none", "bbox", "interocular")
 BASES = ("canonical", "none")
 FITS = ("patch", "coupled")
+PENALTIES = ("differences", "bending")
 MAX_DEGREE = 8
 
 #: channel name -> number of components, in the order maps are stacked.
@@ -112,6 +114,11 @@ class FitConfig:
       neighbouring patches agree where their windows overlap; ``bezier_batch.systems``).
       Default: ``coupled`` for ``param="canonical"`` (one shared linear map, applied on the
       device), ``patch`` otherwise (a per-face coupled system is solved on the host).
+    - ``penalty``: what ``smoothness`` weighs: ``differences`` (second differences of each
+      control net, the default) or ``bending`` (``fit="coupled"`` only: each patch's thin-plate
+      bending energy, the integral of S_uu^2 + 2 S_uv^2 + S_vv^2 over its window inside
+      [0, 1]^2, in closed form; the same penalty at any patch size, so finer layouts pay;
+      ``auto`` then searches ``systems.BENDING_LAMBDAS``).
     """
 
     patches: tuple[int, int] = (4, 4)
@@ -125,6 +132,7 @@ class FitConfig:
     normalise: Normalise = "none"
     base: Base | Literal["auto"] = "auto"
     fit: Fit | None = None
+    penalty: Penalty = "differences"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))
@@ -146,6 +154,7 @@ class FitConfig:
             ("normalise", NORMALISES),
             ("base", BASES),
             ("fit", FITS),
+            ("penalty", PENALTIES),
         )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
@@ -156,6 +165,11 @@ class FitConfig:
             raise ConfigError(
                 f"base='canonical' needs param='canonical' (got param={self.param!r}): the base is "
                 "the canonical face in its own UV; use base='none'"
+            )
+        if self.penalty == "bending" and self.fit != "coupled":
+            raise ConfigError(
+                "penalty='bending' needs fit='coupled' (the per-patch kernels weigh second "
+                "differences of the control net)"
             )
         if not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ConfigError(f"sigma must be > 0, got {self.sigma}")

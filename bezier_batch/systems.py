@@ -35,6 +35,7 @@ from .reference import ControlNets
 
 COUPLING = 0.01  # weight of the overlap-agreement penalty (tuned on held-out error, bench/)
 LAMBDAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)  # the smoothness grid of ``smoothness="auto"``
+BENDING_LAMBDAS = (1e-9, 1e-8, 1e-7, 1e-6, 1e-5)  # the same for ``penalty="bending"``
 FACE_CHUNK = 16  # faces per vectorised step: bounds memory at (chunk, K C, K C)
 
 
@@ -67,15 +68,29 @@ def designs(uv: np.ndarray, config: FitConfig) -> tuple[np.ndarray, np.ndarray, 
     return phi, psi, inside
 
 
+def lambdas(config: FitConfig) -> tuple[float, ...]:
+    """The smoothness grid that ``smoothness="auto"`` searches for ``config.penalty``."""
+    return BENDING_LAMBDAS if config.penalty == "bending" else LAMBDAS
+
+
 @lru_cache(maxsize=32)
-def _penalties(layout: PatchLayout, degree: tuple[int, int]) -> tuple[np.ndarray, ...]:
-    """(ridge part, smoothness part, coupling part), each (K C, K C), per unit of n."""
+def _penalties(
+    layout: PatchLayout, degree: tuple[int, int], kind: str = "differences"
+) -> tuple[np.ndarray, ...]:
+    """(ridge part, smoothness part, coupling part), each (K C, K C), per unit of n; ``kind``:
+    the smoothness part's penalty (``FitConfig.penalty``)."""
     windows = layout.windows()
     p, q = degree
     area = (windows[:, 1] - windows[:, 0]) * (windows[:, 3] - windows[:, 2])
     c = (p + 1) * (q + 1)
     ridge = np.kron(np.diag(area), np.eye(c))
-    smooth = np.kron(np.diag(area), reference.smoothness_matrix(p, q))
+    if kind == "bending":
+        smooth = np.zeros_like(ridge)
+        for k in range(layout.count):
+            sl = slice(k * c, (k + 1) * c)
+            smooth[sl, sl] = bending_matrix(windows[k], degree)
+    else:
+        smooth = np.kron(np.diag(area), reference.smoothness_matrix(p, q))
     coupling = np.zeros_like(ridge)
     k = layout.count
     for a in range(k):
@@ -106,9 +121,43 @@ def _overlap_grams(first: np.ndarray, second: np.ndarray, degree: int):
     return [[(bi * weights[:, None]).T @ bj for bj in bases] for bi in bases]
 
 
+def _derivative_grams(lo: float, hi: float, window, degree: int) -> list[np.ndarray]:
+    """[G0, G1, G2], each (d+1, d+1): G_r = integral over [lo, hi] (in u) of the r-th
+    s-derivatives of the Bernstein basis of the window [window[0], window[1]], outer products."""
+    d = degree
+    nodes, weights = np.polynomial.legendre.leggauss(d + 1)  # exact for degree 2d
+    x = lo + (hi - lo) * (nodes + 1) / 2
+    weights = weights * (hi - lo) / 2
+    s = (x - window[0]) / (window[1] - window[0])
+    bases = [reference.bernstein(d, s), reference.bernstein_derivative(d, s)]
+    second = np.zeros_like(bases[0])
+    if d >= 2:  # d (d - 1) (b_{i-2} - 2 b_{i-1} + b_i) of degree d - 2
+        low = reference.bernstein(d - 2, s)
+        pad = np.zeros(low.shape[:-1] + (2,))
+        shifted = [np.concatenate([pad[..., : 2 - i], low, pad[..., :i]], -1) for i in range(3)]
+        second = d * (d - 1) * (shifted[0] - 2 * shifted[1] + shifted[2])
+    bases.append(second)
+    return [(b * weights[:, None]).T @ b for b in bases]
+
+
+def bending_matrix(window: np.ndarray, degree: tuple[int, int]) -> np.ndarray:
+    """(C, C) M with P^T M P = the integral of S_uu^2 + 2 S_uv^2 + S_vv^2 (one coordinate) over
+    the window ``u0, u1, v0, v1`` inside [0, 1]^2: the thin-plate bending energy of the patch's
+    polynomial in global uv, in closed form (Gauss-Legendre, exact for these degrees)."""
+    u0, u1, v0, v1 = window
+    wu, wv = u1 - u0, v1 - v0
+    gu = _derivative_grams(max(u0, 0.0), min(u1, 1.0), (u0, u1), degree[0])
+    gv = _derivative_grams(max(v0, 0.0), min(v1, 1.0), (v0, v1), degree[1])
+    return (
+        np.kron(gu[2], gv[0]) / wu**4
+        + 2.0 * np.kron(gu[1], gv[1]) / (wu * wv) ** 2
+        + np.kron(gu[0], gv[2]) / wv**4
+    )
+
+
 def penalty(config: FitConfig, smoothness) -> np.ndarray:
     """R (..., K C, K C) per unit of n for scalar or (F,) smoothness."""
-    ridge, smooth, coupling = _penalties(config.layout, config.degree)
+    ridge, smooth, coupling = _penalties(config.layout, config.degree, config.penalty)
     lam = np.asarray(smoothness, np.float64)[..., None, None]
     base = config.ridge * ridge + (COUPLING * coupling if config.fit == "coupled" else 0.0)
     return base + lam * smooth
@@ -298,7 +347,7 @@ def _groups(smoothness: np.ndarray):
 def choose_smoothness(
     uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
 ) -> np.ndarray:
-    """(F,) smoothness from ``LAMBDAS`` minimising each face's generalised cross-validation
+    """(F,) smoothness from ``lambdas(config)`` minimising each face's generalised cross-validation
     score n RSS / (n - tr H)^2, with H the hat matrix phi A^-1 psi^T W of ``config.fit``.
     Shared (L, 2) uv and (L,) weights: one cached operator per value for all faces
     (``shared_system``); otherwise one system per face."""
@@ -310,13 +359,13 @@ def choose_smoothness(
         phi = designs(part_uv, config)[0]
         system = normal(part_uv, part, config, part_w)
         scores = []
-        for value in LAMBDAS:
+        for value in lambdas(config):
             a, coefficients = solve(system, config, value)
             trace = np.einsum("fii->f", np.linalg.solve(a, system.cross))
             fitted = phi @ coefficients  # (F, L, 3)
             rss = (np.sum((fitted - part) ** 2, axis=-1) * part_w).sum(axis=-1)
             scores.append(_gcv(system.n, rss, trace))
-        out.append(np.asarray(LAMBDAS)[np.argmin(np.stack(scores), axis=0)])
+        out.append(np.asarray(lambdas(config))[np.argmin(np.stack(scores), axis=0)])
     return np.concatenate(out)
 
 
@@ -332,7 +381,7 @@ def _choose_shared(uv, points, config, weights) -> np.ndarray:
     b = phi^T W y (``Shared.quadratic``: one (K C)^2 GEMM per value); ``patch``, the residuals
     phi S y - y (two GEMMs per value)."""
     phi = designs(uv, config)[0]  # (L, K C)
-    shared = [shared_system(uv, weights, config, value) for value in LAMBDAS]
+    shared = [shared_system(uv, weights, config, value) for value in lambdas(config)]
     faces, count = points.shape[:2]
     out = np.empty(faces)
     step = 512
@@ -351,7 +400,7 @@ def _choose_shared(uv, points, config, weights) -> np.ndarray:
                 residual = phi @ (one.operator @ stacked) - stacked
                 rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
             scores.append(_gcv(one.n, rss, one.trace))
-        out[lo : lo + step] = np.asarray(LAMBDAS)[np.argmin(np.stack(scores), axis=0)]
+        out[lo : lo + step] = np.asarray(lambdas(config))[np.argmin(np.stack(scores), axis=0)]
     return out
 
 

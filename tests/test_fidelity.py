@@ -349,3 +349,39 @@ def test_shared_weights_alignment_and_errors_are_the_per_face_ones(rng):
     result = bb.fit(faces, CANONICAL, weights=weights)
     composed = np.linalg.norm(result.evaluate_points(result.uv) - result.points, axis=-1)
     np.testing.assert_allclose(result.errors, composed, rtol=0, atol=1e-12)
+
+
+def test_bending_penalty_is_the_thin_plate_energy_in_closed_form(rng):
+    """A quadratic f = a u^2 + b u v + c v^2 in one patch's Bernstein basis: P^T M P is its
+    bending energy (4 a^2 + 2 b^2 + 4 c^2) times the window's area inside [0, 1]^2; for a
+    window past the border only the inside counts, and the penalty vanishes on planes."""
+    a, b, c = rng.normal(size=3)
+    for window in (np.array([0.2, 0.5, 0.1, 0.6]), np.array([-0.25, 0.5, 0.75, 1.3])):
+        s, t = np.meshgrid(np.linspace(0, 1, 7), np.linspace(0, 1, 7), indexing="ij")
+        u = window[0] + s.ravel() * (window[1] - window[0])
+        v = window[2] + t.ravel() * (window[3] - window[2])
+        basis = bb.reference.tensor_basis(s.ravel(), t.ravel(), 3, 3)  # (49, 16)
+        for f, energy in (
+            (a * u * u + b * u * v + c * v * v, 4 * a * a + 2 * b * b + 4 * c * c),
+            (a * u + b * v + c, 0.0),
+        ):
+            net = np.linalg.lstsq(basis, f, rcond=None)[0]
+            inside = (min(window[1], 1) - max(window[0], 0)) * (
+                min(window[3], 1) - max(window[2], 0)
+            )
+            got = net @ systems.bending_matrix(window, (3, 3)) @ net
+            assert got == pytest.approx(energy * inside, rel=1e-9, abs=1e-9)
+    with pytest.raises(bb.ConfigError, match="bending"):
+        bb.FitConfig(penalty="bending", fit="patch")
+
+
+def test_bending_penalty_fits_through_every_backend(backend, real_face, rng):
+    """penalty='bending' (coupled, auto: its own smoothness grid) matches the reference."""
+    faces = faces_like(real_face, rng, 2)
+    config = bb.FitConfig(param="canonical", patches=5, penalty="bending")
+    want = bb.fit(faces, config)
+    assert set(want.smoothness) <= set(systems.BENDING_LAMBDAS)
+    got = bb.fit(faces, config, backend=backend)
+    np.testing.assert_array_equal(got.smoothness, want.smoothness)
+    np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
+    assert bb.FitConfig.from_dict(config.to_dict()) == config
