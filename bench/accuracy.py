@@ -50,6 +50,12 @@ MODES = {
         "coupled, canonical base, auto, 8x8": bb.FitConfig(
             param="canonical", fit="coupled", smoothness="auto", patches=8
         ),
+        "coupled, canonical base, auto, bending, 8x8": bb.FitConfig(
+            param="canonical", patches=8, penalty="bending"
+        ),
+        "coupled, canonical base, auto, bending, 10x10": bb.FitConfig(
+            param="canonical", patches=10, penalty="bending"
+        ),
     },
     "bbox": {
         "paper mode": bb.FitConfig.paper(),
@@ -181,14 +187,15 @@ def jump_ratio(face: np.ndarray, config: bb.FitConfig, skip_lips: bool = False) 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--folds", type=int, default=5)
-    parser.add_argument(
-        "--synthetic", type=int, default=32, help="synthetic faces (default 32; 0: none)"
-    )
+    parser.add_argument("--synthetic", type=int, default=32, help="synthetic faces (default 32)")
     parser.add_argument("--params", default="canonical,bbox")
+    parser.add_argument("--sets", default="real,synthetic", help="face sets (default both)")
     parser.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
     args = parser.parse_args()
-    sets = {"astronaut (real)": bb.sample_faces()["astronaut"][None]}
-    if args.synthetic > 0:  # 0: the real face only
+    sets = {}
+    if "real" in args.sets.split(","):
+        sets["astronaut (real)"] = bb.sample_faces()["astronaut"][None]
+    if "synthetic" in args.sets.split(",") and args.synthetic > 0:
         sets["synthetic"] = bb.synthetic_faces(args.synthetic, seed=17)
     rows = []
     started = time.perf_counter()
@@ -222,6 +229,7 @@ def main() -> None:
                     add(name, rbf(points, uv, fold, kernel, smoothing, displacement))
     if args.out:
         meta = {
+            "sets": args.sets,
             "machine": platform.processor() or platform.machine(),
             "folds": args.folds,
             "synthetic_faces": args.synthetic,

@@ -34,6 +34,7 @@ from .config import FitConfig, PatchLayout
 from .reference import ControlNets
 
 COUPLING = 0.01  # weight of the overlap-agreement penalty (tuned on held-out error, bench/)
+BENDING_COUPLING = 0.3  # the same with ``penalty="bending"`` (tuned on held-out error, bench/)
 LAMBDAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)  # the smoothness grid of ``smoothness="auto"``
 BENDING_LAMBDAS = (1e-9, 1e-8, 1e-7, 1e-6, 1e-5)  # the same for ``penalty="bending"``
 FACE_CHUNK = 16  # faces per vectorised step: bounds memory at (chunk, K C, K C)
@@ -159,7 +160,8 @@ def penalty(config: FitConfig, smoothness) -> np.ndarray:
     """R (..., K C, K C) per unit of n for scalar or (F,) smoothness."""
     ridge, smooth, coupling = _penalties(config.layout, config.degree, config.penalty)
     lam = np.asarray(smoothness, np.float64)[..., None, None]
-    base = config.ridge * ridge + (COUPLING * coupling if config.fit == "coupled" else 0.0)
+    weight = BENDING_COUPLING if config.penalty == "bending" else COUPLING
+    base = config.ridge * ridge + (weight * coupling if config.fit == "coupled" else 0.0)
     return base + lam * smooth
 
 

@@ -106,6 +106,8 @@ def test_fit_options_reach_the_outputs(tmp_path, real_face):
             "2x4",
             "--param",
             "canonical",
+            "--penalty",
+            "bending",
             "--grid",
             "64x48",
             "--channels",
@@ -128,6 +130,7 @@ def test_fit_options_reach_the_outputs(tmp_path, real_face):
     assert set(channels) == {"Z", "A", "P.X", "P.Y", "P.Z", "N.X", "N.Y", "N.Z", "uncertainty.Y"}
     assert channels["Z"].shape == (64, 48) and channels["Z"].dtype == np.float32
     assert attributes["config"]["patches"] == [3, 5] and attributes["config"]["degree"] == [2, 4]
+    assert attributes["config"]["penalty"] == "bending"
     assert attributes["map"] == "uv displacement"
     assert len(trimesh.load(out / "face.ply").faces) > 100
     assert not (out / "face.png").exists()
