@@ -15,7 +15,10 @@ S(u) = phi(u)^T P) and the data basis psi:
 
 Both minimise sum_m w_m |psi_m^T P - X_m|^2 + n P^T R(lambda) P, with n = sum_m w_m and
 R(lambda) = blockdiag(area_k (ridge I + lambda D2^T D2)) (+ COUPLING R_C), which is the
-reference's per-patch penalty n_k = n area_k (ridge |P_k|^2 + lambda |D2 P_k|^2). The system
+reference's per-patch penalty n_k = n area_k (ridge |P_k|^2 + lambda |D2 P_k|^2). With
+``penalty="bending"`` (coupled only) lambda weighs each patch's thin-plate bending energy over
+its window inside [0, 1]^2 instead (``bending_matrix``, closed form), searched over
+``BENDING_LAMBDAS``, with the overlap penalty weighted ``BENDING_COUPLING``. The system
 matrix A = psi^T W psi + n R gives the hat matrix's trace tr(A^-1 psi^T W phi) for GCV and the
 posterior variance phi(u)^T A^-1 phi(u) for the uncertainty.
 """
