@@ -92,6 +92,50 @@ def test_base_interpolates_the_mesh_and_is_continuous():
     assert steps.max() < 200 * np.median(steps[steps > 0]) and steps.max() < 0.05
 
 
+def test_base_is_c1_across_the_mesh_edges():
+    """The base's gradient is continuous across every interior edge of the UV mesh (a
+    piecewise-linear base jumps there by a fair share of the gradient itself): stepping 1e-8
+    to either side of each edge's midpoint changes it by less than 1e-4 of its size."""
+    face = params.canonical_face()
+    tri = face.triangles
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    inner = unique[count == 2]  # shared by two triangles
+    a, b = face.uv[inner[:, 0]], face.uv[inner[:, 1]]
+    middle = (a + b) / 2
+    across = (b - a)[:, ::-1] * np.array([1.0, -1.0])
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    side = [np.stack(surface.base_derivatives(middle + e * 1e-8 * across), -1) for e in (1, -1)]
+    jump = np.linalg.norm(side[0] - side[1], axis=(-1, -2))
+    assert np.all(jump < 1e-4 * np.linalg.norm(side[0], axis=(-1, -2)))
+    # the gradient is that of base_points: central differences agree (at triangle centroids)
+    centroids = face.uv[tri].mean(axis=1)
+    du, dv = surface.base_derivatives(centroids)
+    for step, want in ((np.array([1e-6, 0.0]), du), (np.array([0.0, 1e-6]), dv)):
+        ahead, behind = surface.base_points(centroids + step), surface.base_points(centroids - step)
+        numeric = (ahead - behind) / 2e-6
+        np.testing.assert_allclose(want, numeric, atol=1e-4 * np.abs(want).max())
+
+
+def test_full_surface_has_no_gradient_seams(real_face):
+    """base + displacement along three lines inside the face, across many mesh triangles: the
+    largest second difference falls as h^2 (about 1/16 when h falls 4x), as a C1 surface's
+    does; a gradient seam (the piecewise-linear base's, at every edge) makes it fall as h
+    (about 1/4: measured 0.18-0.27 with that base)."""
+    result = bb.fit(real_face, CANONICAL)
+    for u0, v0, u1, v1 in (
+        (0.25, 0.45, 0.75, 0.45),
+        (0.35, 0.25, 0.35, 0.75),
+        (0.3, 0.35, 0.7, 0.65),
+    ):
+        largest = []
+        for count in (2001, 8001):
+            t = np.linspace(0.0, 1.0, count)[:, None]
+            points = result.evaluate_points(np.array([u0, v0]) + t * np.array([u1 - u0, v1 - v0]))
+            largest.append(np.linalg.norm(np.diff(points[0], 2, axis=0), axis=-1).max())
+        assert largest[1] / largest[0] < 0.1
+
+
 def test_full_surface_channels_are_the_composition(real_face):
     """position = R (s B + D) + t and depth = D_z, reproduced from nets + alignment alone."""
     result = bb.fit(real_face, CANONICAL)
@@ -305,3 +349,39 @@ def test_shared_weights_alignment_and_errors_are_the_per_face_ones(rng):
     result = bb.fit(faces, CANONICAL, weights=weights)
     composed = np.linalg.norm(result.evaluate_points(result.uv) - result.points, axis=-1)
     np.testing.assert_allclose(result.errors, composed, rtol=0, atol=1e-12)
+
+
+def test_bending_penalty_is_the_thin_plate_energy_in_closed_form(rng):
+    """A quadratic f = a u^2 + b u v + c v^2 in one patch's Bernstein basis: P^T M P is its
+    bending energy (4 a^2 + 2 b^2 + 4 c^2) times the window's area inside [0, 1]^2; for a
+    window past the border only the inside counts, and the penalty vanishes on planes."""
+    a, b, c = rng.normal(size=3)
+    for window in (np.array([0.2, 0.5, 0.1, 0.6]), np.array([-0.25, 0.5, 0.75, 1.3])):
+        s, t = np.meshgrid(np.linspace(0, 1, 7), np.linspace(0, 1, 7), indexing="ij")
+        u = window[0] + s.ravel() * (window[1] - window[0])
+        v = window[2] + t.ravel() * (window[3] - window[2])
+        basis = bb.reference.tensor_basis(s.ravel(), t.ravel(), 3, 3)  # (49, 16)
+        for f, energy in (
+            (a * u * u + b * u * v + c * v * v, 4 * a * a + 2 * b * b + 4 * c * c),
+            (a * u + b * v + c, 0.0),
+        ):
+            net = np.linalg.lstsq(basis, f, rcond=None)[0]
+            inside = (min(window[1], 1) - max(window[0], 0)) * (
+                min(window[3], 1) - max(window[2], 0)
+            )
+            got = net @ systems.bending_matrix(window, (3, 3)) @ net
+            assert got == pytest.approx(energy * inside, rel=1e-9, abs=1e-9)
+    with pytest.raises(bb.ConfigError, match="bending"):
+        bb.FitConfig(penalty="bending", fit="patch")
+
+
+def test_bending_penalty_fits_through_every_backend(backend, real_face, rng):
+    """penalty='bending' (coupled, auto: its own smoothness grid) matches the reference."""
+    faces = faces_like(real_face, rng, 2)
+    config = bb.FitConfig(param="canonical", patches=5, penalty="bending")
+    want = bb.fit(faces, config)
+    assert set(want.smoothness) <= set(systems.BENDING_LAMBDAS)
+    got = bb.fit(faces, config, backend=backend)
+    np.testing.assert_array_equal(got.smoothness, want.smoothness)
+    np.testing.assert_allclose(got.errors, want.errors, atol=2e-5 * want.extent.max())
+    assert bb.FitConfig.from_dict(config.to_dict()) == config
