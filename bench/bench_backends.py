@@ -3,10 +3,12 @@
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
 - fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; for bbox on
-  Warp also the previous kernel (v3, ``fitting = "thread"``) beside the staged one (v9);
+  Warp the candidate kernel (v9, ``fitting = "staged"``) in the "v9" column beside today's
+  (``fitting = "auto"``: v3, ``fit_patches``);
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
-  beside its share of the write floor (bytes written / the copy rate of the same run), and the
-  previous kernels (v3, ``evaluation = "grid"``) beside the current ones, same run;
+  beside its share of the write floor (bytes written / the copy rate of the same run), the
+  candidate for depth alone (v9, ``evaluation = "product"``) and the previous kernels (v3,
+  ``evaluation = "grid"``) beside the current ones (v4, ``evaluate_tiles``), same run;
 - for Warp backends, device-resident times (inputs already on the device, outputs left there)
   beside the host round trip (NumPy in, NumPy out); the device's copy bandwidth (bytes read +
   written / time of a large device-to-device copy) as the roofline;
@@ -182,12 +184,12 @@ def bench_fit(
 
             row["device_faces_per_s"] = faces / median_time(run, backend, repeats)
             if param == "bbox" and hasattr(backend, "fitting"):
-                # the previous per-face kernel (v3: fit_patches), same run, same buffers
-                backend.fitting = "thread"
+                # the candidate per-face kernel (v9: staged), same run, same buffers
+                backend.fitting = "staged"
                 try:
-                    row["device_faces_per_s_v3"] = faces / median_time(run, backend, repeats)
+                    row["device_faces_per_s_v9"] = faces / median_time(run, backend, repeats)
                 finally:
-                    backend.fitting = "staged"
+                    backend.fitting = "auto"
         results[param] = row
     return results
 
@@ -230,10 +232,10 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int, copy_rat
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
             cpu_warp = hasattr(backend, "wp") and not is_gpu(backend)  # its depth is BLAS in both
             if "device_faces_per_s" in row and hasattr(backend, "evaluation") and not cpu_warp:
-                # the previous kernels (v4: evaluate_tiles, v3: evaluate_grid), same run and
-                # buffers; v4 is today's kernel for all but depth alone
-                for version, path in (("v4", "tiles"), ("v3", "grid")):
-                    if version == "v4" and channels != ("depth",):
+                # the candidate (v9: evaluate_product, depth alone) and the previous kernels
+                # (v3: evaluate_grid), same run and buffers
+                for version, path in (("v9", "product"), ("v3", "grid")):
+                    if version == "v9" and channels != ("depth",):
                         continue
                     backend.evaluation = path
                     try:
@@ -244,7 +246,7 @@ def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int, copy_rat
             best = row.get("device_faces_per_s", row["host_faces_per_s"])
             row["samples_per_s"] = best * size * size
             # roofline: the share of the write floor (bytes written / the copy rate measured)
-            keys = ("device_faces_per_s", "device_faces_per_s_v4", "device_faces_per_s_v3")
+            keys = ("device_faces_per_s", "device_faces_per_s_v9", "device_faces_per_s_v3")
             for key in (*keys, "host_faces_per_s"):
                 if key in row:
                     share = row[key] * row["bytes_per_face"] / copy_rate
@@ -364,7 +366,7 @@ def print_table(report: dict, sizes) -> None:
 
     head = f"{'backend':<16}{'what':<22}{'host faces/s':>14}{'device faces/s':>16}"
     print(
-        head + f"{'G samples/s':>13}{'of floor':>10}{'v4 device':>12}{'v4 floor':>10}"
+        head + f"{'G samples/s':>13}{'of floor':>10}{'v9 device':>12}{'v9 floor':>10}"
         f"{'v3 device':>12}{'v3 floor':>10}"
     )
     for name, entry in report["backends"].items():
@@ -373,15 +375,15 @@ def print_table(report: dict, sizes) -> None:
             print(
                 f"{'':<16}{'fit ' + param:<22}{rate(row['host_faces_per_s']):>14}"
                 f"{rate(row.get('device_faces_per_s')):>16}{'':>23}"
-                f"{rate(row.get('device_faces_per_s_v3')):>12}"
+                f"{rate(row.get('device_faces_per_s_v9')):>12}"
             )
         for key, row in entry["evaluate"].items():
             floor = row.get("device_floor_share", row.get("host_floor_share"))
             print(
                 f"{'':<16}{'eval ' + key:<22}{rate(row['host_faces_per_s']):>14}"
                 f"{rate(row.get('device_faces_per_s')):>16}{row['samples_per_s'] / 1e9:>13.2f}"
-                f"{share(floor):>10}{rate(row.get('device_faces_per_s_v4')):>12}"
-                f"{share(row.get('device_floor_share_v4')):>10}"
+                f"{share(floor):>10}{rate(row.get('device_faces_per_s_v9')):>12}"
+                f"{share(row.get('device_floor_share_v9')):>10}"
                 f"{rate(row.get('device_faces_per_s_v3')):>12}"
                 f"{share(row.get('device_floor_share_v3')):>10}"
             )

@@ -495,3 +495,35 @@ def test_ray_address_auto(head, tmp_path):
     and auto without RAY_ADDRESS would pick one of them)."""
     head = SimpleNamespace(**{**vars(head), "env": {**head.env, "RAY_ADDRESS": head.address}})
     fit_through(head, "auto", tmp_path)
+
+
+def test_ray_client_joins_again_when_its_server_failed_to_start(monkeypatch):
+    """A head's client server that fails to start this client's server (a head still coming up,
+    or a busy host) is tried again; other errors and the last try give the clean error."""
+    monkeypatch.setattr(ray_engine, "CLIENT_RETRY_S", 0.0)
+
+    class FakeRay:
+        def __init__(self, failures, message="Starting Ray client server failed. See logs"):
+            self.failures, self.message, self.calls = failures, message, 0
+
+        def is_initialized(self):
+            return False
+
+        def init(self, **kwargs):
+            self.calls += 1
+            if self.calls <= self.failures:
+                raise ConnectionError(f"Initialization failure from server: {self.message}")
+
+        def shutdown(self):
+            pass
+
+    flaky = FakeRay(failures=2)
+    monkeypatch.setattr(ray_engine, "_is_client", lambda ray: True)
+    with ray_engine._connected(flaky, "ray://127.0.0.1:1", quiet=False):
+        pass
+    assert flaky.calls == 3
+    for fake in (FakeRay(failures=3), FakeRay(failures=1, message="no such host")):
+        with pytest.raises(bb.ConfigError, match="cannot join the Ray cluster"):
+            with ray_engine._connected(fake, "ray://127.0.0.1:1", quiet=False):
+                pass
+    assert fake.calls == 1  # a different error: no second try

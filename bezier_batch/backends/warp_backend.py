@@ -266,18 +266,19 @@ class WarpBackend:
     """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py).
 
     ``evaluation`` picks the dense-grid kernels: "auto" (on the CPU depth and mask by BLAS and
-    runs; on GPUs depth alone by "product", else "tiles"), "product" (v9: ``evaluate_product``,
-    depth alone as one tiled FP32 product a block, other channels by "tiles"), "tiles" (v4:
-    ``evaluate_tiles_*``, dense products in registers, 16-byte stores) or "grid" (v3:
-    ``evaluate_grid_*``), the previous kernels kept for the benchmark's side-by-side figures.
+    runs, else "tiles"), "product" (v9: ``evaluate_product``, depth alone as one tiled FP32
+    product a block, other channels by "tiles"; the GPU candidate for depth, not yet measured
+    on one), "tiles" (v4: ``evaluate_tiles_*``, dense products in registers, 16-byte stores)
+    or "grid" (v3: ``evaluate_grid_*``, kept for the benchmark's side-by-side figures).
     ``fitting`` picks the per-face fit the same way.
     """
 
     evaluation = "auto"
-    #: the per-face fit: "staged" (v9: candidates, assemble_patches in shared-memory tiles,
-    #: solve_patches in float32 with a float64 fallback) or "thread" (v3: fit_patches, one
-    #: thread per (patch, face); kept for the benchmark's side-by-side figures)
-    fitting = "staged"
+    #: the per-face fit: "auto" ("thread", the kernel measured on GPUs and, on this CPU, 1.5x
+    #: the staged one), "staged" (v9: candidates, assemble_patches in shared-memory tiles,
+    #: solve_patches in float32 with a float64 fallback; the GPU candidate, not yet measured on
+    #: one) or "thread" (v3: fit_patches, one thread per (patch, face))
+    fitting = "auto"
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -447,10 +448,10 @@ class WarpBackend:
         )
 
     def fit_arrays(self, uv, points, config: FitConfig, weights) -> DeviceNets:
-        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L): the
-        staged kernels (v9) unless ``fitting == "thread"`` or L exceeds what a block's shared
-        memory holds (then ``fit_patches``, v3)."""
-        if self.fitting == "thread" or uv.shape[1] > FIT_MAX_LANDMARKS:
+        """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L):
+        ``fit_patches`` (v3), or the staged kernels (v9) where ``fitting == "staged"`` and L
+        fits a block's shared memory."""
+        if self.fitting != "staged" or uv.shape[1] > FIT_MAX_LANDMARKS:
             return self._fit_thread(uv, points, config, weights)
         return self._fit_staged(uv, points, config, weights)
 
@@ -681,7 +682,7 @@ class WarpBackend:
             raise ValueError(f"more than {self.kernels_eval.MAX_SLOTS} patches cover a column")
         path = self.evaluation
         if path == "auto":
-            path = "blas" if self.device.is_cpu and mode <= 1 else "product"
+            path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
         if path == "product" and tuple(channels) != ("depth",):
             path = "tiles"  # the product kernel forms depth alone
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")

@@ -82,6 +82,8 @@ from ..writers import Writer, Written, make_writers, pool_kind
 INSTALL = 'pip install "bezier-batch[ray]"'
 #: reruns of a block whose worker died (killed, out of memory, a crash) before the run stops
 BLOCK_RETRIES = 3
+CLIENT_ATTEMPTS = 3  # tries to join through Ray Client (ray://) when its server fails to start
+CLIENT_RETRY_S = 5.0
 
 
 class RayUnavailable(ConfigError):
@@ -937,12 +939,22 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[bool]:
         client = address is not None and address.startswith("ray://")
         try:
             with dropping_native_stderr(announce) if quiet else contextlib.nullcontext():
-                ray.init(
-                    address="local" if address is None else address,
-                    log_to_driver=not quiet,
-                    logging_level=level,
-                    **({} if client else {"include_dashboard": False}),
-                )
+                for attempt in range(CLIENT_ATTEMPTS if client else 1):
+                    try:
+                        ray.init(
+                            address="local" if address is None else address,
+                            log_to_driver=not quiet,
+                            logging_level=level,
+                            **({} if client else {"include_dashboard": False}),
+                        )
+                        break
+                    except ConnectionError as exc:
+                        # a head's client server can fail to start this client's server while
+                        # the head is still coming up or busy: seen on a loaded 2-core host
+                        if attempt + 1 == CLIENT_ATTEMPTS or "client server failed" not in str(exc):
+                            raise
+                        ray.shutdown()
+                        time.sleep(CLIENT_RETRY_S)
         except ConnectionError as exc:
             raise ConfigError(
                 f"--ray-address {address}: cannot join the Ray cluster ({exc})"
