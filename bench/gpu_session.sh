@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The GPU session's runs on the lent machine, after the wheels (../shared/tools/device-wheels.sh:
-# runs 1..N-1 copy their part; run N `source .whlN/install.sh`). Writes logs and JSON into
+# The GPU session's runs on the lent machine, after the wheels (bench/pack_device_wheels.sh, or
+# ../shared/tools/device-wheels.sh: runs 1..N-1 copy their part; run N `source .whlN/install.sh`). Writes logs and JSON into
 # $GPU_OUT (default /tmp/gpu-out) and, where the device tool's $OUT is set, packs them into one
 # $OUT/gpu-<parts>.tar.gz (the tool brings back at most 8 files). Parts (no argument: all; or a quoted list, "card variants kernels"):
 #   card      the card's name, driver, memory and clocks
