@@ -79,7 +79,7 @@ class HostOnly:
         return ControlNets(config, nets, np.full((faces, patches), 16), np.ones((faces, patches)))
 
     def evaluate(self, nets, grid, channels):
-        raise NotImplementedError("host-only: nets only")
+        raise ValueError("the host-only backend measures nets only: run it with --channels none")
 
     def evaluate_points(self, nets, uv):
         return np.zeros((nets.faces, uv.shape[-2], 3))
