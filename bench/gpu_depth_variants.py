@@ -9,8 +9,9 @@ same run). Variants:
 - ``v8 tiles bN``: ``evaluate_tiles_1_1`` (today's dense kernel), block_dim N;
 - ``tile MxN bB``: Warp tiles: ``tile_load`` R (M x kc) and U (kc x N), ``tile_matmul`` in
   FP32, ``tile_store``, block_dim B;
-- ``fused MxN bB``: the rows pass inside the same kernel: R's tile = V's tile (M x kc) times
-  the face's dense net Z_f (kc x kc), then times U's tile; nothing but the maps written;
+- ``fused MxN bB``: the backend's ``evaluate_product`` at tile M x N (the rows pass inside
+  the same kernel: R's tile = V's tile (M x kc) times the face's dense net Z_f (kc x kc), then
+  times U's tile; nothing but the maps written), block_dim B (the backend's: 32 x 64 b128);
 - ``torch``: cuBLAS SGEMM through torch.matmul with TF32 off (the library's bound);
 - ``fill``: a vec4 store kernel over S (the write floor).
 
@@ -51,7 +52,7 @@ R_host = np.matmul(V_host, Z_host).reshape(F * H, KC)  # what the rows pass writ
 U_host = rng.random((KC, W)).astype(np.float32)
 R = wp.array(R_host, dtype=float, device=device)
 V = wp.array(V_host, dtype=float, device=device)
-Z = wp.array(Z_host.reshape(F * KC, KC), dtype=float, device=device)
+Z = wp.array(Z_host, dtype=float, device=device)
 U = wp.array(U_host, dtype=float, device=device)
 S = wp.empty((F * H, W), dtype=float, device=device)
 lanes = wp.array(ptr=S.ptr, dtype=wp.vec4, shape=S.size // 4, device=device)
@@ -78,27 +79,6 @@ def tile_kernel(tm: int, tn: int, kc: int):
         wp.tile_store(S, c, offset=(i * tm, j * tn))
 
     return product
-
-
-def fused_kernel(tm: int, tn: int, kc: int, height: int):
-    @wp.kernel(module="unique")
-    def fused(
-        V: wp.array2d(dtype=float),
-        Z: wp.array2d(dtype=float),
-        U: wp.array2d(dtype=float),
-        S: wp.array2d(dtype=float),
-    ):
-        f, i, j = wp.tid()
-        v = wp.tile_load(V, shape=(tm, kc), offset=(i * tm, 0))
-        z = wp.tile_load(Z, shape=(kc, kc), offset=(f * kc, 0))
-        r = wp.tile_zeros(shape=(tm, kc), dtype=float)
-        wp.tile_matmul(v, z, r)
-        u = wp.tile_load(U, shape=(kc, tn), offset=(0, j * tn))
-        c = wp.tile_zeros(shape=(tm, tn), dtype=float)
-        wp.tile_matmul(r, u, c)
-        wp.tile_store(S, c, offset=(f * height + i * tm, j * tn))
-
-    return fused
 
 
 def timed(launch, n=args.repeats) -> float:
@@ -197,47 +177,33 @@ for block in (256, 128):
     S.zero_()
     record(f"v8 tiles b{block}", timed(launch_v8))
 
-for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (128, 64, 256)):
-    if (F * H) % tm or W % tn:
-        continue
-    kernel = tile_kernel(tm, tn, KC)
+
+def record_tiled(name: str, kernel, dim, inputs, block: int, out=S) -> None:
+    """Time one tile-kernel variant into S (``out``: S or a view of it); a shape this Warp
+    cannot build is said, not fatal."""
     S.zero_()
 
-    def launch_tile(kernel=kernel, tm=tm, tn=tn, block=block):
+    def launch():
         wp.launch_tiled(
-            kernel,
-            dim=((F * H) // tm, W // tn),
-            inputs=[R, U],
-            outputs=[S],
-            block_dim=block,
-            device=device,
+            kernel, dim=dim, inputs=inputs, outputs=[out], block_dim=block, device=device
         )
 
     try:
-        record(f"tile {tm}x{tn} b{block}", timed(launch_tile))
+        record(name, timed(launch))
     except Exception as exc:  # a tile shape this Warp cannot build: say so, go on
-        print(f"tile {tm}x{tn} b{block}: {type(exc).__name__}: {exc}", flush=True)
+        print(f"{name}: {type(exc).__name__}: {exc}", flush=True)
+
+
+for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (128, 64, 256)):
+    if (F * H) % tm == 0 and W % tn == 0:
+        dim = ((F * H) // tm, W // tn)
+        record_tiled(f"tile {tm}x{tn} b{block}", tile_kernel(tm, tn, KC), dim, [R, U], block)
 
 for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (32, 128, 256)):
-    if H % tm or W % tn:
-        continue
-    kernel = fused_kernel(tm, tn, KC, H)
-    S.zero_()
-
-    def launch_fused(kernel=kernel, tm=tm, tn=tn, block=block):
-        wp.launch_tiled(
-            kernel,
-            dim=(F, H // tm, W // tn),
-            inputs=[V, Z, U],
-            outputs=[S],
-            block_dim=block,
-            device=device,
-        )
-
-    try:
-        record(f"fused {tm}x{tn} b{block}", timed(launch_fused))
-    except Exception as exc:  # a tile shape this Warp cannot build: say so, go on
-        print(f"fused {tm}x{tn} b{block}: {type(exc).__name__}: {exc}", flush=True)
+    if H % tm == 0 and W % tn == 0:
+        kernel = warp_eval.product_kernel(KC, KC, tm, tn)  # the backend's, any tile shape
+        dim, maps = (F, H // tm, W // tn), S.reshape((F, H, W))
+        record_tiled(f"fused {tm}x{tn} b{block}", kernel, dim, [V, Z, U], block, maps)
 
 if device.is_cuda:
     try:
