@@ -939,7 +939,7 @@ class WarpBackend:
                 put(v.astype(np.float32)),
                 col_dense if self.device.is_cpu else None,
                 row_dense if self.device.is_cpu else None,
-                fours(by_patch_column(col_patch, col_u, cols)),
+                fours(col_dense),
                 fours(by_patch_column(col_patch, col_du, cols)),
                 fours(alpha),
                 fours(u, 2.0),
