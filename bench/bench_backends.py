@@ -151,14 +151,21 @@ def check(backend, real_face) -> dict:
 
 
 def bench_fit(
-    backend, name: str, faces: int, repeats: int, fit: str = "patch", params=("bbox", "canonical")
+    backend,
+    name: str,
+    faces: int,
+    repeats: int,
+    fit: str = "patch",
+    params=("bbox", "canonical"),
+    layout: dict | None = None,
 ) -> dict:
     """Fit rates per parameterisation. ``fit="coupled"``: a shared (canonical) uv is one
     linear map applied on the device (``device_faces_per_s``); per-face (bbox) systems are
-    float64 solves on the host, timed on at most COUPLED_HOST_FACES faces."""
+    float64 solves on the host, timed on at most COUPLED_HOST_FACES faces. ``layout``: FitConfig
+    fields such as ``patches`` and ``penalty`` (default: the config's own)."""
     results = {}
     for param in params:
-        config = bb.FitConfig(param=param, fit=fit, smoothness=1e-4)
+        config = bb.FitConfig(param=param, fit=fit, smoothness=1e-4, **(layout or {}))
         uv, points, _ = prepared(faces, config)
         few = min(faces, HOST_FACES)  # the host round trip converts float64 on the host
         if fit == "coupled" and param == "bbox":
@@ -194,10 +201,20 @@ def bench_fit(
     return results
 
 
-def bench_evaluate(backend, name: str, faces: int, sizes, repeats: int, copy_rate: float) -> dict:
+def bench_evaluate(
+    backend,
+    name: str,
+    faces: int,
+    sizes,
+    repeats: int,
+    copy_rate: float,
+    patches: int | None = None,
+) -> dict:
     """Evaluate rates of DENSE channel sets; ``copy_rate`` (bytes read + written / s of the
-    device's copy) makes the write floor, faces/s = copy_rate / bytes written a face."""
-    config = bb.FitConfig(param="canonical", fit="patch", smoothness=1e-4)
+    device's copy) makes the write floor, faces/s = copy_rate / bytes written a face.
+    ``patches``: the layout's side (default: the config's own)."""
+    layout = {"patches": patches} if patches else {}
+    config = bb.FitConfig(param="canonical", fit="patch", smoothness=1e-4, **layout)
     uv, points, outline = prepared(faces, config)
     nets = backend.fit(uv, points, config)
     nets = bb.ControlNets(config, nets.nets, nets.counts, nets.cond, outline)
@@ -315,7 +332,16 @@ def main(argv=None) -> int:
         default="patch",
         help="the fit to time (FitConfig.fit; default patch)",
     )
+    parser.add_argument(
+        "--patches", type=int, help="patches a side of the layout (default: FitConfig's, 4)"
+    )
+    parser.add_argument(
+        "--penalty",
+        choices=("differences", "bending"),
+        help="what the smoothness weighs (FitConfig.penalty; bending needs --fit coupled)",
+    )
     args = parser.parse_args(argv)
+    layout = {k: v for k, v in (("patches", args.patches), ("penalty", args.penalty)) if v}
     names = args.backends.split(",") if args.backends else available_backends()
     sizes = [256] if args.quick else [int(s) for s in args.sizes.split(",") if s]
     repeats = 3 if args.quick else args.repeats
@@ -342,10 +368,13 @@ def main(argv=None) -> int:
             entry["check"] = check(backend, real_face)
         slow = 1 if name == "numpy" else repeats  # the reference is slow and steady: time once
         params = tuple(args.params.split(","))
-        entry["fit"] = bench_fit(backend, name, fit_faces, slow, args.fit, params)
+        entry["fit"] = bench_fit(backend, name, fit_faces, slow, args.fit, params, layout)
         entry["fit_mode"] = args.fit
+        entry["layout"] = layout
         copy_rate = entry["copy"]["bytes_per_s"]
-        entry["evaluate"] = bench_evaluate(backend, name, eval_faces, sizes, slow, copy_rate)
+        entry["evaluate"] = bench_evaluate(
+            backend, name, eval_faces, sizes, slow, copy_rate, args.patches
+        )
         report["backends"][name] = entry
         print(f"done {name}", flush=True)
     report["cpu_speedup"] = cpu_ratio(backends, 100, repeats)
