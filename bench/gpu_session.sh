@@ -14,7 +14,7 @@
 #   data      bb.stream vs device-resident evaluate (and the zero-copy DLPack check), the Zarr
 #             store vs per-face EXR zip and nets only beside dd
 #   dispatch  the dispatcher end to end vs the encode ceiling, steady-state, medians of 3
-#   ray       the Ray engine beside the local engine, EXR at 256^2 (needs Ray installed)
+#   ray       the Ray engine beside the local engine, EXR and the store at 256^2 (needs Ray installed)
 set -uo pipefail
 parts=" ${1:-all} "
 out=${GPU_OUT:-/tmp/gpu-out}
@@ -63,8 +63,12 @@ if want coupled; then
   done
 fi
 if want ray; then
-  timeout 300 python3 bench/bench_ray.py --backend warp-cuda --faces 6000 --grid 256 --outputs exr \
+  timeout ${RAY_S:-240} python3 bench/bench_ray.py --backend warp-cuda --faces 6000 --grid 256 --outputs exr \
     --actors 1 --json "$out/gpu-ray.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-ray.log"
+  pack
+  timeout ${RAY_S:-240} python3 bench/bench_ray.py --backend warp-cuda --faces 6000 --grid 256 --outputs zarr \
+    --shard-faces 1024 --actors 1 --json "$out/gpu-ray-zarr.json" 2>&1 | grep -v '^Module' \
+    | tee "$out/gpu-ray-zarr.log"
 fi
 if want dispatch; then
   for grid_faces in "256 6000" "512 4000"; do
