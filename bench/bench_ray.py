@@ -19,9 +19,11 @@ or joining ``--address``); the **actor start-up**: ``first_block_s``, from the c
 first block an actor finished (its own clock), ``actor_born_s``, from the call to each
 actor's ``__init__`` (Ray starting its worker process), ``actor_init_s``, how long each
 ``__init__`` took (its backend and writers), and ``startup_s``, the first rows less one
-block at the steady rate; and the **driver** alone: how fast it names the faces and makes the
-blocks (no Ray), ``driver_faces_per_s``. ``--repeats R`` runs both R times in alternating
-order and keeps medians. Prints a table; writes JSON with ``--json``.
+block at the steady rate; and the **namer** alone: how fast it names the faces and makes the
+blocks (no Ray; in a run a Ray Data read task, overlapped with the fitting),
+``driver_faces_per_s``; ``bench_ray_driver.py`` measures it, and the store's commit, at
+scale. ``--repeats R`` runs both R times in alternating order and keeps medians. Prints a
+table; writes JSON with ``--json``.
 """
 
 from __future__ import annotations
@@ -35,7 +37,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import ray
 
@@ -85,10 +86,10 @@ def measure(engine: str, path: Path, options, args, directory: Path) -> dict:
 
 
 def driver_rate(path: Path, options, args) -> float:
-    """Faces a second that the Ray engine's driver names and packs into blocks (no Ray)."""
+    """Faces a second that the Ray engine's namer names and packs into blocks (no Ray; in a
+    run it is a Ray Data read task, its blocks fitted as they come)."""
     faces = dispatch.faces_from_files([path]) if args.inline else ray_engine.FileInputs([path])
     per_block = dispatch.faces_per_chunk(options, args.chunk, dispatch.DEFAULT_MEMORY_BUDGET, 1)
-    summary = dispatch.Summary(path.parent)
     store = None
     if "zarr" in options.outputs:
         from bezier_batch.config import FitConfig
@@ -99,18 +100,18 @@ def driver_rate(path: Path, options, args) -> float:
         folder = Path(tempfile.mkdtemp(prefix="driver-", dir=path.parent))
         store = StoreWriter(folder / "faces.zarr", FitConfig(), store_options, True)
     started = time.perf_counter()
-    driver = ray_engine._Driver(options, summary, store, time.time())
-    blocks = driver.read(faces, SimpleNamespace(add=lambda row: None), {}, per_block)
-    tables = [ray_engine._table(block) for block in blocks]
+    blocks = list(ray_engine._Namer(options, {}, per_block, store).blocks(faces))
     seconds = time.perf_counter() - started
-    assert sum(len(t) for t in tables) == args.faces
+    named = sum(len(t) for b in blocks for t in ray_engine._unpacked(b)) - 1  # the marker
+    assert named == args.faces, named
     return args.faces / seconds
 
 
 def store_commit_rate(path: Path, options, args) -> float:
     """Faces a second that the driver can take into the store: per shard, the arrays grown
-    (their metadata rewritten) and the shard's record appended (the actors write the shard's
-    files, in parallel), for 200 shards of ``--shard-faces``."""
+    (their metadata rewritten when they need room: in steps, see ``StoreWriter.grow``) and the
+    shard's record appended (the actors write the shard's files, in parallel), for 200 shards
+    of ``--shard-faces``."""
     from bezier_batch.config import FitConfig
     from bezier_batch.io.store import StoreWriter
     from bezier_batch.params import outline_indices
@@ -196,7 +197,7 @@ def main() -> None:
         f"the first block finished {first:.2f} s after the call"
     )
     inputs = "Faces from the driver (--inline)" if args.inline else "FileInputs"
-    print(f"driver alone ({inputs}): {driver:.0f} faces/s named and packed into blocks")
+    print(f"namer alone ({inputs}): {driver:.0f} faces/s named and packed into blocks")
     if commit is not None:
         print(
             f"store at the driver (grow + record, a shard of {args.shard_faces}): "

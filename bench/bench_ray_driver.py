@@ -56,9 +56,10 @@ def naming(path: Path, options, args, folder: Path) -> tuple[float, float]:
     started = time.perf_counter()
     first, named = None, 0
     if hasattr(ray_engine, "_Namer"):  # after: blocks as they are named
-        for table in ray_engine._Namer(options, {}, per_block, store).blocks(faces):
+        for packed in ray_engine._Namer(options, {}, per_block, store).blocks(faces):
             first = first or time.perf_counter() - started
-            named += int(table.column("id").is_valid().to_numpy(zero_copy_only=False).sum())
+            for table in ray_engine._unpacked(packed):  # the marker row has no id
+                named += len(table) - table.column("id").null_count
     else:  # before: every block named, then the tables made
         driver = ray_engine._Driver(options, summary, store, time.time())
         blocks = driver.read(faces, SimpleNamespace(add=lambda row: None), {}, per_block)

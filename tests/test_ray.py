@@ -307,23 +307,98 @@ def test_a_worker_killed_mid_shard_writes_every_shard_once(tmp_path):
     stores_equal(local, out)  # every shard whole and readable
 
 
-def test_the_driver_reads_ids_only():
-    """Blocks of FileInputs carry (file, face k), no landmarks; ids and stems as locally."""
+def named(inputs, options=OPTIONS, per_chunk=4, finished=None, store=None) -> list:
+    """The blocks (Arrow tables) that the Ray engine's namer makes of ``inputs``."""
+    namer = ray_engine._Namer(options, finished or {}, per_chunk, store)
+    return [t for packed in namer.blocks(inputs) for t in ray_engine._unpacked(packed)]
+
+
+def test_the_namer_reads_ids_only():
+    """Blocks of FileInputs carry (file, face k), no landmarks; ids and stems as locally; a
+    duplicate travels as its failed row; the last block ends with the marker row."""
     faces = synthetic_faces(10, seed=2)
     with tempfile.TemporaryDirectory() as folder:
         np.save(Path(folder) / "a.npy", faces)
         np.savez(Path(folder) / "b.npz", landmarks=faces[:3], ids=np.array(["x", "a#1", "y"]))
         inputs = ray_engine.FileInputs([folder])
-        driver = ray_engine._Driver(OPTIONS, dispatch.Summary(Path(folder)), None, time.time())
-        rows = SimpleNamespace(add=lambda row: None)
-        blocks = driver.read(inputs, rows, {}, 4)
-        tables = [ray_engine._table(block) for block in blocks]
+        tables = named(inputs)
         read_ids = [f.id for f in inputs]  # iterating it: faces_from_files's Faces
     assert all(len(t.column("landmarks").combine_chunks().values) == 0 for t in tables)
-    ids = [i for t in tables for i in t.column("id").to_pylist()]
+    rows = [r for t in tables for r in t.to_pylist()]
+    ids = [r["id"] for r in rows if r["row"] is None and r["id"] is not None]
     assert ids == [f"a#{k}" for k in range(10)] + ["x", "y"]  # b's "a#1": a duplicate row
     assert read_ids == [*ids[:10], "x", "a#1", "y"]
-    assert {r["id"] for r in driver.summary.failures} == {"a#1 (duplicate)"}
+    passed = [json.loads(r["row"]) for r in rows if r["row"] is not None]
+    assert [(r["id"], r["status"]) for r in passed] == [("a#1 (duplicate)", "failed")]
+    assert [r["ends"] for r in rows if r["id"] is None] == [0] and rows[-1]["id"] is None
+    assert [len(t) for t in tables] == [4, 4, 4, 2]  # blocks of 4 entries, the marker last
+
+
+def test_the_first_block_is_named_before_the_rest_of_the_input():
+    """The namer hands a block on as soon as it is named: it has not read a face further."""
+
+    def faces():
+        yield from dispatch.faces_from_array(synthetic_faces(4, seed=1))
+        raise AssertionError("the namer read past the first block")
+
+    first = next(iter(ray_engine._Namer(OPTIONS, {}, 4, None).blocks(faces())))
+    assert ray_engine._unpacked(first)[0].column("id").to_pylist() == ["0", "1", "2", "3"]
+
+
+def test_the_namer_gives_store_slots_as_the_local_engine(tmp_path):
+    """With a store, a block is a shard; ids, slots and the input's count (the marker's
+    ``ends``) over several files, a duplicate and an unreadable file as the local engine
+    names them."""
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    faces = synthetic_faces(11, seed=4)
+    np.save(inputs / "a.npy", faces[:7])
+    np.savez(inputs / "b.npz", landmarks=faces[7:], ids=np.array(["p", "a#2", "q", "r"]))
+    (inputs / "c.npy").write_bytes(b"not an array")
+    options = OutputOptions(outputs=("zarr",), grid=GridSpec(32), shard_faces=4)
+    dispatch.run(
+        ray_engine.FileInputs([inputs]), tmp_path / "local", options=options, progress=False
+    )
+    store = bb.open_store(tmp_path / "local")
+    tables = named(
+        ray_engine.FileInputs([inputs]), options, 3, store=SimpleNamespace(faces=4, records={})
+    )
+    rows = [r for t in tables for r in t.to_pylist()]
+    slotted = [r for r in rows if r["row"] is None and r["id"] is not None]
+    assert [r["id"] for r in slotted] == store.ids
+    assert [r["index"] for r in slotted] == list(range(len(store)))
+    assert rows[-1]["ends"] == len(store) == 11  # 7 + 3 (a#2 is a duplicate) + c
+    shards = [{r["index"] // 4 for r in t.to_pylist() if r["index"] >= 0} for t in tables]
+    assert shards == [{0}, {1}, {2}]  # one shard a block (the marker with the last)
+
+
+class GatedInputs(ray_engine.FileInputs):
+    """FileInputs whose naming stops after ``first`` faces until an actor has written a face
+    into ``out``: a run that names every face before fitting any cannot finish."""
+
+    def __init__(self, inputs, out: Path, first: int):
+        super().__init__(inputs)
+        self.out, self.first = out, first
+
+    def entries(self):
+        for n, entry in enumerate(super().entries()):
+            if n == self.first:
+                deadline = time.monotonic() + 120
+                while not any(self.out.glob("*.exr")):
+                    if time.monotonic() > deadline:
+                        raise TimeoutError("no face was fitted while the naming waited")
+                    time.sleep(0.05)
+            yield entry
+
+
+def test_the_first_block_is_fitted_while_the_input_is_still_being_named(tmp_path):
+    source = tmp_path / "faces.npy"
+    np.save(source, synthetic_faces(24, seed=6))
+    out = tmp_path / "out"
+    summary = ray_engine.run(
+        GatedInputs([source], out, first=8), out, options=OPTIONS, chunk=8, progress=False
+    )
+    assert summary.ok == 24 and by_id(out).keys() == {f"faces#{k}" for k in range(24)}
 
 
 def test_streamed_store_reruns_redo_only_a_changed_shard(tmp_path):

@@ -456,3 +456,44 @@ def test_the_reader_fingerprints_blocks_as_each_face_alone(tmp_path):
         np.testing.assert_array_equal(face.landmarks, landmarks)
         assert face.fingerprint == dispatch.fingerprint(landmarks)
     assert dispatch.fingerprints(faces) == [dispatch.fingerprint(f) for f in faces]
+
+
+def test_the_arrays_grow_in_steps_readable_mid_run_and_cut_at_the_end(tmp_path):
+    """``grow`` rewrites the arrays' metadata a few times a run, not once a shard; a store read
+    mid-run (its room past the written shards, status 0) reads with zarr, tensorstore and
+    xarray; ``finish`` cuts it to the input's count without dropping rows; a store left grown
+    by a killed run is cut on the rerun, its rows dropped (faces may have left)."""
+    import tensorstore as ts
+    import xarray as xr
+
+    from bezier_batch.io.store import GROW_SHARDS, StoreWriter
+    from bezier_batch.params import outline_indices
+
+    options = OutputOptions(outputs=("zarr",), grid=bb.GridSpec(16), shard_faces=4)
+    store_options = options.store_options(len(outline_indices()))
+    path = tmp_path / STORE_NAME
+    store = StoreWriter(path, bb.FitConfig(), store_options)
+    sizes = []
+    store.resize = lambda faces, resize=store.resize: (sizes.append(faces), resize(faces))
+    shards = 3 * GROW_SHARDS
+    for shard in range(shards):
+        count = 2 if shard == shards - 1 else 4  # the last shard has 2 faces
+        store.grow(shard, count)
+        assert store.length >= 4 * shard + count
+        if shard == 40:  # mid-run: room past the written shards
+            assert store.length > 4 * shard + 4
+            status = zarr.open_group(path, mode="r")["status"]
+            assert status.shape[0] == store.length and not status[:].any()
+            spec = {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(path / "status")}}
+            assert ts.open(spec, read=True).result().shape[0] == store.length
+            assert xr.open_zarr(path, consolidated=False).sizes["face"] == store.length
+    steps = [b - a for a, b in zip(sizes, sizes[1:], strict=False)]
+    assert sizes[:4] == [4, 8, 16, 32] and max(steps) <= 4 * GROW_SHARDS
+    assert len(sizes) < shards / 8
+    store.finish(4 * shards - 2)
+    assert zarr.open_group(path, mode="r")["status"].shape[0] == 4 * shards - 2
+    assert not store.stale  # only the growth's room was cut
+    fewer = StoreWriter(path, bb.FitConfig(), store_options)  # a rerun with fewer faces
+    fewer.grow(0, 4)
+    fewer.finish(10)
+    assert fewer.stale and zarr.open_group(path, mode="r")["status"].shape[0] == 10

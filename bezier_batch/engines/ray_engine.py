@@ -1,30 +1,34 @@
 """The batch pipeline on a Ray cluster (Ray Data): ``run`` takes ``dispatch.run``'s arguments
 and writes the same files, manifest and config.json.
 
-    driver     inputs -> named faces (ids, stems; duplicates, unreadable files) -> blocks of
+    namer      inputs -> named faces (ids, stems; duplicates, unreadable files) -> blocks of
                descriptors: (file, face k) of ``FileInputs``, no landmarks (or the landmarks
-               of Faces given in memory) -> with a store, one block per shard
-    Ray Data   a Dataset of the blocks -> map_batches(BlockFitter), an actor pool
+               of Faces given in memory) -> with a store, one block per shard; each block
+               handed on as soon as it is named (for ``FileInputs``, in a Ray Data read task
+               on the cluster, beside the fitting; Faces in memory are named by the driver)
+    Ray Data   the blocks, streamed -> map_batches(BlockFitter), an actor pool
     actors     one per GPU (or one per CPU): read the block's landmarks from its files, take
                their fingerprints, skip the faces (and store shards) already done, check, fit,
                evaluate, write files (and the block's store shard) atomically -> rows (and the
-               shard's record)
-    driver     the store's arrays grown over a block's shard, its rows -> manifest.jsonl (one
-               row per face: a retried block's second rows dropped), then the shard's record
-               -> shards.jsonl, as the local engine orders them
+               shard's record); rows the namer made (duplicates, ...) passed through
+    driver     the store's arrays grown over a block's shard (in steps), its rows ->
+               manifest.jsonl (one row per face: a retried block's second rows dropped), then
+               the shard's record -> shards.jsonl, as the local engine orders them
 
-The driver decides what depends on the whole run in input order (ids, file stems, duplicates,
+The namer decides what depends on the whole run in input order (ids, file stems, duplicates,
 store slots) as the local engine's reader does; what needs the landmarks (their fingerprint:
 is a finished face, or a recorded shard, the same input?) is decided in the actor by the local
 engine's rule, so both engines name and skip faces alike and a run may resume with either. The
-driver reads each file's ids only (an .npy is memory-mapped: none of its landmarks are read
-there), so it holds no landmarks. An actor holds its backend (compiled kernels) and a writer
-pool from ``__init__`` on. A worker that dies mid-block is restarted and its block retried (its
-files, store shard included, are rewritten atomically, the same bytes; the driver records the
-shard once), at most BLOCK_RETRIES times (counted by a small actor: Ray Data retries a dead
-actor's task without bound); a face that fails deterministically gets a ``failed`` row inside
-the actor, so no block is retried for it. Through Ray Client (``ray://``) the Dataset runs in
-an actor on the cluster (Ray Data's executor needs a core worker, which a client lacks) and
+namer reads each file's ids only (an .npy is memory-mapped: none of its landmarks are read
+there), so no landmarks pass through it, and the driver only records. A block travels as one
+row of Ray Data (``_packed``: its table's Arrow IPC bytes), so that Ray Data hands it on whole
+and at once. An actor holds its backend (compiled kernels) and a writer pool from
+``__init__`` on. A worker that dies mid-block is restarted and its block retried (its files,
+store shard included, are rewritten atomically, the same bytes; the driver records the shard
+once), at most BLOCK_RETRIES times (counted by a small actor: Ray Data retries a dead actor's
+task without bound); a face that fails deterministically gets a ``failed`` row inside the
+actor, so no block is retried for it. Through Ray Client (``ray://``) the Dataset runs in an
+actor on the cluster (Ray Data's executor needs a core worker, which a client lacks) and
 streams the rows back. Needs ``pip install "bezier-batch[ray]"``.
 """
 
@@ -222,43 +226,44 @@ def run(
     summary = Summary(directory, backends=[label])
     summary.startup = {"first_block_s": None, "actor_init_s": None, "actor_born_s": None}
     driver = _Driver(options, summary, store, wall)
+    namer = _Namer(options, finished, per_chunk, store)
     with manifest.Manifest(directory) as rows:
-        blocks = driver.read(faces, rows, finished, per_chunk)
-        bar = Progress(progress, summary.total + sum(len(b) for b in blocks))
-        bar.update(summary)
-        if blocks and driver.output_error is None:
-            with _connected(ray, address, quiet=progress is False) as client:
-                plan = _plan(ray, backend, actors, writers, pool)
-                plan.actors = min(plan.actors, len(blocks))  # more would idle
-                many = "s" if plan.actors > 1 else ""
-                summary.backends = [f"{plan.backend} in {plan.actors} Ray actor{many}"]
-                summary.writers = f"{plan.writers}-per-actor {plan.pool}"
-                fitter = dict(
-                    directory=str(directory.resolve()),
-                    config=config,
-                    options=options,
-                    backend=plan.backend,
-                    writer=writer,
-                    writers=plan.writers,
-                    pool=plan.pool,
-                    per_chunk=per_chunk,
-                    store=store_options,
-                    max_input_bytes=getattr(faces, "max_input_bytes", DEFAULT_MAX_BYTES),
-                )
-                tables = [_table(block) for block in blocks]
-                blocks.clear()  # the driver keeps no copy
-                work = _Work(tables, fitter, plan, quiet=progress is False)
-                driver.fit(ray, work, client, rows, bar)
+        if isinstance(faces, FileInputs):  # named on the cluster, as the actors fit
+            source: object = _NamedInputs(namer, faces)
+        else:  # Faces in memory: named here, their landmarks in the blocks
+            source = list(namer.blocks(faces))
+        bar = Progress(progress, total)
+        with _connected(ray, address, quiet=progress is False) as client:
+            plan = _plan(ray, backend, actors, writers, pool)
+            if isinstance(source, list):
+                plan.actors = min(plan.actors, len(source))  # more would idle
+            many = "s" if plan.actors > 1 else ""
+            summary.backends = [f"{plan.backend} in {plan.actors} Ray actor{many}"]
+            summary.writers = f"{plan.writers}-per-actor {plan.pool}"
+            fitter = dict(
+                directory=str(directory.resolve()),
+                config=config,
+                options=options,
+                backend=plan.backend,
+                writer=writer,
+                writers=plan.writers,
+                pool=plan.pool,
+                per_chunk=per_chunk,
+                store=store_options,
+                max_input_bytes=getattr(faces, "max_input_bytes", DEFAULT_MAX_BYTES),
+            )
+            work = _Work(source, fitter, plan, quiet=progress is False)
+            driver.fit(ray, work, client, rows, bar)
         bar.close(summary)
     return dispatch.finish_run(directory, options, store, driver, summary, started)
 
 
 @dataclasses.dataclass
 class _Work:
-    """What the Dataset is made of: the blocks (Arrow tables), BlockFitter's arguments, the
-    actor plan."""
+    """What the Dataset is made of: the blocks (Arrow tables, named by the driver) or a
+    ``_NamedInputs`` (named in a read task), BlockFitter's arguments, the actor plan."""
 
-    tables: list
+    source: object
     fitter: dict
     plan: SimpleNamespace
     quiet: bool
@@ -275,11 +280,121 @@ class _Seen:
     stored: bool = False
     stored_print: str | None = None
     stored_reason: str | None = None
+    stale: bool = False  # a recorded shard whose ids changed: written anew, its rows dropped
+
+
+class _Namer:
+    """Names the faces as the local engine does, in input order, and cuts them into blocks:
+    ``blocks`` yields each block as an Arrow table (``_table``) as soon as it is named, so the
+    first block can be fitted while the rest of the input is still being named. Holds what
+    naming needs and nothing of the run's files: the finished rows (id -> row, for the resume
+    rule and the stems), ``per_chunk`` and, with a store, its shard size and records; so it is
+    pickled into a Ray Data read task and runs on the cluster (``_NamedInputs``). Faces that
+    need no actor (duplicates, unreadable ones without a store, old rows without fingerprints)
+    travel in the blocks as finished manifest lines (column ``row``); the last block ends with
+    a marker row (no id) whose ``ends`` is the input's count of store slots."""
+
+    def __init__(self, options, finished: dict, per_chunk: int, store: StoreWriter | None):
+        self.options, self.finished, self.per_chunk = options, finished, per_chunk
+        self.faces = store.faces if store is not None else None  # a shard's faces
+        self.records = dict(store.records) if store is not None else None
+        self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
+
+    def blocks(self, faces) -> Iterator:
+        """The blocks of ``faces`` (a ``FileInputs`` or Faces) as Arrow tables: of
+        ``per_chunk`` entries, or with a store each store shard (its faces in input order,
+        unreadable ones included: they keep their slots), passed-through rows among them."""
+        seen: dict[str, str] = {}
+        stems = FileStems(self.options, self.finished)
+        block, count = [], 0  # count: faces given store slots
+        for face, where in _entries(faces):
+            if face.id in seen:  # a duplicate id: name_face's failed row
+                block.append((None, None, None, name_face(face, seen, stems)))
+            else:  # name_face without a fingerprint (the actor takes it), in one step
+                seen[face.id] = face.source
+                slot = count if self.faces else -1
+                stem = stems(face.id)
+                face = Face(face.id, None, face.problem, face.photo, stem, face.source, None, slot)
+                if self.faces is None:
+                    block.append(self._take(face, where))
+                else:
+                    count += 1
+                    block.append((face, where, None, None))
+            if self.faces is None:
+                full = len(block) >= self.per_chunk
+            else:  # a shard is full once its last face has its slot
+                full = block[-1][0] is not None and count % self.faces == 0
+            if full:
+                yield _packed(_table(self._seen(block)))
+                block = []
+        block.append((None, None, None, None))  # the marker: the input is over
+        yield _packed(_table(self._seen(block), ends=count))
+
+    def _take(self, face: Face, where) -> tuple:
+        """A face to fit for its files: skipped when done (the actor compares the landmarks),
+        failed when unreadable."""
+        finished, done_print = face.id in self.done, self.done.get(face.id)
+        if finished and done_print is None:  # is_done without landmarks; an old row: done
+            return None, None, None, {"id": face.id, "status": "skipped"}
+        if face.problem or where is None:
+            return None, None, None, {"id": face.id, "status": "failed", "reason": face.problem}
+        return face, where, _Seen(finished, done_print), None
+
+    def _seen(self, block: list) -> list:
+        """A store shard's faces with what the driver knows of them: with their record when the
+        record has the same ids (the actor then compares the landmarks' fingerprints,
+        ShardSink's rule), else to write anew (fitted even where done, as locally)."""
+        faces = [face for face, _, _, row in block if row is None and face is not None]
+        if self.faces is None or not faces:
+            return block
+        record = self.records.get(faces[0].index // self.faces)
+        stored = record is not None and record["ids"] == [face.id for face in faces]
+        prints = record.get("fingerprints") if stored else None
+        out = []
+        for face, where, _, row in block:
+            seen = None
+            if row is None and face is not None:
+                seen = _Seen(stale=record is not None and not stored)
+                if stored:
+                    slot = face.index - record["first"]
+                    seen = _Seen(
+                        face.id in self.done,
+                        self.done.get(face.id),
+                        True,
+                        prints[slot] if prints else None,
+                        record.get("failed", {}).get(str(slot)),
+                    )
+            out.append((face, where, seen, row))
+        return out
+
+
+class _NamedInputs:
+    """A Ray Data datasource of one read task that runs ``_Namer.blocks`` over a
+    ``FileInputs`` on the cluster, its blocks streamed to the actors as they are named."""
+
+    def __init__(self, namer: _Namer, inputs: FileInputs):
+        self.namer, self.inputs = namer, inputs
+
+    def datasource(self):
+        from ray.data.block import BlockMetadata
+        from ray.data.datasource import Datasource, ReadTask
+
+        namer, inputs = self.namer, self.inputs
+
+        class Named(Datasource):
+            def estimate_inmemory_data_size(self):
+                return None
+
+            def get_read_tasks(self, parallelism, per_task_row_limit=None, data_context=None):
+                meta = BlockMetadata(num_rows=None, size_bytes=None, exec_stats=None)
+                return [ReadTask(lambda: namer.blocks(inputs), meta)]
+
+        return Named()
 
 
 class _Driver:
-    """The driver's side of a run: reads and names the faces, records the actors' rows and
-    (with a store) grows its arrays over each written shard and records it."""
+    """The driver's side of a run: records the actors' rows (one a face) and, with a store,
+    grows its arrays over each written shard and records it."""
 
     def __init__(self, options, summary: Summary, store: StoreWriter | None, wall: float):
         self.options, self.summary, self.store, self.wall = options, summary, store, wall
@@ -288,100 +403,8 @@ class _Driver:
         self.recorded: set[str] = set()
         self.shards: set[int] = set()  # recorded in this run
         self.sink = SimpleNamespace(total=None)  # the store's face count (finish_run's)
-        self.read_all = False  # the input was read to its end
-        self.done: dict[str, str | None] = {}
-        self.blocks: list[list] = []
-        self.pending: list = []  # (Face, where its landmarks are, _Seen)
-        self.shard: list = []  # the store shard being gathered
-        self.count = 0  # faces given store slots
-        self.per_chunk = 1
+        self.read_all = False  # the input was named to its end (its marker row came back)
         self.inits: dict[str, float] = {}
-
-    def read(self, faces, rows, finished, per_chunk) -> list[list]:
-        """Name every face as the local engine does; records the rows of faces that need no
-        actor (unreadable ones without a store, duplicates) and returns the others in blocks:
-        of ``per_chunk`` faces, or with a store each store shard (its faces in input order,
-        unreadable ones included: they keep their slots)."""
-        seen: dict[str, str] = {}
-        stems = FileStems(self.options, finished)
-        self.done = {face_id: row.get(FINGERPRINT) for face_id, row in finished.items()}
-        self.per_chunk = per_chunk
-        for face, where in _entries(faces):
-            if face.id in seen:  # a duplicate id: name_face's failed row
-                face = name_face(face, seen, stems)
-            else:  # name_face without a fingerprint (the actor takes it), in one step
-                seen[face.id] = face.source
-                face = Face(face.id, None, face.problem, face.photo, stems(face.id), face.source)
-            if isinstance(face, dict):
-                found = [face]
-            elif self.store is None:
-                found = self._take(face, where)
-            else:
-                found = self._slot(face, where)
-            if not all(self._record_row(row, rows) for row in found):
-                return []
-        if self.store is not None:
-            self._end_shard()
-            self.sink.total = self.count
-            self.read_all = True
-        if self.pending:
-            self.blocks.append(self.pending)
-        return self.blocks
-
-    def _take(self, face: Face, where) -> list[dict]:
-        """A face to fit for its files: skipped when done (the actor compares the landmarks),
-        failed when unreadable."""
-        finished, done_print = face.id in self.done, self.done.get(face.id)
-        if face.problem or where is None:
-            if finished and done_print is None:  # is_done, without landmarks
-                return [{"id": face.id, "status": "skipped"}]
-            return [{"id": face.id, "status": "failed", "reason": face.problem}]
-        if finished and done_print is None:  # a row from before fingerprints: done
-            return [{"id": face.id, "status": "skipped"}]
-        if len(self.pending) == self.per_chunk:
-            self.blocks.append(self.pending)
-            self.pending = []
-        self.pending.append((face, where, _Seen(finished, done_print)))
-        return []
-
-    def _slot(self, face: Face, where) -> list[dict]:
-        """A face given its store slot (input order); a full shard becomes a block."""
-        face = Face(
-            face.id, None, face.problem, face.photo, face.stem, face.source, None, self.count
-        )
-        self.count += 1
-        self.shard.append((face, where))
-        if len(self.shard) == self.store.faces:
-            self._end_shard()
-        return []
-
-    def _end_shard(self) -> None:
-        """The gathered shard as a block: with its record when the record has the same ids
-        (the actor then compares the landmarks' fingerprints, ShardSink's rule), else to write
-        anew (its faces are fitted even where done, as locally)."""
-        if not self.shard:
-            return
-        faces, self.shard = self.shard, []
-        number = faces[0][0].index // self.store.faces
-        record = self.store.records.get(number)
-        ids = [face.id for face, _ in faces]
-        stored = record is not None and record["ids"] == ids
-        if record is not None and not stored:
-            self.store.stale = True
-        block = []
-        for slot, (face, where) in enumerate(faces):
-            seen = _Seen()
-            if stored:
-                prints = record.get("fingerprints")
-                seen = _Seen(
-                    face.id in self.done,
-                    self.done.get(face.id),
-                    True,
-                    prints[slot] if prints else None,
-                    record.get("failed", {}).get(str(slot)),
-                )
-            block.append((face, where, seen))
-        self.blocks.append(block)
 
     def fit(self, ray, work: _Work, client: bool, rows, bar: Progress) -> None:
         """Fit the blocks on the actors; record each face's first row as it comes. Faces of
@@ -411,12 +434,11 @@ class _Driver:
         self._timings(batch)
         if any(batch.column("stale").to_pylist()):
             self.store.stale = True
-        records = [json.loads(r) for r in batch.column("record").to_pylist() if r]
+        ends = max(batch.column("ends").to_pylist())
+        records = [json.loads(r) for rs in batch.column("record").to_pylist() for r in rs]
         records = [r for r in records if r["shard"] not in self.shards]
         written = Written([])
-        for line in batch.column("line").to_pylist():
-            if not line:  # a block that wrote nothing: the disk filled
-                continue
+        for line in (line for lines in batch.column("line").to_pylist() for line in lines):
             row = json.loads(line)
             if row["id"] in self.recorded:
                 continue
@@ -452,6 +474,8 @@ class _Driver:
         if full is not None:
             self.output_error = DiskFullError(errno.ENOSPC, full)
             return False
+        if ends >= 0:  # the input's last block: every face was named
+            self.sink.total, self.read_all = ends, self.store is not None
         return True
 
     def _timings(self, batch) -> None:
@@ -467,18 +491,6 @@ class _Driver:
         startup["actor_init_s"] = sorted(init for init, _ in self.inits.values())
         startup["actor_born_s"] = sorted(at - self.wall for _, at in self.inits.values())
 
-    def _record_row(self, row: dict, rows) -> bool:
-        if row["status"] == "skipped":
-            self.summary.skipped += 1
-            return True
-        try:
-            rows.add(row)
-        except OSError as exc:
-            self.output_error = dispatch.output_error(exc, rows.path)
-            return False
-        self.summary.add_row(row)
-        return True
-
 
 def _batches(ray, work: _Work) -> Iterator:
     """The fitted blocks' rows as Arrow tables, as Ray Data gives them (the Dataset runs in
@@ -487,23 +499,27 @@ def _batches(ray, work: _Work) -> Iterator:
 
     plan = work.plan
     attempts = ray.remote(num_cpus=0)(_Attempts).remote()
-    dataset = ray.data.from_arrow(work.tables)
-    # Ray Data replaces a dead actor and reruns its task without bound (its defaults since
-    # max_restarts / max_task_retries became ray_remote_args, deprecated in 2.61): BlockFitter
-    # counts a block's tries in ``attempts`` and ends it after BLOCK_RETRIES reruns
-    fitted = dataset.map_batches(
-        BlockFitter,
-        fn_constructor_kwargs={**work.fitter, "attempts": attempts},
-        batch_size=None if work.fitter["store"] else max(len(t) for t in work.tables),
-        batch_format="pyarrow",
-        compute=ActorPoolStrategy(
-            size=plan.actors, max_concurrent_calls_per_actor=plan.calls_per_actor
-        ),
-        num_cpus=plan.cpus,
-        num_gpus=plan.gpus,
-    )
     try:
-        with _data_context(work.quiet):
+        with _data_context(work.quiet):  # before the Dataset is made: it keeps the context
+            if isinstance(work.source, _NamedInputs):  # one read task, no CPU of its own
+                dataset = ray.data.read_datasource(work.source.datasource(), num_cpus=0)
+            else:
+                dataset = ray.data.from_arrow(work.source)
+            # Ray Data replaces a dead actor and reruns its task without bound (its defaults
+            # since max_restarts / max_task_retries became ray_remote_args, deprecated in
+            # 2.61): BlockFitter counts a block's tries in ``attempts`` and ends it after
+            # BLOCK_RETRIES reruns
+            fitted = dataset.map_batches(
+                BlockFitter,
+                fn_constructor_kwargs={**work.fitter, "attempts": attempts},
+                batch_size=1,  # a row is a block (a shard, or per_chunk faces)
+                batch_format="pyarrow",
+                compute=ActorPoolStrategy(
+                    size=plan.actors, max_concurrent_calls_per_actor=plan.calls_per_actor
+                ),
+                num_cpus=plan.cpus,
+                num_gpus=plan.gpus,
+            )
             yield from fitted.iter_batches(batch_size=None, batch_format="pyarrow")
     finally:
         ray.kill(attempts)
@@ -568,47 +584,68 @@ class _Attempts:
 _COLUMNS = ["id", "stem", "fingerprint", "source", "photo", "index", "problem"]
 
 
-def _table(block: list):
-    """A block of (face, where, _Seen) as an Arrow table: the faces' names and places, where
-    their landmarks are (``path`` and ``position``, or ``landmarks``: each face's (L, 3)
-    float64 values as a list, empty for one read in the actor), what the driver knows."""
+def _table(block: list, ends: int = -1):
+    """A block of (face, where, _Seen, row) as an Arrow table: the faces' names and places,
+    where their landmarks are (``path`` and ``position``, or ``landmarks``: each face's (L, 3)
+    float64 values as a list, empty for one read in the actor), what the driver knows; or
+    (no face) ``row``, a manifest line to pass through, or, for the marker row (no face, no
+    row), ``ends``: the input's store slots."""
     import pyarrow as pa
 
-    faces = [face for face, _, _ in block]
-    paths = [w[0] if isinstance(w, tuple) else None for _, w, _ in block]
-    positions = [w[1] if isinstance(w, tuple) else -1 for _, w, _ in block]
+    faces = [face or Face(row["id"] if row else "") for face, _, _, row in block]
+    wheres = [w for _, w, _, _ in block]
+    paths = [w[0] if isinstance(w, tuple) else None for w in wheres]
+    positions = [w[1] if isinstance(w, tuple) else -1 for w in wheres]
     arrays = [
         np.ascontiguousarray(w, np.float64).ravel()
         if w is not None and not isinstance(w, tuple)
         else np.zeros(0)
-        for _, w, _ in block
+        for w in wheres
     ]
     offsets = np.cumsum([0, *(a.size for a in arrays)], dtype=np.int64)
-    seen = [s for _, _, s in block]
+    seen = [s or _Seen() for _, _, s, _ in block]
+    rows = [manifest.line(row) if row is not None else None for _, _, _, row in block]
+    marker = [face is None and row is None for face, _, _, row in block]
     return pa.table(
         {
-            "id": [f.id for f in faces],
+            "id": pa.array([None if m else f.id for f, m in zip(faces, marker, strict=True)]),
             "stem": [f.stem for f in faces],
             "fingerprint": pa.array([f.fingerprint for f in faces], pa.string()),
-            "source": [f.source for f in faces],
+            "source": pa.array([f.source for f in faces], pa.string()),
             "photo": pa.array([str(f.photo) if f.photo else None for f in faces], pa.string()),
             "index": pa.array([f.index for f in faces], pa.int64()),
             "problem": pa.array([f.problem for f in faces], pa.string()),
             "path": pa.array(paths, pa.string()),
             "position": pa.array(positions, pa.int64()),
             "landmarks": pa.LargeListArray.from_arrays(offsets, np.concatenate(arrays)),
+            "row": pa.array(rows, pa.string()),
+            "ends": pa.array([ends if m else -1 for m in marker], pa.int64()),
             **{
-                name: pa.array([getattr(s, name) for s in seen], kind)
-                for name, kind in (
-                    ("finished", pa.bool_()),
-                    ("done_print", pa.string()),
-                    ("stored", pa.bool_()),
-                    ("stored_print", pa.string()),
-                    ("stored_reason", pa.string()),
+                field.name: pa.array(
+                    [getattr(s, field.name) for s in seen],
+                    pa.bool_() if field.type in (bool, "bool") else pa.string(),
                 )
+                for field in dataclasses.fields(_Seen)
             },
         }
     )
+
+
+def _packed(table):
+    """A block's table as one row (its Arrow IPC bytes), so that Ray Data passes it whole."""
+    import pyarrow as pa
+
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as stream:
+        stream.write_table(table)
+    return pa.table({"block": pa.array([sink.getvalue().to_pybytes()], pa.large_binary())})
+
+
+def _unpacked(batch) -> list:
+    """The block tables of a batch of ``_packed`` rows."""
+    import pyarrow as pa
+
+    return [pa.ipc.open_stream(b.as_buffer()).read_all() for b in batch.column("block")]
 
 
 class BlockFitter:
@@ -655,11 +692,22 @@ class BlockFitter:
         self.name = f"{os.uname().nodename}:{os.getpid()}"
         self.init_s = time.perf_counter() - began
 
-    def __call__(self, block) -> dict[str, list]:
+    def __call__(self, batch) -> dict[str, list]:
+        """Each row of ``batch`` a block (``_packed``): one row of results each."""
+        results = [self._fit_block(block) for block in _unpacked(batch)]
+        return {key: [r[key] for r in results] for key in results[0]} if results else {}
+
+    def _fit_block(self, block) -> dict:
+        import pyarrow.compute as pc
+
         died = self._tried_too_often(block)
-        lines, records, full, stale = [], [], "", False
+        passed = block.column("row").to_pylist()  # rows named already: passed through
+        lines, records, full = [row for row in passed if row], [], ""
+        stale = any(block.column("stale").to_pylist())
+        ends = max(block.column("ends").to_pylist(), default=-1)
+        faces = block.filter(pc.and_(pc.is_null(block.column("row")), pc.is_valid(block["id"])))
         if not died:
-            for shard, items in itertools.groupby(self._items(block), self._shard_of):
+            for shard, items in itertools.groupby(self._items(faces), self._shard_of):
                 written, record, full, changed = self._shard_block(list(items), shard)
                 lines += written
                 records += [record] if record else []
@@ -667,17 +715,17 @@ class BlockFitter:
                 if full:
                     self.writers.halt()
                     break
-        rows = max(len(lines), len(records), 1)
         return {
-            "line": lines + [""] * (rows - len(lines)),
-            "record": records + [""] * (rows - len(records)),
-            "disk_full": [full] * rows,
-            "stale": [stale] * rows,
-            "died": [died] * rows,
-            "actor": [self.name] * rows,
-            "init_s": [self.init_s] * rows,
-            "born_at": [self.born] * rows,
-            "finished_at": [time.time()] * rows,
+            "line": lines,
+            "record": records,
+            "disk_full": full,
+            "stale": stale,
+            "died": died,
+            "ends": ends,
+            "actor": self.name,
+            "init_s": self.init_s,
+            "born_at": self.born,
+            "finished_at": time.time(),
         }
 
     def _tried_too_often(self, block) -> str:
@@ -990,9 +1038,13 @@ def _data_context(quiet: bool) -> Iterator[None]:
     saved = {
         "enable_progress_bars": context.enable_progress_bars,
         "print_on_execution_start": context.print_on_execution_start,
+        "target_max_block_size": context.target_max_block_size,
     }
     context.enable_progress_bars = False
     context.print_on_execution_start = False
+    # every block out of an operator at once, unmerged: a block of the run is one row (a
+    # packed table), which a read task would otherwise gather up to 128 MB before handing on
+    context.target_max_block_size = 1
     data_log, bars_log = logging.getLogger("ray.data"), logging.getLogger(_BARS_LOGGER)
     data_level = data_log.level
     data_log.setLevel(logging.ERROR if quiet else logging.WARNING)

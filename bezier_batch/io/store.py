@@ -18,8 +18,11 @@ with numcodecs, exactly as the arrays' codec metadata says (zarr-python writes t
 place; then the arrays grow to cover it and, after its faces' manifest rows, the shard is
 recorded in ``shards.jsonl``. ``ShardFiles`` encodes and writes shard files alone (a Ray
 actor's part); ``StoreWriter`` adds the arrays and the records (the run's driver). Arrays
-start empty and grow shard by shard, so a stream of unknown length needs no count; shards may
-finish out of order, and faces of a shard not yet written read as fill values (status 0).
+start empty and grow as shards are written, ahead of them in steps (the store's length, at most
+``GROW_SHARDS`` shards), so a stream of unknown length needs no count and the arrays' metadata
+is rewritten a few times a run, not once a shard; shards may finish out of order, and faces of
+a shard not yet written (or past the last written, until the run's end cuts the arrays to the
+input's count) read as fill values (status 0).
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ EXPORT_BATCH = 32  # faces decoded or read at a time by ``export``
 SHARD_BYTES = 128 << 20  # target uncompressed bytes of a shard (the default lands in 90-181 MB)
 MAX_SHARD_FACES = 32768  # nets only: about 100 MB of nets a shard
 NETS_CHUNK = 256  # faces per inner chunk of nets and outlines
+GROW_SHARDS = 64  # the arrays grow by at most this many shards at a time (``grow``)
 WRITE_ATTEMPTS = 3
 SHARD_WRITERS = 2  # threads writing whole shards (the encoding is done before, in parallel)
 WRITES_WAITING = 4  # shards encoded and waiting to be written, at most
@@ -487,6 +491,7 @@ class StoreWriter(ShardFiles):
         self._remove_partials()
         self.records = {s: r for s, r in records.items() if self._on_disk(s)}
         self.length = self.group["status"].shape[0]
+        self.covered = self.length  # faces the arrays held before, or written in this run
         self.stale = False  # faces of earlier records left the store: manifest rows to drop
         self.lock = threading.Lock()
         lines = "".join(json.dumps(r) + "\n" for r in self.records.values())
@@ -530,10 +535,17 @@ class StoreWriter(ShardFiles):
                     Path(folder, name).unlink(missing_ok=True)
 
     def grow(self, shard: int, count: int) -> None:
-        """Grow the arrays to cover ``shard`` of ``count`` faces (once its files are written)."""
+        """Grow the arrays to cover ``shard`` of ``count`` faces (once its files are written):
+        by at least the store's length and at most GROW_SHARDS shards at a time, so a run of
+        S shards rewrites the arrays' metadata about log2(S) times (then once every
+        GROW_SHARDS shards), not once a shard. The faces past the input's written shards read
+        as not written (status 0) until ``finish`` cuts the arrays to the input's count."""
         with self.lock:
-            if shard * self.faces + count > self.length:
-                self.resize(shard * self.faces + count)
+            end = shard * self.faces + count
+            self.covered = max(self.covered, end)
+            if end > self.length:
+                step = min(max(self.length, self.faces), GROW_SHARDS * self.faces)
+                self.resize(max(end, self.length + step))
 
     def commit(self, record: dict) -> None:
         """Record a written shard (after its faces' manifest rows)."""
@@ -549,10 +561,12 @@ class StoreWriter(ShardFiles):
         self.length = faces
 
     def finish(self, total: int) -> None:
-        """The input held ``total`` faces: drop shards past it, so the store ends with them."""
+        """The input held ``total`` faces: drop shards past it, so the store ends with them
+        (faces of the store's arrays past what was written before, or in this run, only the
+        growth's room: cut, no rows to drop)."""
         if total >= self.length:
             return
-        self.stale = True
+        self.stale = self.stale or total < self.covered
         self.resize(total)
         last = -(-total // self.faces)
         self.records = {s: r for s, r in self.records.items() if s < last}
