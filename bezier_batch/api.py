@@ -97,10 +97,10 @@ class FitResult:
 
     def uncertainty_points(self, uv: np.ndarray, predictive: bool = False) -> np.ndarray:
         """(F, N) standard deviation of the depth channel at (N, 2) or (F, N, 2) uv, in its
-        units: sigma(u) sqrt(phi(u)^T A^-1 phi(u)), with A the fit's regularised normal matrix
-        and sigma(u)^2 the local variance of the depth residuals
-        (``bezier_batch.systems.uncertainty``). ``predictive``: of a new landmark there,
-        sigma(u) sqrt(1 + phi^T A^-1 phi)."""
+        units: sigma(u) sqrt(phi(u)^T V phi(u)), with V = A^-1 psi^T W psi A^-1 the fit's
+        sampling covariance per unit noise (A its regularised normal matrix) and sigma(u)^2 the
+        local variance of the depth residuals (``bezier_batch.systems.uncertainty``).
+        ``predictive``: of a new landmark there, sigma(u) sqrt(1 + phi^T V phi)."""
         uv = np.asarray(uv, np.float64)
         weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
         return systems.uncertainty(

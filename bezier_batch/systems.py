@@ -20,7 +20,8 @@ reference's per-patch penalty n_k = n area_k (ridge |P_k|^2 + lambda |D2 P_k|^2)
 its window inside [0, 1]^2 instead (``bending_matrix``, closed form), searched over
 ``BENDING_LAMBDAS``, with the overlap penalty weighted ``BENDING_COUPLING``. The system
 matrix A = psi^T W psi + n R gives the hat matrix's trace tr(A^-1 psi^T W phi) for GCV and the
-posterior variance phi(u)^T A^-1 phi(u) for the uncertainty.
+fit's sampling variance phi(u)^T A^-1 psi^T W psi A^-1 phi(u) (per unit noise) for the
+uncertainty.
 """
 
 from __future__ import annotations
@@ -418,15 +419,20 @@ def uncertainty(
     query: np.ndarray,
     predictive: bool = False,
 ) -> np.ndarray:
-    """(F, N) standard deviation sigma(u) sqrt(phi(u)^T A^-1 phi(u)) of one coordinate of the
+    """(F, N) standard deviation sigma(u) sqrt(phi(u)^T V phi(u)) of one coordinate of the
     surface at (N, 2) or (F, N, 2) query uv, for faces fitted at (L, 2) or (F, L, 2) uv with
     (L,) or (F, L) weights, (F,) smoothness and (F, L) residuals of that coordinate.
 
     sigma(u)^2, the landmark noise, is local: a Gaussian kernel average (bandwidth
     ``BANDWIDTH`` in uv) of the leverage-corrected squared residuals r_m^2 / (1 - h_m), with
     ``PRIOR`` landmarks' worth of the global estimate sum w r^2 / (n - tr H) mixed in, so that
-    it falls back to the global one far from landmarks. ``predictive`` adds the landmark noise:
-    sigma(u) sqrt(1 + phi^T A^-1 phi), the spread of a new landmark about the surface."""
+    it falls back to the global one far from landmarks. V = A^-1 psi^T W psi A^-1 is the
+    estimator's sampling covariance per unit noise (the full psi^T W psi, also for ``patch``),
+    not the Bayesian posterior A^-1 = V + A^-1 n R A^-1: the extra term is a prior-shaped
+    allowance for the penalty's bias, largest where landmarks are sparse, while the local
+    sigma(u)^2 already carries the bias where it is (its residuals include the local misfit).
+    ``predictive`` adds the landmark noise: sigma(u) sqrt(1 + phi^T V phi), the spread of a new
+    landmark about the surface."""
     faces = residuals.shape[0]
     out = np.empty((faces, query.shape[-2]))
     shared = uv.ndim == 2 and weights.ndim == 1
@@ -440,6 +446,11 @@ def uncertainty(
         a = sub.gram + sub.n[:, None, None] * penalty(config, value)
         inverse = np.linalg.inv(a)  # (F or 1, K C, K C)
         phi, psi, _ = designs(f_uv, config)
+        # the estimator's sampling covariance A^-1 psi^T W psi A^-1 (per unit noise), with the
+        # full psi^T W psi (``patch`` keeps only its diagonal blocks in A, but neighbouring
+        # patches share landmarks, so their estimates are correlated)
+        gram = np.swapaxes(psi * f_w[..., None], -1, -2) @ psi
+        covariance = inverse @ gram @ inverse
         rule = "lc,fcd,ld->fl" if phi.ndim == 2 else "flc,fcd,fld->fl"
         leverage = f_w * np.einsum(rule, phi, inverse, psi)
         trace = leverage.sum(axis=-1)
@@ -448,7 +459,7 @@ def uncertainty(
         corrected = squared / np.maximum(1.0 - leverage, 0.1)
         q = query if query.ndim == 2 else query[chosen]
         noise = _local_variance(f_uv, f_w, corrected, overall, q)
-        variance = np.maximum(_quadratic(inverse, q, config), 0.0) + float(predictive)
+        variance = np.maximum(_quadratic(covariance, q, config), 0.0) + float(predictive)
         out[chosen] = np.sqrt(noise * variance)
     return out
 

@@ -268,6 +268,28 @@ def test_uncertainty_grows_in_a_hole(real_face):
         assert np.all(holed > 0)
 
 
+@pytest.mark.parametrize("fit", ["coupled", "patch"])
+def test_uncertainty_is_the_fits_sampling_spread(fit, monkeypatch, rng):
+    """With unit landmark noise, the surface's sigma(u) is the standard deviation of the fitted
+    surface over noise draws: |phi(u)^T M|, M the fit's linear map from the training landmarks
+    (the sandwich A^-1 psi^T W psi A^-1; for ``patch`` with the full psi^T W psi, as
+    neighbouring patches share landmarks), not the Bayesian posterior phi^T A^-1 phi."""
+    monkeypatch.setattr(
+        systems, "_local_variance", lambda uv, w, sq, overall, q: np.ones(q.shape[:-1])[None]
+    )
+    config = bb.FitConfig(param="canonical", fit=fit, patches=(3, 4), smoothness=1e-4)
+    uv = params.canonical_face().uv
+    weights = (rng.random(468) > 0.2).astype(float)
+    query = rng.random((50, 2)) * 0.8 + 0.1
+    operator = systems.shared_operator(uv, weights, config)[0].reshape(-1, 468)
+    spread = np.linalg.norm(systems.designs(query, config)[0] @ operator * weights, axis=-1)
+    residuals = rng.normal(size=(1, 468))
+    got = systems.uncertainty(uv, weights, config, np.array([1e-4]), residuals, query)
+    np.testing.assert_allclose(got[0], spread, rtol=1e-8)
+    new = systems.uncertainty(uv, weights, config, np.array([1e-4]), residuals, query, True)
+    np.testing.assert_allclose(new[0], np.sqrt(1 + spread**2), rtol=1e-8)
+
+
 def test_uncertainty_map_is_the_points_on_the_grid(real_face):
     result = bb.fit(real_face, bb.FitConfig(param="canonical", smoothness="auto"))
     grid = bb.GridSpec(12, 10)
