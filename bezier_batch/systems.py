@@ -483,11 +483,12 @@ def _local_variance(uv, weights, squared, overall, query) -> np.ndarray:
     return np.concatenate(parts, axis=-1)
 
 
-def _quadratic(inverse: np.ndarray, query: np.ndarray, config: FitConfig) -> np.ndarray:
-    """phi(u)^T A^-1 phi(u) (F or 1, N) at (N, 2) or (F, N, 2) query uv, in chunks of points."""
+def _quadratic(matrix: np.ndarray, query: np.ndarray, config: FitConfig) -> np.ndarray:
+    """phi(u)^T M phi(u) (F or 1, N) at (N, 2) or (F, N, 2) query uv for (F or 1, K C, K C)
+    ``matrix`` M, in chunks of points."""
     step = 8192
     parts = []
     for lo in range(0, query.shape[-2], step):
         phi = designs(query[..., lo : lo + step, :], config)[0]  # (..., n, K C)
-        parts.append(np.einsum("...nc,...nc->...n", phi @ inverse, phi))
+        parts.append(np.einsum("...nc,...nc->...n", phi @ matrix, phi))
     return np.concatenate(parts, axis=-1)
