@@ -243,8 +243,8 @@ def fit_checked(
 ) -> FitResult:
     """``fit`` of (F, L, 3) float64 faces that have passed ``params.check_face`` (the
     dispatcher checks each face as it reads it)."""
-    points, centroid, scale, lo, hi = params.prepare_bounded(faces, config.normalise)
-    uv = params.parameterise(points, config, uv, (lo, hi))
+    points, centroid, scale, rows, lo, hi = params.prepare_bounded(faces, config.normalise)
+    uv = params.parameterise(points, config, uv, (rows, lo, hi))
     if weights is not None:
         weights = np.asarray(weights, np.float64)[..., : points.shape[1]]
     targets, alignment = surface.align(points, config, weights)
@@ -252,7 +252,9 @@ def fit_checked(
     nets = replace(nets, outline=params.outline(uv), alignment=alignment)
     squared = surface.landmark_residuals(engine, nets, uv, points, targets)
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
-    errors = np.sqrt(squared[..., 0] + squared[..., 1] + squared[..., 2])
+    errors = squared[..., 0] + squared[..., 1]
+    errors += squared[..., 2]
+    np.sqrt(errors, out=errors)
     result = FitResult(ids, config, engine, nets, points, uv, centroid, scale, errors, weights)
     result.__dict__["extent"] = (hi - lo).max(axis=1)  # the cached property: bounds known here
     return result

@@ -178,19 +178,21 @@ def prepare(landmarks: np.ndarray, normalise: str) -> tuple[np.ndarray, np.ndarr
 
 
 def prepare_bounded(landmarks: np.ndarray, normalise: str):
-    """``prepare``, and the bounds of the prepared points' x and y: (points, centroid, scale,
-    lo (F, 2), hi (F, 2)), equal to ``bounds(points)`` (found from the landmarks' bounds: each
-    step of the preparation is monotone, so the extreme landmarks stay the extreme points).
+    """``prepare``, the prepared points' x and y as rows and their bounds: (points, centroid,
+    scale, rows (F, 2, L), lo (F, 2), hi (F, 2)), lo and hi equal to ``bounds(points)`` (found
+    from the landmarks' bounds: each step of the preparation is monotone, so the extreme
+    landmarks stay the extreme points).
 
-    Works on rows of the flattened (F, 3 L) array with tiled per-face factors: NumPy's loops
-    then run along whole faces, not along a last axis of 3 (several times slower), and give
-    the same values as the column-wise steps, operation for operation."""
+    Works on the transposed (F, 3, L) copy that the reductions need, each step in place over
+    whole rows of a face (NumPy's loops are several times slower along a last axis of 3), and
+    gives the same values as the column-wise steps, operation for operation."""
     points = np.asarray(landmarks, np.float64)
     if points.shape[1] == IRIS_LANDMARKS:
         points = points[:, :MESH_LANDMARKS]
-    faces, count = points.shape[:2]
+    faces = points.shape[0]
     columns = np.ascontiguousarray(np.moveaxis(points, -1, 1))  # (F, 3, L): fast reductions
-    centroid = columns.mean(axis=2) * FLIP  # the mean of the flipped: negation is exact
+    mean = columns.mean(axis=2)
+    centroid = mean * FLIP  # the mean of the flipped: negation is exact
     low, high = columns[:, :2].min(axis=2), columns[:, :2].max(axis=2)
     lo = np.stack([low[:, 0], -high[:, 1]], axis=1) - centroid[:, :2]  # y flips: max -> min
     hi = np.stack([high[:, 0], -low[:, 1]], axis=1) - centroid[:, :2]
@@ -202,38 +204,44 @@ def prepare_bounded(landmarks: np.ndarray, normalise: str):
         scale = np.linalg.norm(corners[:, 0] - corners[:, 1], axis=-1)
     else:
         scale = np.ones(faces)
-    flat = points.reshape(faces, count * 3) * np.tile(FLIP, count)
-    flat -= np.tile(centroid, count)
+    # flipped and centred in one step, in place: x - c_x, and -y - c_y (c_y = -mean y) as
+    # mean y - y, the same sum
+    np.subtract(columns[:, :1], mean[:, :1, None], out=columns[:, :1])
+    np.subtract(mean[:, 1:, None], columns[:, 1:], out=columns[:, 1:])
     if normalise != "none":  # x / 1 is x
-        flat /= scale[:, None]
-    prepared = flat.reshape(faces, count, 3)
+        columns /= scale[:, None, None]
+    prepared = np.ascontiguousarray(np.moveaxis(columns, 1, -1))  # (F, L, 3)
+    rows = columns[:, :2]
     if normalise != "none":
         if np.isfinite(scale).all() and (scale > 0).all():
             lo, hi = lo / scale[:, None], hi / scale[:, None]
         else:  # a degenerate scale: no longer monotone
-            lo, hi = bounds(prepared)
-    return prepared, centroid, scale, lo, hi
+            lo, hi = rows.min(axis=2), rows.max(axis=2)
+    return prepared, centroid, scale, rows, lo, hi
 
 
 def parameterise(
     points: np.ndarray,
     config: FitConfig,
     uv: np.ndarray | None = None,
-    box: tuple[np.ndarray, np.ndarray] | None = None,
+    box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """(u, v) of each landmark: (F, L, 2) per face (``bbox``, ``given``) or (L, 2) shared.
 
-    ``bbox``: x, y normalised by each face's bounding box (``box``: (lo, hi) (F, 2) when known,
-    as ``bounds(points)``). ``canonical``: MediaPipe's canonical UV of each landmark index, the
-    same for every face. ``given``: ``uv`` as passed, (L, 2) or (F, L, 2) in [0, 1].
+    ``bbox``: x, y normalised by each face's bounding box (``box``: (rows (F, 2, L), lo (F, 2),
+    hi (F, 2)) when known: the points' x and y as rows and ``bounds(points)``). ``canonical``:
+    MediaPipe's canonical UV of each landmark index, the same for every face. ``given``: ``uv``
+    as passed, (L, 2) or (F, L, 2) in [0, 1].
     """
     if config.param == "bbox":
-        columns = np.ascontiguousarray(np.moveaxis(points[..., :2], -1, 1))  # (F, 2, L)
         if box is None:
+            columns = np.ascontiguousarray(np.moveaxis(points[..., :2], -1, 1))  # (F, 2, L)
             lo, hi = columns.min(axis=2, keepdims=True), columns.max(axis=2, keepdims=True)
         else:
-            lo, hi = box[0][:, :, None], box[1][:, :, None]
-        return np.ascontiguousarray(np.moveaxis((columns - lo) / (hi - lo), 1, -1))
+            columns, lo, hi = box[0], box[1][:, :, None], box[2][:, :, None]
+        uv = np.empty((columns.shape[0], columns.shape[2], 2))
+        np.divide(columns - lo, hi - lo, out=np.moveaxis(uv, -1, 1))  # straight into (F, L, 2)
+        return uv
     if config.param == "canonical":
         return canonical_face().uv[: points.shape[1]].copy()
     if uv is None:

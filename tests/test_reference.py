@@ -279,3 +279,31 @@ def test_other_landmark_sets_use_their_convex_hull(rng):
     u, v = bb.GridSpec(40).axes()
     inside = (u[None, :] > 0.1) & (u[None, :] < 0.9) & (v[:, None] > 0.1) & (v[:, None] < 0.8)
     np.testing.assert_array_equal(mask > 0.5, inside)
+
+
+@pytest.mark.parametrize("normalise", ["none", "bbox", "interocular"])
+def test_prepared_points_and_bbox_uv_are_the_column_wise_steps_bitwise(normalise):
+    faces = bb.synthetic_faces(5, seed=4)
+    # face 0: integer coordinates whose means are exact and are landmark 5's, so centring
+    # gives exact zeros (whose sign the in-place steps must keep: +0)
+    rng = np.random.default_rng(4)
+    ints = rng.integers(0, 1000, faces[0].shape).astype(np.float64)
+    ints[5] = np.round(ints.mean(axis=0))
+    ints[6] += ints[5] * len(ints) - ints.sum(axis=0)
+    faces[0] = ints / 1024
+    points, centroid, scale, rows, lo, hi = params.prepare_bounded(faces, normalise)
+    assert (points[0, 5, :] == 0).all() and not np.signbit(points[0, 5]).any()
+    mean = np.ascontiguousarray(np.moveaxis(faces, -1, 1)).mean(axis=2)  # pairwise, per row
+    expected_centroid = mean * params.FLIP
+    expected = faces * params.FLIP - expected_centroid[:, None]
+    if normalise != "none":
+        expected /= scale[:, None, None]
+    assert points.tobytes() == expected.tobytes() and points.flags.c_contiguous
+    assert centroid.tobytes() == expected_centroid.tobytes()
+    assert rows.tobytes() == np.moveaxis(expected[..., :2], -1, 1).tobytes()
+    bound_lo, bound_hi = params.bounds(points)
+    assert lo.tobytes() == bound_lo.tobytes() and hi.tobytes() == bound_hi.tobytes()
+    config = bb.FitConfig(normalise=normalise)
+    uv = params.parameterise(points, config, box=(rows, lo, hi))
+    assert uv.tobytes() == params.parameterise(points, config).tobytes()
+    assert uv.shape == (5, points.shape[1], 2) and uv.flags.c_contiguous
