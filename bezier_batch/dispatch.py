@@ -200,7 +200,7 @@ def faces_from_files(
         for face_id, reason in batch.skipped.items():
             yield Face(face_id, problem=reason, source=str(path))
         photos = image_paths(batch, images)
-        several = len(batch.ids) > 1
+        several, where, blank = len(batch.ids) > 1, str(path), Face("")
         for start in range(0, len(batch.ids), READ_BLOCK):  # a block: one copy, hashed together
             stop = start + READ_BLOCK
             block = np.ascontiguousarray(batch.landmarks[start:stop], np.float64)
@@ -211,8 +211,15 @@ def faces_from_files(
                 zip(batch.ids[start:stop], block, photos[start:stop], sums, strict=True),
                 start,
             ):
-                source = f"{path}, face {k}" if several else str(path)
-                yield Face(face_id, landmarks, photo=photo, source=source, fingerprint=digest)
+                source = f"{where}, face {k}" if several else where
+                yield evolve(  # a Face, without the frozen __init__ a face
+                    blank,
+                    id=face_id,
+                    landmarks=landmarks,
+                    photo=photo,
+                    source=source,
+                    fingerprint=digest,
+                )
 
 
 def input_files(inputs: Iterable[str | Path], output: str | Path | None = None) -> list[Path]:
@@ -830,8 +837,7 @@ def evolve(face: Face, **changes) -> Face:
     """``dataclasses.replace(face, **changes)`` without running the frozen ``__init__`` again
     (a field at a time through ``object.__setattr__``: several times slower, per face)."""
     new = object.__new__(Face)
-    new.__dict__.update(face.__dict__)
-    new.__dict__.update(changes)
+    new.__dict__.update(face.__dict__, **changes)
     return new
 
 

@@ -288,3 +288,36 @@ def test_the_report_renders_in_a_headless_browser(batch, tmp_path):
     for kind, count in {"ok": 2, "skipped": 5, "failed": 4, "total": 11}.items():
         assert re.search(rf'id="count-{kind}">{count}</div>', dom.stdout), kind
     assert "bezier-batch report" in dom.stdout
+
+
+def test_the_manifest_stream_reads_each_line_as_json_loads_does(tmp_path):
+    texts = [
+        '{"id": "a", "status": "ok", "rmse": 0.1, "files": []}\n',
+        '  {"id": "leading space"}\n',
+        '{"id": "trailing space"}  \n',
+        '{"id": "nested", "m": {"x": [1, 2.5e-300, null, true]}}\n',
+        '{"id": "cut off", "rmse": 0.\n',
+        '{"id": "x"} {"id": "extra data"}\n',
+        "[1, 2]\n",
+        "\n",
+        '{"id": "\\u00e9 \\"quoted\\""}\n',
+        '{"id": "last, no newline"}',
+    ]
+    (tmp_path / manifest.NAME).write_text("".join(texts), encoding="utf-8")
+    expected = []
+    for text in texts:
+        try:
+            row = json.loads(text)
+        except ValueError:
+            continue
+        if isinstance(row, dict):
+            expected.append(row)
+    assert [row["id"] for row in expected] == [
+        "a",
+        "leading space",
+        "trailing space",
+        "nested",
+        'é "quoted"',
+        "last, no newline",
+    ]
+    assert list(manifest.stream(tmp_path)) == expected

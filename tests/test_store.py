@@ -424,6 +424,9 @@ def test_manifest_rows_of_a_chunk_are_the_rows_made_one_at_a_time():
         "max_error": rng.random(count).tolist(),
         "rmse_rel": rng.random(count) * 1e-30,
         "min_patch_landmarks": np.arange(count),
+        "offsets": np.arange(count, dtype=np.int32) - 20,
+        "sizes": np.arange(count, dtype=np.uint8),
+        "flags": np.arange(count) % 2 == 0,
         "max_patch_cond": [float("nan")] + (rng.random(count - 1) * 1e20).tolist(),
         "alignment": np.r_[np.full((1, 16), np.nan), rng.random((count - 1, 16))],
         "normalise": ["none"] * count,
@@ -497,3 +500,42 @@ def test_the_arrays_grow_in_steps_readable_mid_run_and_cut_at_the_end(tmp_path):
     fewer.grow(0, 4)
     fewer.finish(10)
     assert fewer.stale and zarr.open_group(path, mode="r")["status"].shape[0] == 10
+
+
+def test_a_chunk_with_bad_faces_stores_the_fit_of_its_good_faces_bitwise(tmp_path):
+    """Bad faces in the middle of one chunk: failed rows with their reasons, and the good
+    faces' rows and stored values those of fitting the good faces alone."""
+    faces = faces_with_bad(20)
+    good = [i for i in range(20) if i not in BAD]
+    dispatch.run(
+        dispatch.faces_from_array(faces),
+        tmp_path,
+        options=OutputOptions(outputs=("zarr",), channels="none"),
+        backend="numpy",
+        progress=False,
+        pool="thread",
+        writers=2,
+    )
+    direct = bb.fit(faces[good], ids=[str(i) for i in good])
+    store, rows = bb.open_store(tmp_path), manifest.latest(tmp_path)
+    assert list(np.flatnonzero(store.status == 2)) == sorted(BAD)
+    for index in BAD:
+        assert rows[str(index)]["status"] == "failed"
+        assert "NaN or inf" in rows[str(index)]["reason"]
+    for name, values in [
+        ("nets", direct.nets.nets.reshape(len(good), direct.nets.nets.shape[1], -1, 3)),
+        ("centroid", direct.centroid),
+        ("scale", direct.scale),
+        ("rmse", direct.rmse),
+        ("max_error", direct.max_error),
+        ("rmse_rel", direct.rmse / direct.extent),
+    ]:
+        stored = store.read(name, good)
+        assert stored.tobytes() == values.astype(stored.dtype).tobytes(), name
+    for k, index in enumerate(good):
+        row = rows[str(index)]
+        assert row["status"] == "ok" and row["reason"] is None
+        metrics = direct.metrics(k)
+        for name in ("rmse", "max_error", "rmse_rel", "extent", "min_patch_landmarks"):
+            assert row[name] == metrics[name], (index, name)
+        assert row[dispatch.FINGERPRINT] == dispatch.fingerprint(faces[index])

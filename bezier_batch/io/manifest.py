@@ -65,6 +65,8 @@ def _texts(values: Sequence | np.ndarray, count: int) -> list[str]:
         for bad in np.flatnonzero(~np.isfinite(values)).tolist():
             texts[bad] = "null"
         return texts
+    if isinstance(values, np.ndarray) and values.ndim == 1 and values.dtype.kind in "iu":
+        return list(map(int.__repr__, values.tolist()))  # json.dumps of an int
     if isinstance(values, np.ndarray):
         values = values.tolist()
     return [_text(value) for value in values]
@@ -140,8 +142,25 @@ def stream(directory: str | Path) -> Iterator[dict]:
     with open(path, encoding="utf-8", errors="replace") as lines:
         for text in lines:
             try:
-                row = json.loads(text)
+                row = _loads(text)
             except (ValueError, RecursionError):
                 continue
             if isinstance(row, dict):
                 yield row
+
+
+_scan = json.JSONDecoder().scan_once  # (value, end) of the JSON text at an index
+
+
+def _loads(text: str):
+    """``json.loads(text)``; a line as the manifest writes them (``{...}`` and a newline)
+    decoded by the JSON scanner alone, without ``loads``' checks around it (a fifth of its
+    time)."""
+    if text.startswith("{"):
+        try:
+            row, end = _scan(text, 0)
+            if text[end:] in ("\n", ""):
+                return row
+        except (StopIteration, ValueError, RecursionError):
+            pass  # loads raises as it would
+    return json.loads(text)
