@@ -190,7 +190,8 @@ def prepare_bounded(landmarks: np.ndarray, normalise: str):
     if points.shape[1] == IRIS_LANDMARKS:
         points = points[:, :MESH_LANDMARKS]
     faces = points.shape[0]
-    columns = np.ascontiguousarray(np.moveaxis(points, -1, 1))  # (F, 3, L): fast reductions
+    # (F, 3, L), always a copy (the steps below work in place): fast reductions
+    columns = np.array(np.moveaxis(points, -1, 1), order="C")
     mean = columns.mean(axis=2)
     centroid = mean * FLIP  # the mean of the flipped: negation is exact
     low, high = columns[:, :2].min(axis=2), columns[:, :2].max(axis=2)

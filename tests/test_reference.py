@@ -307,3 +307,13 @@ def test_prepared_points_and_bbox_uv_are_the_column_wise_steps_bitwise(normalise
     uv = params.parameterise(points, config, box=(rows, lo, hi))
     assert uv.tobytes() == params.parameterise(points, config).tobytes()
     assert uv.shape == (5, points.shape[1], 2) and uv.flags.c_contiguous
+
+
+@pytest.mark.parametrize("landmarks", [1, 3, 468])
+def test_preparing_leaves_the_callers_landmarks_alone(landmarks):
+    # with one landmark the (F, 3, L) transpose is already contiguous: the in-place steps must
+    # still work on a copy
+    faces = np.random.default_rng(landmarks).random((2, landmarks, 3))
+    before = faces.copy()
+    params.prepare_bounded(faces, "none")
+    np.testing.assert_array_equal(faces, before)
