@@ -29,10 +29,11 @@ from pathlib import Path
 
 import numpy as np
 from scipy.interpolate import RBFInterpolator
+from scipy.ndimage import distance_transform_edt
 from scipy.stats import spearmanr
 
 import bezier_batch as bb
-from bezier_batch import params, surface
+from bezier_batch import params, render, surface
 
 MODES = {
     "canonical": {
@@ -64,8 +65,14 @@ MODES = {
         "coupled": bb.FitConfig(fit="coupled"),
         "coupled, auto": bb.FitConfig(fit="coupled", smoothness="auto"),
         "coupled, auto, 6x6": bb.FitConfig(fit="coupled", smoothness="auto", patches=6),
+        "canonical base, rendered": bb.FitConfig(base="canonical"),
+        "canonical base, rendered, 6x6": bb.FitConfig(base="canonical", patches=6),
+        "canonical base, rendered, bending, 10x10": bb.FitConfig(
+            base="canonical", patches=10, penalty="bending"
+        ),
     },
 }
+RENDER_GRID = 512  # the map that rendered modes' held-out depth is read from
 PEERS = [("thin_plate_spline", s) for s in (0.0, 1e-5, 1e-4, 1e-3)] + [
     ("cubic", s) for s in (1e-5, 1e-4, 1e-3, 1e-2)
 ]
@@ -94,15 +101,44 @@ def ours(faces: np.ndarray, config: bb.FitConfig, fold: np.ndarray):
     for k in np.unique(fold):
         held = fold == k
         result = bb.fit(faces, config, weights=(~held).astype(np.float64))
-        surface_points = result.evaluate_points(result.uv)
+        if config.rendered:  # the image-aligned map at each landmark's x, y: its depth there
+            surface_points = result.points.copy()
+            surface_points[..., 2] = rendered_depth(result, result.points)
+        else:
+            surface_points = result.evaluate_points(result.uv)
         prediction[:, held] = surface_points[:, held]
         error = surface_points - result.points
-        if result.nets.alignment is not None:
+        if result.nets.alignment is not None and not config.rendered:  # the aligned frame's z
             error = np.einsum("fld,fdi->fli", error, surface.decompose(result.nets.alignment)[1])
         depth_error[:, held] = error[:, held, 2]
         sigma[:, held] = result.uncertainty_points(result.uv)[:, held]
         predictive[:, held] = result.uncertainty_points(result.uv, predictive=True)[:, held]
     return prediction, (depth_error, sigma, predictive)
+
+
+def rendered_depth(result, points: np.ndarray, size: int = RENDER_GRID) -> np.ndarray:
+    """(F, L) depth of a rendered fit's map (``render``) at (F, L, 3) prepared points' x, y:
+    bilinear over the four nearest pixel centres inside the mask, weights renormalised (the
+    nearest pixel inside the mask where none of the four is)."""
+    grid = bb.GridSpec(size)
+    maps = result.evaluate(grid, "depth,mask")
+    out = np.empty(points.shape[:2])
+    for f in range(points.shape[0]):
+        outside = maps["mask"][f] == 0
+        nearest = distance_transform_edt(outside, return_distances=False, return_indices=True)
+        col, row = render.pixel_coordinates(points[f], result.nets.box[f], grid).T
+        c0, r0 = np.floor(col).astype(int), np.floor(row).astype(int)
+        total, weight = np.zeros(len(col)), np.zeros(len(col))
+        for dc, dr in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            c, r = np.clip(c0 + dc, 0, size - 1), np.clip(r0 + dr, 0, size - 1)
+            w = (1 - np.abs(col - (c0 + dc))) * (1 - np.abs(row - (r0 + dr)))
+            w = w * ~outside[r, c]
+            total += w * maps["depth"][f, r, c]
+            weight += w
+        rounded = np.clip(np.rint([row, col]).astype(int), 0, size - 1)
+        fallback = maps["depth"][f, *nearest[:, rounded[0], rounded[1]]]
+        out[f] = np.where(weight > 0, total / np.maximum(weight, 1e-300), fallback)
+    return out
 
 
 def rbf(points, uv, fold, kernel: str, smoothing: float, displacement: bool):

@@ -14,6 +14,8 @@ from .config import CHANNELS, FitConfig, GridSpec, parse_channels
 from .params import FaceError
 from .reference import ControlNets
 
+MIN_NORMAL_Z = 0.1  # a rendered depth's uncertainty grows at most 10x where the surface is steep
+
 
 @dataclass(frozen=True)
 class FitResult:
@@ -27,7 +29,10 @@ class FitResult:
     (``config.base``) the nets hold the displacement from the aligned canonical face
     (``nets.alignment``, metric ``alignment``: the 4x4 similarity canonical cm -> prepared
     frame, row-major); ``evaluate``, ``evaluate_points`` and the errors are of the full surface
-    (``bezier_batch.surface``), and the ``depth`` channel is the displacement's z.
+    (``bezier_batch.surface``), and the ``depth`` channel is the displacement's z; with
+    ``param="bbox"`` too (``config.rendered``), ``uv`` is the canonical UV that the surface is
+    fitted over and the maps are that surface rendered over each face's x-y box
+    (``nets.box``, metric ``box``; ``bezier_batch.render``): depth is then the prepared z.
     """
 
     ids: list[str]
@@ -100,12 +105,18 @@ class FitResult:
         units: sigma(u) sqrt(phi(u)^T V phi(u)), with V = A^-1 psi^T W psi A^-1 the fit's
         sampling covariance per unit noise (A its regularised normal matrix) and sigma(u)^2 the
         local variance of the depth residuals (``bezier_batch.systems.uncertainty``).
-        ``predictive``: of a new landmark there, sigma(u) sqrt(1 + phi^T V phi)."""
+        ``predictive``: of a new landmark there, sigma(u) sqrt(1 + phi^T V phi). Rendered
+        over the x-y box (``config.rendered``), the depth at a fixed x, y moves with the
+        surface along its normal n: sigma / |n_z| (|n_z| at least ``MIN_NORMAL_Z``)."""
         uv = np.asarray(uv, np.float64)
         weights = np.ones(self.uv.shape[:-1]) if self.weights is None else self.weights
-        return systems.uncertainty(
+        sigma = systems.uncertainty(
             self.uv, weights, self.config, self.smoothness, self._depth_residuals, uv, predictive
         )
+        if self.config.rendered:
+            normal_z = np.abs(surface.normal_points(self.nets, uv)[..., 2])
+            sigma /= np.maximum(normal_z, MIN_NORMAL_Z)
+        return sigma
 
     @cached_property
     def _depth_residuals(self) -> np.ndarray:
@@ -134,7 +145,8 @@ class FitResult:
     @cached_property
     def metric_arrays(self) -> dict[str, np.ndarray]:
         """``metric_columns`` of every face as arrays (name -> (F,) or (F, 16)), without the
-        ``normalise`` column (the config's, the same for every face)."""
+        ``normalise`` column (the config's, the same for every face); ``alignment`` (F, 16)
+        and ``box`` (F, 4) where the fit has them."""
         columns = {
             "rmse": self.rmse,
             "max_error": self.max_error,
@@ -146,6 +158,8 @@ class FitResult:
         }
         if self.nets.alignment is not None:
             columns["alignment"] = self.nets.alignment.reshape(len(self), 16)
+        if self.nets.box is not None:
+            columns["box"] = self.nets.box
         if self.nets.smoothness is not None:
             columns["smoothness"] = self.nets.smoothness
         return columns
@@ -250,6 +264,9 @@ def fit_checked(
     targets, alignment = surface.align(points, config, weights)
     nets = fit_nets(engine, uv, targets, config, weights)
     nets = replace(nets, outline=params.outline(uv), alignment=alignment)
+    if config.rendered:  # maps over the x-y box: its outline there, and the box
+        box_uv = params.parameterise(points, replace(config, base="none"), None, (rows, lo, hi))
+        nets = replace(nets, outline=params.outline(box_uv), box=np.concatenate([lo, hi], 1))
     squared = surface.landmark_residuals(engine, nets, uv, points, targets)
     squared *= squared  # then summed per landmark: 3x faster than einsum or sum(axis=-1)
     errors = squared[..., 0] + squared[..., 1]

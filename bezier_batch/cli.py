@@ -59,6 +59,8 @@ examples:
                                                          and meshes and previews (PNG)
   bezier-batch fit faces/ -o out --param canonical       UV displacement maps (same pixel =
                                                          same facial location on every face)
+  bezier-batch fit face.npy -o out --base canonical      image-aligned depth from the canonical
+                                                         base's surface (more accurate, slower)
   bezier-batch fit batch.npz -o out --outputs none       metrics only (manifest.jsonl)
   bezier-batch fit faces.npy -o out --outputs zarr       one Zarr store out/faces.zarr of nets,
                                                          metrics and maps (docs/stores.md)
@@ -200,9 +202,12 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         choices=("canonical", "none"),
         default=None,
         help="canonical: fit the displacement from MediaPipe's canonical face, similarity-aligned "
-        "to each face (default with --param canonical; the map is then that displacement, the "
-        "alignment goes into the manifest); none: fit the landmarks themselves (default with "
-        "--param bbox)",
+        "to each face, over the canonical UV (default with --param canonical; the map is then "
+        "that displacement, the alignment goes into the manifest). With --param bbox the same "
+        "surface is rendered over the face's x-y box: an image-aligned depth map 3x more "
+        "accurate on held-out landmarks than the paper's fit, but rendered on the host "
+        "(~0.3 s a face at 512^2); none: fit the landmarks themselves (default with --param "
+        "bbox)",
     )
     method.add_argument(
         "--fit",
@@ -210,7 +215,8 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="patch: each patch fitted alone (the paper; default with --param bbox); coupled: "
         "all patches of a face in one least-squares system whose penalty makes overlapping "
-        "patches agree (default with --param canonical; with bbox it is solved on the host)",
+        "patches agree (default with --param canonical or --base canonical; with bbox it is "
+        "solved on the host)",
     )
     method.add_argument(
         "--normalise",
@@ -231,8 +237,9 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="X|auto",
         help=f"second-difference penalty on the control net (default {defaults.smoothness:g}; "
-        "auto with --param canonical); auto: chosen per face by generalised cross-validation "
-        "over 1e-6..1e-2, on the host (the choice goes into the manifest as 'smoothness')",
+        "auto with --param canonical or --base canonical); auto: chosen per face by generalised "
+        "cross-validation over 1e-6..1e-2, on the host (the choice goes into the manifest as "
+        "'smoothness')",
     )
     method.add_argument(
         "--penalty",

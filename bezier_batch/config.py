@@ -102,18 +102,22 @@ class FitConfig:
       works for any landmark density. ``ridge`` pulls control points toward the face's centroid,
       ``smoothness`` penalises second differences of the control net along u and along v;
       ``"auto"`` picks it per face by generalised cross-validation (``bezier_batch.systems``).
-      Default: ``auto`` for ``param="canonical"``, 1e-4 otherwise.
+      Default: ``auto`` for ``param="canonical"`` or a canonical base, 1e-4 otherwise.
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
       x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
     - ``base``: ``canonical`` fits the displacement from MediaPipe's canonical face, similarity-
-      aligned to each face (``bezier_batch.surface``; ``param="canonical"`` only, its default),
-      or ``none`` (the landmarks themselves; the default of the other parameterisations).
+      aligned to each face, over the canonical UV (``bezier_batch.surface``; the default of
+      ``param="canonical"``); with ``param="bbox"`` that surface is rendered over the face's x-y
+      box (``bezier_batch.render``), so the maps are image-aligned like the paper's. ``none``:
+      the landmarks themselves over ``param``'s uv (the default of the other
+      parameterisations).
     - ``fit``: ``patch`` (each patch fitted alone, the paper) or ``coupled`` (all patches of a
       face in one least-squares system of the blended surface, with a penalty that makes
       neighbouring patches agree where their windows overlap; ``bezier_batch.systems``).
-      Default: ``coupled`` for ``param="canonical"`` (one shared linear map, applied on the
-      device), ``patch`` otherwise (a per-face coupled system is solved on the host).
+      Default: ``coupled`` for ``param="canonical"`` or a canonical base (one shared linear
+      map, applied on the device), ``patch`` otherwise (a per-face coupled system is solved on
+      the host).
     - ``penalty``: what ``smoothness`` weighs: ``differences`` (second differences of each
       control net, the default) or ``bending`` (``fit="coupled"`` only: each patch's thin-plate
       bending energy, the integral of S_uu^2 + 2 S_uv^2 + S_vv^2 over its window inside
@@ -144,6 +148,7 @@ class FitConfig:
         canonical = self.param == "canonical"  # its defaults: the measured best (bench/)
         if self.base == "auto":
             object.__setattr__(self, "base", "canonical" if canonical else "none")
+        canonical = canonical or self.base == "canonical"  # a canonical-base fit's defaults
         if self.fit is None:
             object.__setattr__(self, "fit", "coupled" if canonical else "patch")
         if self.smoothness is None:
@@ -161,9 +166,9 @@ class FitConfig:
                 raise ConfigError(
                     f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
                 )
-        if self.base == "canonical" and self.param != "canonical":
+        if self.base == "canonical" and self.param == "given":
             raise ConfigError(
-                f"base='canonical' needs param='canonical' (got param={self.param!r}): the base is "
+                "base='canonical' needs param='canonical' or 'bbox' (got 'given'): the base is "
                 "the canonical face in its own UV; use base='none'"
             )
         if self.penalty == "bending" and self.fit != "coupled":
@@ -194,6 +199,11 @@ class FitConfig:
         base, each patch fitted alone."""
         paper = {"blend": "gaussian", "smoothness": 0.0, "ridge": 1e-9, "base": "none"}
         return cls(**{**paper, "fit": "patch", **overrides})
+
+    @property
+    def rendered(self) -> bool:
+        """Whether maps are the canonical-base surface rendered over each face's x-y box."""
+        return self.param == "bbox" and self.base == "canonical"
 
     @property
     def layout(self) -> PatchLayout:

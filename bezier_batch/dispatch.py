@@ -800,6 +800,7 @@ def store_values(
         "outline": np.broadcast_to(result.nets.outline, (n, *result.nets.outline.shape[1:])),
         "smoothness": result.smoothness,
         **({"alignment": result.nets.alignment} if result.nets.alignment is not None else {}),
+        **({"box": result.nets.box} if result.nets.box is not None else {}),
         "centroid": result.centroid,
         "scale": result.scale,
         "rmse": result.rmse,
@@ -1028,16 +1029,20 @@ def exr_attributes(result: FitResult) -> dict:
         "software": f"bezier-batch {__version__}",
         "map": "depth" if result.config.param == "bbox" else "uv displacement",
         "units": "prepared landmark units (normalised image units / scale)",
-        **(
-            {
-                "frame": "displacement in the aligned frame: position = R (s base + "
-                "displacement) + t, metrics.alignment = [[s R, t], [0, 1]] (canonical cm -> "
-                "prepared frame, row-major)"
-            }
-            if result.nets.alignment is not None
-            else {}
-        ),
+        **({"frame": _frame(result.nets)} if result.nets.alignment is not None else {}),
     }
+
+
+def _frame(nets) -> str:
+    """The EXR ``frame`` attribute of a canonical-base fit's maps."""
+    alignment = "metrics.alignment = [[s R, t], [0, 1]] (canonical cm -> prepared frame, row-major)"
+    if nets.box is not None:
+        return (
+            "prepared frame: the surface R (s base + displacement) + t rendered over the face's "
+            f"x-y box, metrics.box = [lo_x, lo_y, hi_x, hi_y]; {alignment}"
+        )
+    position = "position = R (s base + displacement) + t"
+    return f"displacement in the aligned frame: {position}, {alignment}"
 
 
 def _prepare_directory(

@@ -230,11 +230,13 @@ def parameterise(
     """(u, v) of each landmark: (F, L, 2) per face (``bbox``, ``given``) or (L, 2) shared.
 
     ``bbox``: x, y normalised by each face's bounding box (``box``: (rows (F, 2, L), lo (F, 2),
-    hi (F, 2)) when known: the points' x and y as rows and ``bounds(points)``). ``canonical``:
-    MediaPipe's canonical UV of each landmark index, the same for every face. ``given``: ``uv``
+    hi (F, 2)) when known: the points' x and y as rows and ``bounds(points)``). ``canonical``,
+    and ``bbox`` with a canonical base (``config.rendered``: the surface lives over the canonical
+    UV, its maps over the box): MediaPipe's canonical UV of each landmark index, the same for
+    every face. ``given``: ``uv``
     as passed, (L, 2) or (F, L, 2) in [0, 1].
     """
-    if config.param == "bbox":
+    if config.param == "bbox" and not config.rendered:
         if box is None:
             columns = np.ascontiguousarray(np.moveaxis(points[..., :2], -1, 1))  # (F, 2, L)
             lo, hi = columns.min(axis=2, keepdims=True), columns.max(axis=2, keepdims=True)
@@ -243,7 +245,7 @@ def parameterise(
         uv = np.empty((columns.shape[0], columns.shape[2], 2))
         np.divide(columns - lo, hi - lo, out=np.moveaxis(uv, -1, 1))  # straight into (F, L, 2)
         return uv
-    if config.param == "canonical":
+    if config.param == "canonical" or config.rendered:
         return canonical_face().uv[: points.shape[1]].copy()
     if uv is None:
         raise ValueError("param='given' needs uv: an (L, 2) or (F, L, 2) array in [0, 1]")

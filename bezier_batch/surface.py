@@ -32,13 +32,14 @@ step ``STEP`` outside it.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
 
-from . import reference
+from . import reference, render
 from .config import HOST_CHANNELS, FitConfig, GridSpec
-from .params import canonical_face, outline_indices
+from .params import canonical_face, inside_polygon, outline_indices
 from .reference import ControlNets
 
 STEP = 1e-4  # uv step of the base's central differences
@@ -261,10 +262,11 @@ def display_nets(nets: ControlNets) -> np.ndarray:
 
 def needs_host(nets: ControlNets, channels: tuple[str, ...]) -> bool:
     """Whether ``channels`` need ``evaluate`` (host work) rather than the backend's maps as they
-    are: uncertainty, and position and normal of a surface with a base (depth and mask of a
-    surface with a base are the backend's: the displacement's z and the outline)."""
+    are: uncertainty, position and normal of a surface with a base (depth and mask of a
+    surface with a base are the backend's: the displacement's z and the outline), and every
+    channel of a rendered surface (``nets.box``)."""
     composed = nets.alignment is not None and bool({"position", "normal"} & set(channels))
-    return composed or "uncertainty" in channels
+    return composed or "uncertainty" in channels or nets.box is not None
 
 
 def evaluate(
@@ -282,6 +284,8 @@ def evaluate(
     """
     if not needs_host(nets, channels):
         return engine.evaluate(nets, grid, channels)
+    if nets.box is not None:
+        return _rendered(engine, nets, grid, channels, uncertainty)
     composed = nets.alignment is not None
     device = tuple(
         c for c in channels if c not in HOST_CHANNELS and (c != "normal" or not composed)
@@ -294,7 +298,6 @@ def evaluate(
         maps["uncertainty"] = sigma.reshape(nets.faces, *grid.shape, 1)
     if not composed:
         return _stack(maps, channels)
-    scale, rotation, _ = decompose(nets.alignment)
     base, base_u, base_v = base_grid(grid)
     if "position" in maps:
         maps["position"] = compose(
@@ -302,13 +305,80 @@ def evaluate(
         ).reshape(maps["position"].shape)
     if "normal" in channels:
         uv = grid_points(grid).reshape(-1, 2)
-        _, (d_u, d_v) = reference.evaluate_points(nets, uv, derivatives=True)
-        s = scale[:, None, None]
-        tangent_u = s * base_u.reshape(-1, 3) + d_u
-        tangent_v = s * base_v.reshape(-1, 3) + d_v
-        normal = np.einsum("fij,fnj->fni", rotation, reference.unit_normals(tangent_u, tangent_v))
+        normal = _normals(nets, uv, base_u.reshape(-1, 3), base_v.reshape(-1, 3))
         maps["normal"] = normal.reshape(nets.faces, *grid.shape, 3)
     return _stack(maps, channels)
+
+
+def normal_points(nets: ControlNets, uv: np.ndarray) -> np.ndarray:
+    """(F, N, 3) unit normals of the full surface (prepared frame) at (N, 2) or (F, N, 2) uv
+    of a fit with a base (NumPy reference)."""
+    return _normals(nets, uv, *base_derivatives(uv))
+
+
+def _normals(nets: ControlNets, uv: np.ndarray, base_u, base_v) -> np.ndarray:
+    """``normal_points`` from the base's derivatives (N or F, N, 3) at ``uv``: the rotated
+    unit normal of s B_u + D_u and s B_v + D_v."""
+    scale, rotation, _ = decompose(nets.alignment)
+    _, (d_u, d_v) = reference.evaluate_points(nets, uv, derivatives=True)
+    s = scale[:, None, None]
+    normal = reference.unit_normals(s * base_u + d_u, s * base_v + d_v)
+    return np.einsum("fij,fnj->fni", rotation, normal)
+
+
+def _rendered(
+    engine,
+    nets: ControlNets,
+    grid: GridSpec,
+    channels: tuple[str, ...],
+    uncertainty: Callable[[np.ndarray], np.ndarray] | None,
+) -> np.ndarray:
+    """``evaluate`` of a surface over the canonical UV rendered over each face's x-y box
+    (``nets.box``; ``bezier_batch.render``): depth is the surface's z at the pixel's x, y,
+    position the surface point there, normal and uncertainty interpolated from the surface's
+    own at the tessellation's vertices; mask is inside the face's outline and covered by the
+    surface. Zeros where no triangle covers a pixel."""
+    faces, tess = nets.faces, render.tessellation(grid)
+    inner = replace(nets, outline=None, box=None)
+    wanted = ("position", "normal") if "normal" in channels else ("position",)
+    vertex = dict(zip(wanted, _split(evaluate(engine, inner, tess, wanted), wanted), strict=True))
+    dtype = np.result_type(vertex["position"].dtype, np.float32)
+    position = vertex["position"].astype(np.float64)
+    covered, index, weight = render.rasterise(position, _surface_vertices(tess), nets.box, grid)
+    values = [position.reshape(faces, -1, 3)]
+    if "normal" in channels:
+        values.append(vertex["normal"].reshape(faces, -1, 3))
+    if "uncertainty" in channels:
+        if uncertainty is None:
+            raise ValueError("the uncertainty channel needs the fit: use FitResult.evaluate")
+        values.append(uncertainty(grid_points(tess).reshape(-1, 2))[..., None])
+    pixel = render.interpolate(np.concatenate(values, axis=-1), index, weight)
+    maps = {"depth": pixel[..., 2:3], "position": pixel[..., :3]}
+    if "normal" in channels:
+        normal = pixel[..., 3:6]
+        length = np.linalg.norm(normal, axis=-1, keepdims=True)
+        maps["normal"] = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    if "uncertainty" in channels:
+        maps["uncertainty"] = pixel[..., -1:]
+    if "mask" in channels:
+        inside = reference.grid_mask(nets.outline, 0, faces, grid) > 0
+        maps["mask"] = (inside & covered)[..., None].astype(np.float64)
+    return _stack({c: maps[c].astype(dtype) for c in channels}, channels)
+
+
+@lru_cache(maxsize=8)
+def _surface_vertices(tess: GridSpec) -> np.ndarray:
+    """(T, T) bool: the tessellation's vertices inside the canonical face oval or next to it
+    (a one-vertex band past the oval, so the rendered surface reaches the face's outline)."""
+    u, v = tess.axes()
+    inside = inside_polygon(u, v, canonical_face().uv[outline_indices()])
+    band = inside.copy()
+    band[1:] |= inside[:-1]
+    band[:-1] |= inside[1:]
+    band[:, 1:] |= band[:, :-1].copy()
+    band[:, :-1] |= band[:, 1:].copy()
+    band.setflags(write=False)
+    return band
 
 
 def _stack(maps: dict[str, np.ndarray], channels: tuple[str, ...]) -> np.ndarray:

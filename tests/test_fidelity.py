@@ -183,8 +183,8 @@ def test_paper_mode_is_the_paper():
         0.0,
         "gaussian",
     )
-    with pytest.raises(bb.ConfigError, match="base='canonical' needs param='canonical'"):
-        bb.FitConfig(base="canonical")
+    with pytest.raises(bb.ConfigError, match="base='canonical' needs param='canonical' or"):
+        bb.FitConfig(param="given", base="canonical")
     with pytest.raises(bb.ConfigError, match="smoothness"):
         bb.FitConfig(smoothness="often")
 

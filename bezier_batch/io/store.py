@@ -183,6 +183,19 @@ def store_arrays(config: FitConfig, options: StoreOptions, faces: int = 0) -> li
                 "R (s B + D) + t, with B the canonical base and D the nets' displacement",
             )
         )
+    if config.rendered:
+        arrays.append(
+            ArraySpec(
+                "box",
+                (4,),
+                "float64",
+                ("face", "bound"),
+                inner,
+                float("nan"),
+                "the maps' x-y box lo_x, lo_y, hi_x, hi_y (prepared frame): the canonical-base "
+                "surface is rendered over it",
+            )
+        )
     for name in options.channels:
         vector = CHANNELS[name] > 1
         arrays.append(
@@ -923,7 +936,8 @@ class FaceStore:
 
     def nets(self, sel: Selection):
         """The selected faces' ControlNets (nets (n, K, p+1, q+1, 3) float32 as stored, their
-        outlines, smoothness and, with the canonical base, alignments (n, 4, 4); ``counts``
+        outlines, smoothness and, with the canonical base, alignments (n, 4, 4) (and boxes
+        (n, 4) when rendered over the x-y box); ``counts``
         zeros and ``cond`` ones: not stored), ready for ``surface.evaluate``."""
         from ..reference import ControlNets
 
@@ -940,6 +954,7 @@ class FaceStore:
             self.read("outline", sel),
             alignment=alignment,
             smoothness=self.read("smoothness", sel),
+            box=self.read("box", sel) if self.config.rendered else None,
         )
 
     def maps(self, sel: Selection, channels: str | Sequence[str] | None = None) -> dict:
@@ -994,6 +1009,7 @@ class FaceStore:
             alignment=None
             if nets.alignment is None
             else np.where(ok[:, None, None], nets.alignment, np.eye(4)),
+            box=None if nets.box is None else np.where(ok[:, None], nets.box, [-1.0, -1, 1, 1]),
         )
         engine = get_backend(backend)
         stacked = np.asarray(surface.evaluate(engine, nets, grid, channels), np.float32)
