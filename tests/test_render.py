@@ -227,3 +227,28 @@ def test_rendered_fits_go_through_the_cli_the_store_and_exr(tmp_path, real_face)
     decoded = store.evaluate(slice(None), channels="depth,mask")
     np.testing.assert_array_equal(stored["mask"], decoded["mask"])
     assert np.abs(stored["depth"] - decoded["depth"]).max() < 1e-3 * result.extent.max()
+
+
+def test_rendered_maps_stream_on_the_device(tmp_path, real_face):
+    """``bb.stream`` and ``evaluate(device=True)`` give the rendered maps too (host-rendered,
+    then left on the backend's device), from landmarks and from a store's nets."""
+    faces = np.stack([real_face, real_face + 1e-3, real_face - 1e-3])
+    want = bb.fit(faces, RENDERED).evaluate(32, "depth,mask")
+    device = bb.fit(faces, RENDERED).evaluate(32, "depth,mask", device=True)
+    np.testing.assert_array_equal(np.from_dlpack(device["depth"]), want["depth"])
+    with bb.stream(faces, 2, 32, "depth,mask", "numpy", config=RENDERED) as batches:
+        depth = np.concatenate([np.from_dlpack(b.maps["depth"]) for b in batches])
+    np.testing.assert_allclose(depth, want["depth"], atol=1e-12)
+    out = tmp_path / "out"
+    np.save(tmp_path / "faces.npy", faces)
+    argv = [
+        "fit", str(tmp_path / "faces.npy"), "-o", str(out), "--base", "canonical",
+        "--grid", "32", "--outputs", "zarr", "--channels", "none", "-q",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    with bb.stream(out / "faces.zarr", 3, 32, "depth,mask", "numpy") as batches:
+        (batch,) = list(batches)
+    inside = want["mask"] > 0
+    np.testing.assert_array_equal(np.from_dlpack(batch.maps["mask"]) > 0, inside)
+    got = np.from_dlpack(batch.maps["depth"])
+    assert np.abs(got - want["depth"])[inside].max() < 1e-4
