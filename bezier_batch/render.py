@@ -84,11 +84,10 @@ def rasterise(
 def interpolate(values: np.ndarray, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """(F, H, W, A) barycentric interpolation of (F, T * T, A) vertex values by ``rasterise``'s
     (F, H, W, 3) indices and weights."""
-    gathered = np.take_along_axis(
-        values[:, None, :, :], index.reshape(index.shape[0], -1, 3)[..., None], axis=2
-    )  # (F, H * W, 3, A)
-    out = np.einsum("fnk,fnka->fna", weight.reshape(weight.shape[0], -1, 3), gathered)
-    return out.reshape(*index.shape[:3], values.shape[-1])
+    faces, count, width = values.shape
+    offset = (np.arange(faces) * count)[:, None, None, None]
+    gathered = values.reshape(-1, width)[index + offset]  # (F, H, W, 3, A)
+    return np.einsum("fhwk,fhwka->fhwa", weight, gathered)
 
 
 def _candidates(corners: np.ndarray, depth: np.ndarray, grid: GridSpec):

@@ -344,7 +344,8 @@ def _rendered(
     vertex = dict(zip(wanted, _split(evaluate(engine, inner, tess, wanted), wanted), strict=True))
     dtype = np.result_type(vertex["position"].dtype, np.float32)
     position = vertex["position"].astype(np.float64)
-    covered, index, weight = render.rasterise(position, _surface_vertices(tess), nets.box, grid)
+    rasterise = getattr(engine, "rasterise", render.rasterise)  # Warp's kernels, else NumPy
+    covered, index, weight = rasterise(position, _surface_vertices(tess), nets.box, grid)
     values = [position.reshape(faces, -1, 3)]
     if "normal" in channels:
         values.append(vertex["normal"].reshape(faces, -1, 3))

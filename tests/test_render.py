@@ -252,3 +252,29 @@ def test_rendered_maps_stream_on_the_device(tmp_path, real_face):
     np.testing.assert_array_equal(np.from_dlpack(batch.maps["mask"]) > 0, inside)
     got = np.from_dlpack(batch.maps["depth"])
     assert np.abs(got - want["depth"])[inside].max() < 1e-4
+
+
+def test_device_rasterisers_are_the_reference(backend, rng):
+    """A backend's own rasteriser (Warp's kernels; the others render with NumPy) covers the
+    reference's pixels and gives its values in float32, on a wavy surface that folds over
+    itself (so the z-buffer decides) with invalid vertices (holes)."""
+    if not hasattr(backend, "rasterise"):
+        pytest.skip(f"{backend.name} renders with the NumPy reference")
+    size = 50
+    s, t = np.meshgrid(np.linspace(0, 1, size), np.linspace(0, 1, size))
+    wave = rng.normal(0, 0.05, 4)
+    x = 1.6 * s - 0.8 + 0.3 * np.sin(7 * t + wave[0]) * np.sin(5 * s)  # folds along x
+    y = 1.6 * t - 0.8 + wave[1] * np.cos(4 * s)
+    z = np.sin(3 * s + wave[2]) * np.cos(2 * t) + wave[3]
+    vertices = np.stack([x, y, z], -1)[None].repeat(2, axis=0)
+    vertices[1, ..., 2] *= -1  # the second face: the other sheet in front
+    valid = rng.random((size, size)) > 0.02
+    box = np.array([[-1.0, -1.0, 1.0, 1.0], [-0.9, -1.1, 1.2, 0.8]])
+    grid = bb.GridSpec(70, 60)
+    want = render.rasterise(vertices, valid, box, grid)
+    got = backend.rasterise(vertices, valid, box, grid)
+    assert np.mean(got[0] == want[0]) > 0.995  # only pixel centres on an edge may differ
+    both = got[0] & want[0]
+    flat = vertices.reshape(2, -1, 3)
+    values = [render.interpolate(flat, *found[1:])[both] for found in (got, want)]
+    assert np.quantile(np.abs(values[0] - values[1]), 0.99) < 1e-5

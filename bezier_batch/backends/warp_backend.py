@@ -28,7 +28,7 @@ from functools import cache
 
 import numpy as np
 
-from .. import reference, systems
+from .. import reference, render, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..native import dropping_native_stderr
@@ -417,6 +417,37 @@ class WarpBackend:
             self.device_nets(nets).nets, nets.config, uv_dev, self.to_device(points, wp.vec3)
         )
         return tuple(self.to_host(a) for a in out)
+
+    def rasterise(self, vertices: np.ndarray, valid: np.ndarray, box: np.ndarray, grid: GridSpec):
+        """``render.rasterise`` by Warp kernels (``kernels/warp_render.py``, float32): the same
+        (covered (F, H, W), index (F, H, W, 3), weight (F, H, W, 3)) on the host."""
+        wp = self.wp
+        kernels = load_module("warp_render")
+        tris = render.triangles(valid)
+        faces = vertices.shape[0]
+        flat = vertices.reshape(faces, -1, 3)
+        points = np.empty(flat.shape)
+        for f in range(faces):  # column, row (pixel units) and z of each vertex
+            points[f, :, :2] = render.pixel_coordinates(flat[f], box[f], grid)
+        points[..., 2] = flat[..., 2]
+        points = self.to_device(points, wp.vec3)
+        tris_dev = wp.array(tris.astype(np.int32), dtype=wp.vec3i, device=self.device)
+        shape = (faces, *grid.shape)
+        depth = wp.full(shape, -np.inf, dtype=float, device=self.device)
+        winner = wp.full(shape, -1, dtype=wp.int32, device=self.device)
+        weight = wp.zeros(shape, dtype=wp.vec3, device=self.device)
+        passes = (
+            (kernels.nearest, [points, tris_dev, depth]),
+            (kernels.claim, [points, tris_dev, depth, winner]),
+            (kernels.weigh, [points, tris_dev, winner, weight]),
+        )
+        if len(tris):
+            for kernel, inputs in passes:
+                wp.launch(kernel, dim=(faces, len(tris)), inputs=inputs, device=self.device)
+        won, weight = self.to_host(winner), self.to_host(weight)
+        covered = won >= 0
+        index = np.where(covered[..., None], tris[np.maximum(won, 0)], 0)
+        return covered, index, weight.astype(np.float64)
 
     # -- device interface ------------------------------------------------------------------
 

@@ -1,0 +1,116 @@
+"""Warp kernels of the z-buffer rasteriser (``bezier_batch.render.rasterise``).
+
+One thread per (face, triangle) visits the pixel centres of its box, three passes: ``nearest``
+keeps each pixel's largest z (``atomic_max``), ``claim`` lets the triangles that reach it
+claim the pixel (the largest triangle index wins, so ties on shared edges resolve the same way
+every run), and ``weigh`` has the winner write its barycentric weights. Float32, the
+barycentrics by the reference's formulas (edge tolerance ``EDGE``).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+EDGE = 1e-6  # float32 barycentric tolerance: pixel centres on a shared edge count for both
+
+
+@wp.func
+def pixel_box(a: wp.vec3, b: wp.vec3, c: wp.vec3, width: int, height: int) -> wp.vec4i:
+    """The pixel centres' columns x0..x1 and rows y0..y1 inside the triangle's bounding box."""
+    x0 = wp.max(int(wp.ceil(wp.min(wp.min(a[0], b[0]), c[0]))), 0)
+    x1 = wp.min(int(wp.floor(wp.max(wp.max(a[0], b[0]), c[0]))), width - 1)
+    y0 = wp.max(int(wp.ceil(wp.min(wp.min(a[1], b[1]), c[1]))), 0)
+    y1 = wp.min(int(wp.floor(wp.max(wp.max(a[1], b[1]), c[1]))), height - 1)
+    return wp.vec4i(x0, x1, y0, y1)
+
+
+@wp.func
+def barycentric(a: wp.vec3, b: wp.vec3, c: wp.vec3, x: float, y: float) -> wp.vec3:
+    """(w0, w1, w2) of pixel centre (x, y); w0 = 2 marks a degenerate triangle (never inside)."""
+    e1x = b[0] - a[0]
+    e1y = b[1] - a[1]
+    e2x = c[0] - a[0]
+    e2y = c[1] - a[1]
+    area = e1x * e2y - e1y * e2x
+    if wp.abs(area) <= 1e-12:
+        return wp.vec3(2.0, -1.0, -1.0)
+    dx = x - a[0]
+    dy = y - a[1]
+    w1 = (dx * e2y - dy * e2x) / area
+    w2 = (dy * e1x - dx * e1y) / area
+    return wp.vec3(1.0 - w1 - w2, w1, w2)
+
+
+@wp.func
+def inside(w: wp.vec3) -> bool:
+    return w[0] >= -EDGE and w[1] >= -EDGE and w[2] >= -EDGE
+
+
+@wp.func
+def depth_at(a: wp.vec3, b: wp.vec3, c: wp.vec3, w: wp.vec3) -> float:
+    """z at barycentric w: one function for both passes, so they compute the same float."""
+    return w[0] * a[2] + w[1] * b[2] + w[2] * c[2]
+
+
+@wp.kernel
+def nearest(
+    points: wp.array2d(dtype=wp.vec3),
+    tris: wp.array(dtype=wp.vec3i),
+    depth: wp.array3d(dtype=float),
+):
+    """depth (F, H, W), filled with -inf: the largest z of any triangle at each pixel centre.
+    points (F, V): column, row (pixel units) and z of each vertex; tris (N,) vertex indices."""
+    f, n = wp.tid()
+    tri = tris[n]
+    a = points[f, tri[0]]
+    b = points[f, tri[1]]
+    c = points[f, tri[2]]
+    box = pixel_box(a, b, c, depth.shape[2], depth.shape[1])
+    for y in range(box[2], box[3] + 1):
+        for x in range(box[0], box[1] + 1):
+            w = barycentric(a, b, c, float(x), float(y))
+            if inside(w):
+                wp.atomic_max(depth, f, y, x, depth_at(a, b, c, w))
+
+
+@wp.kernel
+def claim(
+    points: wp.array2d(dtype=wp.vec3),
+    tris: wp.array(dtype=wp.vec3i),
+    depth: wp.array3d(dtype=float),
+    winner: wp.array3d(dtype=wp.int32),
+):
+    """winner (F, H, W), filled with -1: the largest triangle index whose z at the pixel centre
+    is the pixel's depth."""
+    f, n = wp.tid()
+    tri = tris[n]
+    a = points[f, tri[0]]
+    b = points[f, tri[1]]
+    c = points[f, tri[2]]
+    box = pixel_box(a, b, c, depth.shape[2], depth.shape[1])
+    for y in range(box[2], box[3] + 1):
+        for x in range(box[0], box[1] + 1):
+            w = barycentric(a, b, c, float(x), float(y))
+            if inside(w):
+                if depth_at(a, b, c, w) == depth[f, y, x]:
+                    wp.atomic_max(winner, f, y, x, n)
+
+
+@wp.kernel
+def weigh(
+    points: wp.array2d(dtype=wp.vec3),
+    tris: wp.array(dtype=wp.vec3i),
+    winner: wp.array3d(dtype=wp.int32),
+    weight: wp.array3d(dtype=wp.vec3),
+):
+    """weight (F, H, W): the winning triangle's barycentric weights at its pixels."""
+    f, n = wp.tid()
+    tri = tris[n]
+    a = points[f, tri[0]]
+    b = points[f, tri[1]]
+    c = points[f, tri[2]]
+    box = pixel_box(a, b, c, winner.shape[2], winner.shape[1])
+    for y in range(box[2], box[3] + 1):
+        for x in range(box[0], box[1] + 1):
+            if winner[f, y, x] == n:
+                weight[f, y, x] = barycentric(a, b, c, float(x), float(y))
