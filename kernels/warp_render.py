@@ -1,17 +1,17 @@
 """Warp kernels of the z-buffer rasteriser (``bezier_batch.render.rasterise``).
 
-One thread per (face, triangle) visits the pixel centres of its box, three passes: ``nearest``
-keeps each pixel's largest z (``atomic_max``), ``claim`` lets the triangles that reach it
-claim the pixel (the largest triangle index wins, so ties on shared edges resolve the same way
-every run), and ``weigh`` has the winner write its barycentric weights. Float32, the
-barycentrics by the reference's formulas (edge tolerance ``EDGE``).
+One thread per (face, triangle) visits the pixel centres of its box, in three passes of
+``rasterise_pass``: NEAREST keeps each pixel's largest z (``atomic_max``), CLAIM lets the
+triangles that reach it claim the pixel (the largest triangle index wins, so ties on shared
+edges resolve the same way every run), and WEIGH has the winner write its barycentric
+weights. Float32, the barycentrics by the reference's formulas (edge tolerance ``EDGE``).
 """
 
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-EDGE = 1e-6  # float32 barycentric tolerance: pixel centres on a shared edge count for both
+EDGE = wp.constant(1e-6)  # float32 barycentric tolerance: centres on a shared edge count twice
 
 
 @wp.func
@@ -52,65 +52,39 @@ def depth_at(a: wp.vec3, b: wp.vec3, c: wp.vec3, w: wp.vec3) -> float:
     return w[0] * a[2] + w[1] * b[2] + w[2] * c[2]
 
 
+#: the passes of ``rasterise_pass``, launched in this order
+NEAREST, CLAIM, WEIGH = wp.constant(0), wp.constant(1), wp.constant(2)
+
+
 @wp.kernel
-def nearest(
+def rasterise_pass(
     points: wp.array2d(dtype=wp.vec3),
     tris: wp.array(dtype=wp.vec3i),
+    stage: int,
     depth: wp.array3d(dtype=float),
-):
-    """depth (F, H, W), filled with -inf: the largest z of any triangle at each pixel centre.
-    points (F, V): column, row (pixel units) and z of each vertex; tris (N,) vertex indices."""
-    f, n = wp.tid()
-    tri = tris[n]
-    a = points[f, tri[0]]
-    b = points[f, tri[1]]
-    c = points[f, tri[2]]
-    box = pixel_box(a, b, c, depth.shape[2], depth.shape[1])
-    for y in range(box[2], box[3] + 1):
-        for x in range(box[0], box[1] + 1):
-            w = barycentric(a, b, c, float(x), float(y))
-            if inside(w):
-                wp.atomic_max(depth, f, y, x, depth_at(a, b, c, w))
-
-
-@wp.kernel
-def claim(
-    points: wp.array2d(dtype=wp.vec3),
-    tris: wp.array(dtype=wp.vec3i),
-    depth: wp.array3d(dtype=float),
-    winner: wp.array3d(dtype=wp.int32),
-):
-    """winner (F, H, W), filled with -1: the largest triangle index whose z at the pixel centre
-    is the pixel's depth."""
-    f, n = wp.tid()
-    tri = tris[n]
-    a = points[f, tri[0]]
-    b = points[f, tri[1]]
-    c = points[f, tri[2]]
-    box = pixel_box(a, b, c, depth.shape[2], depth.shape[1])
-    for y in range(box[2], box[3] + 1):
-        for x in range(box[0], box[1] + 1):
-            w = barycentric(a, b, c, float(x), float(y))
-            if inside(w):
-                if depth_at(a, b, c, w) == depth[f, y, x]:
-                    wp.atomic_max(winner, f, y, x, n)
-
-
-@wp.kernel
-def weigh(
-    points: wp.array2d(dtype=wp.vec3),
-    tris: wp.array(dtype=wp.vec3i),
     winner: wp.array3d(dtype=wp.int32),
     weight: wp.array3d(dtype=wp.vec3),
 ):
-    """weight (F, H, W): the winning triangle's barycentric weights at its pixels."""
+    """One pass over the pixel centres of triangle n of face f. points (F, V): column, row
+    (pixel units) and z of each vertex; tris (N,) vertex indices; depth (F, H, W) filled with
+    -inf, winner (F, H, W) with -1. NEAREST: depth = the largest z at each pixel; CLAIM:
+    winner = the largest triangle index whose z there is the depth; WEIGH: the winner's
+    barycentric weights into weight (F, H, W)."""
     f, n = wp.tid()
     tri = tris[n]
     a = points[f, tri[0]]
     b = points[f, tri[1]]
     c = points[f, tri[2]]
-    box = pixel_box(a, b, c, winner.shape[2], winner.shape[1])
+    box = pixel_box(a, b, c, depth.shape[2], depth.shape[1])
     for y in range(box[2], box[3] + 1):
         for x in range(box[0], box[1] + 1):
-            if winner[f, y, x] == n:
-                weight[f, y, x] = barycentric(a, b, c, float(x), float(y))
+            w = barycentric(a, b, c, float(x), float(y))
+            if stage == WEIGH:
+                if winner[f, y, x] == n:
+                    weight[f, y, x] = w
+            elif inside(w):
+                z = depth_at(a, b, c, w)
+                if stage == NEAREST:
+                    wp.atomic_max(depth, f, y, x, z)
+                elif z == depth[f, y, x]:
+                    wp.atomic_max(winner, f, y, x, n)

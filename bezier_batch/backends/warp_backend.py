@@ -436,14 +436,13 @@ class WarpBackend:
         depth = wp.full(shape, -np.inf, dtype=float, device=self.device)
         winner = wp.full(shape, -1, dtype=wp.int32, device=self.device)
         weight = wp.zeros(shape, dtype=wp.vec3, device=self.device)
-        passes = (
-            (kernels.nearest, [points, tris_dev, depth]),
-            (kernels.claim, [points, tris_dev, depth, winner]),
-            (kernels.weigh, [points, tris_dev, winner, weight]),
-        )
-        if len(tris):
-            for kernel, inputs in passes:
-                wp.launch(kernel, dim=(faces, len(tris)), inputs=inputs, device=self.device)
+        for stage in (kernels.NEAREST, kernels.CLAIM, kernels.WEIGH) if len(tris) else ():
+            wp.launch(
+                kernels.rasterise_pass,
+                dim=(faces, len(tris)),
+                inputs=[points, tris_dev, stage, depth, winner, weight],
+                device=self.device,
+            )
         won, weight = self.to_host(winner), self.to_host(weight)
         covered = won >= 0
         index = np.where(covered[..., None], tris[np.maximum(won, 0)], 0)
