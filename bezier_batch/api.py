@@ -183,11 +183,15 @@ def device_maps(
     uncertainty: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict:
     """Maps on ``engine``'s device: channel -> C-contiguous (F, H, W[, 3]) array. The backend
-    evaluates its own channels there; those that ``surface.needs_host`` (uncertainty, position
-    and normal with a base) are composed on the host and copied to the device."""
-    host = tuple(c for c in channels if surface.needs_host(nets, (c,)))
-    own = tuple(c for c in channels if c not in host)
+    evaluates its own channels there (and renders those of ``surface.device_rendered``); those
+    that ``surface.needs_host`` (uncertainty, position and normal with a base) are composed on
+    the host and copied to the device."""
+    rendered = surface.device_rendered(engine, nets, channels)
+    host = tuple(c for c in channels if surface.needs_host(nets, (c,)) and c not in rendered)
+    own = tuple(c for c in channels if c not in host and c not in rendered)
     maps = engine.device_maps(nets, grid, own) if own else {}
+    if rendered:
+        maps.update(engine.render_maps(nets, grid, rendered))
     if host:
         stacked = surface.evaluate(engine, nets, grid, host, uncertainty)
         for name, values in split_channels(stacked, host).items():

@@ -43,6 +43,11 @@ from .params import canonical_face, inside_polygon, outline_indices
 from .reference import ControlNets
 
 STEP = 1e-4  # uv step of the base's central differences
+DEVICE_RENDERED = (
+    "depth",
+    "mask",
+    "position",
+)  # rendered channels a backend may keep on its device
 
 
 def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None):
@@ -338,6 +343,10 @@ def _rendered(
     position the surface point there, normal and uncertainty interpolated from the surface's
     own at the tessellation's vertices; mask is inside the face's outline and covered by the
     surface. Zeros where no triangle covers a pixel."""
+    if device_rendered(engine, nets, channels) == channels:
+        maps = engine.render_maps(nets, grid, channels)
+        host = {c: engine.to_host(a).reshape(nets.faces, *grid.shape, -1) for c, a in maps.items()}
+        return _stack(host, channels)
     faces, tess = nets.faces, render.tessellation(grid)
     inner = replace(nets, outline=None, box=None)
     wanted = ("position", "normal") if "normal" in channels else ("position",)
@@ -345,7 +354,7 @@ def _rendered(
     dtype = np.result_type(vertex["position"].dtype, np.float32)
     position = vertex["position"].astype(np.float64)
     rasterise = getattr(engine, "rasterise", render.rasterise)  # Warp's kernels, else NumPy
-    covered, index, weight = rasterise(position, _surface_vertices(tess), nets.box, grid)
+    covered, index, weight = rasterise(position, tessellation_vertices(tess), nets.box, grid)
     values = [position.reshape(faces, -1, 3)]
     if "normal" in channels:
         values.append(vertex["normal"].reshape(faces, -1, 3))
@@ -367,8 +376,17 @@ def _rendered(
     return _stack({c: maps[c].astype(dtype) for c in channels}, channels)
 
 
+def device_rendered(engine, nets: ControlNets, channels: tuple[str, ...]) -> tuple[str, ...]:
+    """``channels`` if ``engine`` renders them all on its device (``render_maps``: Warp's depth,
+    mask and position of rendered nets), else () (all of them are rendered on the host, so
+    every channel of one evaluation comes from the same rasterisation)."""
+    if nets.box is None or not hasattr(engine, "render_maps"):
+        return ()
+    return channels if set(channels) <= set(DEVICE_RENDERED) else ()
+
+
 @lru_cache(maxsize=8)
-def _surface_vertices(tess: GridSpec) -> np.ndarray:
+def tessellation_vertices(tess: GridSpec) -> np.ndarray:
     """(T, T) bool: the tessellation's vertices inside the canonical face oval or next to it
     (a one-vertex band past the oval, so the rendered surface reaches the face's outline)."""
     u, v = tess.axes()

@@ -88,3 +88,67 @@ def rasterise_pass(
                     wp.atomic_max(depth, f, y, x, z)
                 elif z == depth[f, y, x]:
                     wp.atomic_max(winner, f, y, x, n)
+
+
+@wp.kernel
+def project(
+    displacement: wp.array4d(dtype=float),
+    base: wp.array(dtype=wp.vec3),
+    rotation: wp.array(dtype=wp.mat33),
+    scale: wp.array(dtype=float),
+    shift: wp.array(dtype=wp.vec3),
+    box: wp.array(dtype=wp.vec4),
+    width: int,
+    height: int,
+    points: wp.array2d(dtype=wp.vec3),
+):
+    """points (F, V): column, row (pixel units of a width x height grid) and z of the surface
+    R (s B + D) + t at each tessellation vertex v = i * T + j. displacement (F, T, T, 3) D as
+    the backend evaluates it; base (V,) B; rotation (F,) R, scale (F,) s and shift (F,) t of
+    the alignment; box (F,) lo_x, lo_y, hi_x, hi_y."""
+    f, v = wp.tid()
+    size = displacement.shape[2]
+    i = v // size
+    j = v - i * size
+    d = wp.vec3(displacement[f, i, j, 0], displacement[f, i, j, 1], displacement[f, i, j, 2])
+    s = rotation[f] * (scale[f] * base[v] + d) + shift[f]
+    b = box[f]
+    u = (s[0] - b[0]) / (b[2] - b[0])
+    w = (s[1] - b[1]) / (b[3] - b[1])
+    points[f, v] = wp.vec3(u * float(width) - 0.5, (1.0 - w) * float(height) - 0.5, s[2])
+
+
+@wp.kernel
+def shade(
+    points: wp.array2d(dtype=wp.vec3),
+    tris: wp.array(dtype=wp.vec3i),
+    winner: wp.array3d(dtype=wp.int32),
+    weight: wp.array3d(dtype=wp.vec3),
+    inside: wp.array4d(dtype=float),
+    box: wp.array(dtype=wp.vec4),
+    out_depth: wp.array3d(dtype=float),
+    out_mask: wp.array3d(dtype=float),
+    out_position: wp.array4d(dtype=float),
+):
+    """Each pixel's maps from its winning triangle (zeros where none covers it): depth = the
+    interpolated z, position = the pixel centre's x, y and that z, mask = covered and inside
+    the outline (``inside`` (F, H, W, 1), the backend's mask). Outputs of size 0 are skipped."""
+    f, y, x = wp.tid()
+    n = winner[f, y, x]
+    z = float(0.0)  # noqa: UP018 (a dynamic variable)
+    covered = n >= 0
+    if covered:
+        tri = tris[n]
+        w = weight[f, y, x]
+        z = w[0] * points[f, tri[0]][2] + w[1] * points[f, tri[1]][2] + w[2] * points[f, tri[2]][2]
+    if out_depth.shape[0] > 0:
+        out_depth[f, y, x] = z
+    if out_mask.shape[0] > 0:
+        out_mask[f, y, x] = wp.where(covered and inside[f, y, x, 0] > 0.5, 1.0, 0.0)
+    if out_position.shape[0] > 0:
+        b = box[f]
+        u = (float(x) + 0.5) / float(winner.shape[2])
+        v = 1.0 - (float(y) + 0.5) / float(winner.shape[1])
+        out_position[f, y, x, 0] = wp.where(covered, b[0] + u * (b[2] - b[0]), 0.0)
+        out_position[f, y, x, 1] = wp.where(covered, b[1] + v * (b[3] - b[1]), 0.0)
+        out_position[f, y, x, 2] = z

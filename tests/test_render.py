@@ -170,16 +170,26 @@ def test_rendered_uncertainty_grows_where_the_surface_is_steep(real_face):
     assert (maps["uncertainty"][maps["mask"] > 0] > 0).all()
 
 
-def test_rendered_maps_match_the_reference_on_every_backend(backend, real_face, rng):
+@pytest.mark.parametrize(
+    "channels", ["depth,position,normal,mask", "mask,position,depth"], ids=["all", "device"]
+)
+def test_rendered_maps_match_the_reference_on_every_backend(backend, real_face, rng, channels):
+    """Every backend's rendered maps are the reference's; Warp renders depth, mask and
+    position on its device (``render_maps``), and with normals composes on the host and
+    rasterises with its kernels; device=True leaves the same maps on the device."""
     faces = real_face + rng.normal(0.0, 1e-3, (2, *real_face.shape))
     want = bb.fit(faces, RENDERED)
     got = bb.fit(faces, RENDERED, backend=backend)
     np.testing.assert_allclose(got.nets.box, want.nets.box)
-    channels = "depth,position,normal,mask"
     got_maps, want_maps = got.evaluate(64, channels), want.evaluate(64, channels)
+    if hasattr(backend, "device_maps"):
+        on_device = got.evaluate(64, channels, device=True)
+        for name, values in got_maps.items():
+            kept = np.from_dlpack(on_device[name])  # the backend's dtype
+            np.testing.assert_array_equal(kept, values.astype(kept.dtype))
     mask = (got_maps["mask"] > 0) & (want_maps["mask"] > 0)
     assert np.mean((got_maps["mask"] > 0) == (want_maps["mask"] > 0)) > 0.995
-    for name in ("depth", "position", "normal"):
+    for name in set(want_maps) - {"mask"}:
         scale = np.abs(want_maps[name][mask]).max()
         difference = np.abs(got_maps[name] - want_maps[name])[mask]
         assert np.quantile(difference, 0.99) <= 2e-4 * scale, name

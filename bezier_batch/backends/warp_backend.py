@@ -28,7 +28,7 @@ from functools import cache
 
 import numpy as np
 
-from .. import reference, render, systems
+from .. import reference, render, surface, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import load_module
 from ..native import dropping_native_stderr
@@ -421,32 +421,99 @@ class WarpBackend:
     def rasterise(self, vertices: np.ndarray, valid: np.ndarray, box: np.ndarray, grid: GridSpec):
         """``render.rasterise`` by Warp kernels (``kernels/warp_render.py``, float32): the same
         (covered (F, H, W), index (F, H, W, 3), weight (F, H, W, 3)) on the host."""
-        wp = self.wp
-        kernels = load_module("warp_render")
         tris = render.triangles(valid)
-        faces = vertices.shape[0]
-        flat = vertices.reshape(faces, -1, 3)
+        flat = vertices.reshape(vertices.shape[0], -1, 3)
         points = np.empty(flat.shape)
-        for f in range(faces):  # column, row (pixel units) and z of each vertex
+        for f in range(len(flat)):  # column, row (pixel units) and z of each vertex
             points[f, :, :2] = render.pixel_coordinates(flat[f], box[f], grid)
         points[..., 2] = flat[..., 2]
-        points = self.to_device(points, wp.vec3)
-        tris_dev = wp.array(tris.astype(np.int32), dtype=wp.vec3i, device=self.device)
-        shape = (faces, *grid.shape)
-        depth = wp.full(shape, -np.inf, dtype=float, device=self.device)
-        winner = wp.full(shape, -1, dtype=wp.int32, device=self.device)
-        weight = wp.zeros(shape, dtype=wp.vec3, device=self.device)
-        for stage in (kernels.NEAREST, kernels.CLAIM, kernels.WEIGH) if len(tris) else ():
-            wp.launch(
-                kernels.rasterise_pass,
-                dim=(faces, len(tris)),
-                inputs=[points, tris_dev, stage, depth, winner, weight],
-                device=self.device,
-            )
+        tris_dev = self.wp.array(tris.astype(np.int32), dtype=self.wp.vec3i, device=self.device)
+        winner, weight = self._zbuffer(self.to_device(points, self.wp.vec3), tris_dev, grid)
         won, weight = self.to_host(winner), self.to_host(weight)
         covered = won >= 0
         index = np.where(covered[..., None], tris[np.maximum(won, 0)], 0)
         return covered, index, weight.astype(np.float64)
+
+    def _zbuffer(self, points, tris, grid: GridSpec):
+        """(winner (F, H, W) int32, weight (F, H, W) vec3) on the device: the three passes of
+        ``rasterise_pass`` over device points (F, V) vec3 (column, row, z) and tris (N,)."""
+        wp = self.wp
+        kernels = load_module("warp_render")
+        shape = (points.shape[0], *grid.shape)
+        depth = wp.full(shape, -np.inf, dtype=float, device=self.device)
+        winner = wp.full(shape, -1, dtype=wp.int32, device=self.device)
+        weight = wp.zeros(shape, dtype=wp.vec3, device=self.device)
+        for stage in (kernels.NEAREST, kernels.CLAIM, kernels.WEIGH) if tris.shape[0] else ():
+            wp.launch(
+                kernels.rasterise_pass,
+                dim=(shape[0], tris.shape[0]),
+                inputs=[points, tris, stage, depth, winner, weight],
+                device=self.device,
+            )
+        return winner, weight
+
+    def render_maps(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]) -> dict:
+        """Rendered maps (``nets.box``) of ``surface.DEVICE_RENDERED`` channels left on the
+        device, as ``device_maps``: the displacement evaluated on the tessellation, composed
+        with the base and projected onto the box (``project``), rasterised and shaded by
+        ``kernels/warp_render.py``, with the mask's outline test by the evaluation kernels."""
+        wp = self.wp
+        kernels = load_module("warp_render")
+        tess = render.tessellation(grid)
+        tris, base = self._render_constants(tess)
+        faces, shape = nets.faces, (nets.faces, *grid.shape)
+        device_nets = self.device_nets(nets)
+        displacement = self.evaluate_arrays(device_nets, nets.config, tess, ("position",))
+        scale, rotation, shift = surface.decompose(nets.alignment)
+        points = wp.empty((faces, tess.height * tess.width), dtype=wp.vec3, device=self.device)
+        box = self.to_device(nets.box, wp.vec4)
+        wp.launch(
+            kernels.project,
+            dim=points.shape,
+            inputs=[
+                displacement,
+                base,
+                self.to_device(rotation, wp.mat33),
+                self.to_device(scale, float),
+                self.to_device(shift, wp.vec3),
+                box,
+                grid.width,
+                grid.height,
+            ],
+            outputs=[points],
+            device=self.device,
+        )
+        winner, weight = self._zbuffer(points, tris, grid)
+        outline = self.to_device(nets.outline, wp.vec2)
+        inside = self.evaluate_arrays(device_nets, nets.config, grid, ("mask",), outline)
+
+        def output(name: str):  # size 0 where not asked for: ``shade`` skips it
+            extra = (3,) if name == "position" else ()
+            size = shape + extra if name in channels else (0,) * (3 + len(extra))
+            return wp.empty(size, dtype=float, device=self.device)
+
+        maps = {name: output(name) for name in ("depth", "mask", "position")}
+        wp.launch(
+            kernels.shade,
+            dim=shape,
+            inputs=[points, tris, winner, weight, inside, box],
+            outputs=[maps["depth"], maps["mask"], maps["position"]],
+            device=self.device,
+        )
+        if self.device.is_cuda:
+            self.wp.synchronize_stream(self.device.stream)
+        return {name: maps[name] for name in channels}
+
+    def _render_constants(self, tess: GridSpec):
+        """(triangles (N,) vec3i, base B (T * T,) vec3) of a tessellation on the device."""
+        key = ("render", tess)
+        if key not in self._constants:
+            tris = render.triangles(surface.tessellation_vertices(tess)).astype(np.int32)
+            self._constants[key] = (
+                self.wp.array(tris, dtype=self.wp.vec3i, device=self.device),
+                self.to_device(surface.base_grid(tess)[0].reshape(-1, 3), self.wp.vec3),
+            )
+        return self._constants[key]
 
     # -- device interface ------------------------------------------------------------------
 
