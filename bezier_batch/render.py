@@ -39,6 +39,17 @@ def triangles(valid: np.ndarray) -> np.ndarray:
     return np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)])
 
 
+def vertex_normals(vertices: np.ndarray) -> np.ndarray:
+    """(F, T, T, 3) unit normals of (F, T, T, 3) surface points on a T x T parameter grid (row
+    i at v = 1 - (i + 1/2) / T, as ``GridSpec``): S_u x S_v by second-order differences
+    (central inside, one-sided at the borders), an O(1/T^2) approximation of the analytic
+    normal that needs no derivatives of the surface."""
+    along_rows, along_columns = np.gradient(vertices, axis=(1, 2))
+    normal = np.cross(along_columns, -along_rows)  # S_u x S_v: v grows up the rows
+    length = np.linalg.norm(normal, axis=-1, keepdims=True)
+    return np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+
+
 def pixel_coordinates(points: np.ndarray, box: np.ndarray, grid: GridSpec) -> np.ndarray:
     """(N, 2) column and row coordinates on ``grid`` (pixel centres at integers) of (N, >= 2)
     prepared-frame points in the (4,) box lo_x, lo_y, hi_x, hi_y (u = (x - lo) / (hi - lo),
@@ -83,11 +94,11 @@ def rasterise(
 
 def interpolate(values: np.ndarray, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """(F, H, W, A) barycentric interpolation of (F, T * T, A) vertex values by ``rasterise``'s
-    (F, H, W, 3) indices and weights."""
-    faces, count, width = values.shape
-    offset = (np.arange(faces) * count)[:, None, None, None]
-    gathered = values.reshape(-1, width)[index + offset]  # (F, H, W, 3, A)
-    return np.einsum("fhwk,fhwka->fhwa", weight, gathered)
+    (F, H, W, 3) indices and weights, a face at a time (its gather is (H, W, 3, A))."""
+    out = np.empty(index.shape[:3] + values.shape[-1:])
+    for f in range(len(values)):
+        np.matmul(weight[f, ..., None, :], values[f][index[f]], out=out[f, ..., None, :])
+    return out
 
 
 def _candidates(corners: np.ndarray, depth: np.ndarray, grid: GridSpec):

@@ -340,24 +340,23 @@ def _rendered(
 ) -> np.ndarray:
     """``evaluate`` of a surface over the canonical UV rendered over each face's x-y box
     (``nets.box``; ``bezier_batch.render``): depth is the surface's z at the pixel's x, y,
-    position the surface point there, normal and uncertainty interpolated from the surface's
-    own at the tessellation's vertices; mask is inside the face's outline and covered by the
-    surface. Zeros where no triangle covers a pixel."""
+    position the surface point there, normal and uncertainty interpolated from those at the
+    tessellation's vertices (normals by ``render.vertex_normals``); mask is inside the face's
+    outline and covered by the surface. Zeros where no triangle covers a pixel."""
     if device_rendered(engine, nets, channels) == channels:
         maps = engine.render_maps(nets, grid, channels)
         host = {c: engine.to_host(a).reshape(nets.faces, *grid.shape, -1) for c, a in maps.items()}
         return _stack(host, channels)
     faces, tess = nets.faces, render.tessellation(grid)
     inner = replace(nets, outline=None, box=None)
-    wanted = ("position", "normal") if "normal" in channels else ("position",)
-    vertex = dict(zip(wanted, _split(evaluate(engine, inner, tess, wanted), wanted), strict=True))
-    dtype = np.result_type(vertex["position"].dtype, np.float32)
-    position = vertex["position"].astype(np.float64)
+    position = evaluate(engine, inner, tess, ("position",))
+    dtype = np.result_type(position.dtype, np.float32)
+    position = position.astype(np.float64)
     rasterise = getattr(engine, "rasterise", render.rasterise)  # Warp's kernels, else NumPy
     covered, index, weight = rasterise(position, tessellation_vertices(tess), nets.box, grid)
     values = [position.reshape(faces, -1, 3)]
     if "normal" in channels:
-        values.append(vertex["normal"].reshape(faces, -1, 3))
+        values.append(render.vertex_normals(position).reshape(faces, -1, 3))
     if "uncertainty" in channels:
         if uncertainty is None:
             raise ValueError("the uncertainty channel needs the fit: use FitResult.evaluate")
