@@ -15,6 +15,7 @@
 #             store vs per-face EXR zip and nets only beside dd
 #   dispatch  the dispatcher end to end vs the encode ceiling, steady-state, medians of 3
 #   ray       the Ray engine beside the local engine, EXR and the store at 256^2 (needs Ray installed)
+#   render    rendered bbox maps (--param bbox --base canonical) beside the canonical UV map
 set -uo pipefail
 parts=" ${1:-all} "
 out=${GPU_OUT:-/tmp/gpu-out}
@@ -40,6 +41,10 @@ fi
 if want kernels; then
   timeout ${KERNELS_S:-300} python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 3 \
     --json "$out/gpu-kernels.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-kernels.log"
+fi
+if want render; then
+  timeout ${RENDER_S:-90} python3 bench/bench_render.py --backends warp-cuda --faces 256 --sizes 256,512 \
+    --json "$out/gpu-render.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-render.log"
 fi
 if want data; then
   timeout ${STREAM_S:-100} python3 bench/bench_stream.py --backend warp-cuda --faces 32768 --batch 1024 --grid 512 \
