@@ -1,5 +1,7 @@
 """The full surface: MediaPipe's canonical face as a base, aligned to each face, plus the fitted
-displacement (``FitConfig.base = "canonical"``, the default of ``param="canonical"``).
+displacement (``FitConfig.base = "canonical"``, the default of ``param="canonical"``). With
+``param="bbox"`` the same surface's maps are rendered over each face's x-y box (``_rendered``,
+``bezier_batch.render``).
 
 Frame. Each face gets a weighted similarity ``alignment`` M (4, 4) (Umeyama, weights = the
 fit's landmark weights) that maps the canonical model (cm, x right, y up, z toward the viewer)
@@ -43,11 +45,8 @@ from .params import canonical_face, inside_polygon, outline_indices
 from .reference import ControlNets
 
 STEP = 1e-4  # uv step of the base's central differences
-DEVICE_RENDERED = (
-    "depth",
-    "mask",
-    "position",
-)  # rendered channels a backend may keep on its device
+#: the rendered channels (``nets.box``) that a backend's ``render_maps`` may keep on its device
+DEVICE_RENDERED = ("depth", "mask", "position")
 
 
 def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None):

@@ -936,9 +936,9 @@ class FaceStore:
 
     def nets(self, sel: Selection):
         """The selected faces' ControlNets (nets (n, K, p+1, q+1, 3) float32 as stored, their
-        outlines, smoothness and, with the canonical base, alignments (n, 4, 4) (and boxes
-        (n, 4) when rendered over the x-y box); ``counts``
-        zeros and ``cond`` ones: not stored), ready for ``surface.evaluate``."""
+        outlines, smoothness and, with the canonical base, alignments (n, 4, 4), and boxes (n,
+        4) when rendered over the x-y box; ``counts`` zeros and ``cond`` ones: not stored),
+        ready for ``surface.evaluate``."""
         from ..reference import ControlNets
 
         p, q = self.config.degree
