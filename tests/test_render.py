@@ -265,9 +265,9 @@ def test_rendered_maps_stream_on_the_device(tmp_path, real_face):
 
 
 def test_device_rasterisers_are_the_reference(backend, rng):
-    """A backend's own rasteriser (Warp's kernels; the others render with NumPy) covers the
-    reference's pixels and gives its values in float32, on a wavy surface that folds over
-    itself (so the z-buffer decides) with invalid vertices (holes)."""
+    """A backend's own rasteriser (Warp's and OpenCL's kernels; numpy is the reference)
+    covers the reference's pixels and gives its values in float32, on a wavy surface that
+    folds over itself (so the z-buffer decides) with invalid vertices (holes)."""
     if not hasattr(backend, "rasterise"):
         pytest.skip(f"{backend.name} renders with the NumPy reference")
     size = 50

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import reference, systems
+from .. import reference, render, systems
 from ..config import CHANNELS, FitConfig, GridSpec
 from ..kernel_sources import kernel_dir
 from ..reference import ControlNets
@@ -501,6 +501,54 @@ class OpenCLBackend:
         most = np.empty(count * height, np.int32)
         self._download(counts, most)
         return crossings, int(most.max())
+
+    def rasterise(self, vertices: np.ndarray, valid: np.ndarray, box: np.ndarray, grid: GridSpec):
+        """``render.rasterise`` by ``kernels/opencl/render.cl`` (float32): the same (covered
+        (F, H, W), index (F, H, W, 3), weight (F, H, W, 3)) on the host, faces in chunks."""
+        cl, prog = self._cl, self._program("render.cl", None)
+        tris = render.triangles(valid)
+        faces, flat = vertices.shape[0], vertices.reshape(vertices.shape[0], -1, 3)
+        pixels = grid.height * grid.width
+        won = np.empty((faces, *grid.shape), np.int32)
+        weight = np.empty((faces, *grid.shape, 3), np.float32)
+        if len(tris) == 0:
+            won.fill(-1)
+            weight.fill(0.0)
+        triangles = self._upload("render_tris", tris, np.int32)
+        chunk = self._chunk(flat.shape[1] * 12 + pixels * 20)
+        for lo in range(0, faces if len(tris) else 0, chunk):
+            n = min(chunk, faces - lo)
+            points = np.empty((n, flat.shape[1], 3), np.float32)
+            for f in range(n):  # column, row (pixel units) and z of each vertex
+                points[f, :, :2] = render.pixel_coordinates(flat[lo + f], box[lo + f], grid)
+            points[..., 2] = flat[lo : lo + n, :, 2]
+            buffers = [
+                self._upload("render_points", points, np.float32),
+                self._buffer("render_depth", n * pixels * 4),
+                self._buffer("render_winner", n * pixels * 4),
+                self._buffer("render_weight", n * pixels * 12),
+            ]
+            cl.enqueue_fill_buffer(self.queue, buffers[1], np.int32(-(2**31)), 0, n * pixels * 4)
+            cl.enqueue_fill_buffer(self.queue, buffers[2], np.int32(-1), 0, n * pixels * 4)
+            for stage in range(3):  # NEAREST, CLAIM, WEIGH
+                self._launch(
+                    prog,
+                    "rasterise_pass",
+                    (len(tris), n),
+                    len(tris),
+                    flat.shape[1],
+                    grid.height,
+                    grid.width,
+                    stage,
+                    buffers[0],
+                    triangles,
+                    *buffers[1:],
+                )
+            self._download(buffers[2], won[lo : lo + n])
+            self._download(buffers[3], weight[lo : lo + n])
+        covered = won >= 0
+        index = np.where(covered[..., None], tris[np.maximum(won, 0)], 0)
+        return covered, index, np.where(covered[..., None], weight, 0.0)
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         """Blended surface (F, N, 3) float32 at (N, 2) or (F, N, 2) points in [0, 1]^2."""
