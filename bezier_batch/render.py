@@ -94,10 +94,11 @@ def rasterise(
 
 def interpolate(values: np.ndarray, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """(F, H, W, A) barycentric interpolation of (F, T * T, A) vertex values by ``rasterise``'s
-    (F, H, W, 3) indices and weights, a face at a time (its gather is (H, W, 3, A))."""
-    out = np.empty(index.shape[:3] + values.shape[-1:])
+    (F, H, W, 3) indices and weights, a face and a corner at a time."""
+    out = np.zeros(index.shape[:3] + values.shape[-1:])
     for f in range(len(values)):
-        np.matmul(weight[f, ..., None, :], values[f][index[f]], out=out[f, ..., None, :])
+        for k in range(3):
+            out[f] += weight[f, ..., k, None] * values[f][index[f, ..., k]]
     return out
 
 

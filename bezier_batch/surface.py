@@ -47,6 +47,7 @@ from .reference import ControlNets
 STEP = 1e-4  # uv step of the base's central differences
 #: the rendered channels (``nets.box``) that a backend's ``render_maps`` may keep on its device
 DEVICE_RENDERED = ("depth", "mask", "position")
+RENDER_FACES = 4  # faces a host rendering step holds (~100 MB a face at 512^2)
 
 
 def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None):
@@ -346,6 +347,25 @@ def _rendered(
         maps = engine.render_maps(nets, grid, channels)
         host = {c: engine.to_host(a).reshape(nets.faces, *grid.shape, -1) for c, a in maps.items()}
         return _stack(host, channels)
+    tess = render.tessellation(grid)
+    sigma = None
+    if "uncertainty" in channels:
+        if uncertainty is None:
+            raise ValueError("the uncertainty channel needs the fit: use FitResult.evaluate")
+        sigma = uncertainty(grid_points(tess).reshape(-1, 2))  # (F, T * T)
+    out = None
+    for lo in range(0, nets.faces, RENDER_FACES):  # a few faces at a time: bounded memory
+        hi = min(lo + RENDER_FACES, nets.faces)
+        part = _render_host(engine, _faces(nets, lo, hi), grid, channels, sigma, lo)
+        if out is None:
+            out = np.empty((nets.faces, *part.shape[1:]), part.dtype)
+        out[lo:hi] = part
+    return out
+
+
+def _render_host(engine, nets, grid, channels, sigma, lo: int) -> np.ndarray:
+    """``_rendered`` of a few faces on the host (``sigma``: every face's (F, T * T)
+    uncertainty at the tessellation, these faces from row ``lo``)."""
     faces, tess = nets.faces, render.tessellation(grid)
     inner = replace(nets, outline=None, box=None)
     position = evaluate(engine, inner, tess, ("position",))
@@ -356,10 +376,8 @@ def _rendered(
     values = [position.reshape(faces, -1, 3)]
     if "normal" in channels:
         values.append(render.vertex_normals(position).reshape(faces, -1, 3))
-    if "uncertainty" in channels:
-        if uncertainty is None:
-            raise ValueError("the uncertainty channel needs the fit: use FitResult.evaluate")
-        values.append(uncertainty(grid_points(tess).reshape(-1, 2))[..., None])
+    if sigma is not None:
+        values.append(sigma[lo : lo + faces, :, None])
     pixel = render.interpolate(np.concatenate(values, axis=-1), index, weight)
     maps = {"depth": pixel[..., 2:3], "position": pixel[..., :3]}
     if "normal" in channels:
@@ -371,7 +389,26 @@ def _rendered(
     if "mask" in channels:
         inside = reference.grid_mask(nets.outline, 0, faces, grid) > 0
         maps["mask"] = (inside & covered)[..., None].astype(np.float64)
-    return _stack({c: maps[c].astype(dtype) for c in channels}, channels)
+    return _stack({c: maps[c] for c in channels}, channels).astype(dtype, copy=False)
+
+
+def _faces(nets: ControlNets, lo: int, hi: int) -> ControlNets:
+    """Faces lo..hi of ``nets`` (a shared outline stays shared)."""
+
+    def part(array):
+        return None if array is None else array[lo:hi]
+
+    outline = nets.outline
+    return replace(
+        nets,
+        nets=nets.nets[lo:hi],
+        counts=nets.counts[lo:hi],
+        cond=nets.cond[lo:hi],
+        outline=outline if outline is None or len(outline) == 1 else outline[lo:hi],
+        alignment=part(nets.alignment),
+        smoothness=part(nets.smoothness),
+        box=part(nets.box),
+    )
 
 
 def device_rendered(engine, nets: ControlNets, channels: tuple[str, ...]) -> tuple[str, ...]:
@@ -404,7 +441,14 @@ def _stack(maps: dict[str, np.ndarray], channels: tuple[str, ...]) -> np.ndarray
     dtype = np.result_type(*(maps[c].dtype for c in channels if c not in HOST_CHANNELS), np.float32)
     if all(c in HOST_CHANNELS for c in channels):
         dtype = np.float64
-    return np.concatenate([maps[c].astype(dtype, copy=False) for c in channels], axis=-1)
+    first = maps[channels[0]]
+    out = np.empty((*first.shape[:-1], sum(maps[c].shape[-1] for c in channels)), dtype)
+    at = 0
+    for name in channels:  # each map written once, converted as it is copied
+        width = maps[name].shape[-1]
+        out[..., at : at + width] = maps[name]
+        at += width
+    return out
 
 
 def _split(stacked: np.ndarray, channels: tuple[str, ...]) -> list[np.ndarray]:
