@@ -7,8 +7,10 @@ parameter, each grid quad is split into two triangles, and the triangles are pro
 the box and rasterised at the output grid's pixel centres. A pixel takes the front-most
 triangle (the largest z: the prepared frame's z points toward the viewer) and the linear
 interpolation of that triangle's vertex values. With T = the output grid's larger side the
-tessellation is finer than the output's pixels on the face, so a pixel's value is within the
-surface's curvature times a quarter of a squared tessellation step of the surface's own.
+tessellation is finer than the output's pixels on the face, and a pixel's value departs from
+the surface's own by about its curvature times the squared tessellation step (linear
+interpolation). This module is the NumPy reference; ``kernels/warp_render.py`` and
+``kernels/opencl/render.cl`` are its device twins (``Backend.rasterise``).
 """
 
 from __future__ import annotations
@@ -41,9 +43,9 @@ def triangles(valid: np.ndarray) -> np.ndarray:
 
 def vertex_normals(vertices: np.ndarray) -> np.ndarray:
     """(F, T, T, 3) unit normals of (F, T, T, 3) surface points on a T x T parameter grid (row
-    i at v = 1 - (i + 1/2) / T, as ``GridSpec``): S_u x S_v by second-order differences
-    (central inside, one-sided at the borders), an O(1/T^2) approximation of the analytic
-    normal that needs no derivatives of the surface."""
+    i at v = 1 - (i + 1/2) / T, as ``GridSpec``): S_u x S_v by central differences inside
+    (an O(1/T^2) approximation of the analytic normal) and one-sided ones at the grid's
+    borders, needing no derivatives of the surface."""
     along_rows, along_columns = np.gradient(vertices, axis=(1, 2))
     normal = np.cross(along_columns, -along_rows)  # S_u x S_v: v grows up the rows
     length = np.linalg.norm(normal, axis=-1, keepdims=True)
