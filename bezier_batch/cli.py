@@ -205,7 +205,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "to each face, over the canonical UV (default with --param canonical; the map is then "
         "that displacement, the alignment goes into the manifest). With --param bbox the same "
         "surface is rendered over the face's x-y box: an image-aligned depth map 3x more "
-        "accurate on held-out landmarks than the paper's fit, but ~100x slower (16 faces/s at "
+        "accurate on held-out landmarks than the paper's fit, but ~70x slower (15 faces/s at "
         "512^2 on warp-cpu); none: fit the landmarks themselves (default with --param bbox)",
     )
     method.add_argument(

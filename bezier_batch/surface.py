@@ -46,7 +46,7 @@ from .reference import ControlNets
 
 STEP = 1e-4  # uv step of the base's central differences
 #: the rendered channels (``nets.box``) that a backend's ``render_maps`` may keep on its device
-DEVICE_RENDERED = ("depth", "mask", "position")
+DEVICE_RENDERED = ("depth", "mask", "position", "normal")
 RENDER_FACES = 4  # faces a host rendering step holds (~100 MB a face at 512^2)
 
 
@@ -413,7 +413,7 @@ def _faces(nets: ControlNets, lo: int, hi: int) -> ControlNets:
 
 def device_rendered(engine, nets: ControlNets, channels: tuple[str, ...]) -> tuple[str, ...]:
     """``channels`` if ``engine`` renders them all on its device (``render_maps``: Warp's depth,
-    mask and position of rendered nets), else () (all of them are rendered on the host, so
+    mask, position and normal of rendered nets), else () (all of them are rendered on the host, so
     every channel of one evaluation comes from the same rasterisation)."""
     if nets.box is None or not hasattr(engine, "render_maps"):
         return ()

@@ -100,22 +100,52 @@ def project(
     box: wp.array(dtype=wp.vec4),
     width: int,
     height: int,
+    surface: wp.array2d(dtype=wp.vec3),
     points: wp.array2d(dtype=wp.vec3),
 ):
-    """points (F, V): column, row (pixel units of a width x height grid) and z of the surface
-    R (s B + D) + t at each tessellation vertex v = i * T + j. displacement (F, T, T, 3) D as
-    the backend evaluates it; base (V,) B; rotation (F,) R, scale (F,) s and shift (F,) t of
-    the alignment; box (F,) lo_x, lo_y, hi_x, hi_y."""
+    """surface (F, V): the surface R (s B + D) + t at each tessellation vertex v = i * T + j,
+    and points (F, V) its column, row (pixel units of a width x height grid) and z.
+    displacement (F, T, T, 3) D as the backend evaluates it; base (V,) B; rotation (F,) R,
+    scale (F,) s and shift (F,) t of the alignment; box (F,) lo_x, lo_y, hi_x, hi_y."""
     f, v = wp.tid()
     size = displacement.shape[2]
     i = v // size
     j = v - i * size
     d = wp.vec3(displacement[f, i, j, 0], displacement[f, i, j, 1], displacement[f, i, j, 2])
     s = rotation[f] * (scale[f] * base[v] + d) + shift[f]
+    surface[f, v] = s
     b = box[f]
     u = (s[0] - b[0]) / (b[2] - b[0])
     w = (s[1] - b[1]) / (b[3] - b[1])
     points[f, v] = wp.vec3(u * float(width) - 0.5, (1.0 - w) * float(height) - 0.5, s[2])
+
+
+@wp.func
+def difference(
+    surface: wp.array2d(dtype=wp.vec3), f: int, at: int, step: int, first: bool, last: bool
+):
+    """The surface's difference across vertex ``at`` along a grid axis (``step`` apart):
+    central inside, one-sided at the grid's borders (``render.vertex_normals``' np.gradient,
+    up to a positive factor)."""
+    ahead = wp.where(last, at, at + step)
+    behind = wp.where(first, at, at - step)
+    return surface[f, ahead] - surface[f, behind]
+
+
+@wp.kernel
+def vertex_normals(
+    surface: wp.array2d(dtype=wp.vec3), size: int, normals: wp.array2d(dtype=wp.vec3)
+):
+    """normals (F, V): unit S_u x S_v at each vertex of the T x T tessellation (row i at
+    v = 1 - (i + 1/2) / T) by differences, as ``render.vertex_normals``; 0 where degenerate."""
+    f, v = wp.tid()
+    i = v // size
+    j = v - i * size
+    along_columns = difference(surface, f, v, 1, j == 0, j == size - 1)
+    along_rows = difference(surface, f, v, size, i == 0, i == size - 1)
+    n = wp.cross(along_columns, -along_rows)
+    length = wp.length(n)
+    normals[f, v] = wp.where(length > 0.0, n / length, wp.vec3(0.0))
 
 
 @wp.kernel
@@ -126,13 +156,16 @@ def shade(
     weight: wp.array3d(dtype=wp.vec3),
     inside: wp.array4d(dtype=float),
     box: wp.array(dtype=wp.vec4),
+    normals: wp.array2d(dtype=wp.vec3),
     out_depth: wp.array3d(dtype=float),
     out_mask: wp.array3d(dtype=float),
     out_position: wp.array4d(dtype=float),
+    out_normal: wp.array4d(dtype=float),
 ):
     """Each pixel's maps from its winning triangle (zeros where none covers it): depth = the
-    interpolated z, position = the pixel centre's x, y and that z, mask = covered and inside
-    the outline (``inside`` (F, H, W, 1), the backend's mask). Outputs of size 0 are skipped."""
+    interpolated z, position = the pixel centre's x, y and that z, normal = the interpolated
+    vertex normals (``normals`` (F, V)), renormalised, mask = covered and inside the outline
+    (``inside`` (F, H, W, 1), the backend's mask). Outputs of size 0 are skipped."""
     f, y, x = wp.tid()
     n = winner[f, y, x]
     z = float(0.0)  # noqa: UP018 (a dynamic variable)
@@ -152,3 +185,15 @@ def shade(
         out_position[f, y, x, 0] = wp.where(covered, b[0] + u * (b[2] - b[0]), 0.0)
         out_position[f, y, x, 1] = wp.where(covered, b[1] + v * (b[3] - b[1]), 0.0)
         out_position[f, y, x, 2] = z
+    if out_normal.shape[0] > 0:
+        normal = wp.vec3(0.0)
+        if covered:
+            tri = tris[n]
+            w = weight[f, y, x]
+            normal = (
+                w[0] * normals[f, tri[0]] + w[1] * normals[f, tri[1]] + w[2] * normals[f, tri[2]]
+            )
+            length = wp.length(normal)
+            normal = wp.where(length > 0.0, normal / length, wp.vec3(0.0))
+        for k in range(3):
+            out_normal[f, y, x, k] = normal[k]

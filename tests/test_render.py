@@ -171,12 +171,15 @@ def test_rendered_uncertainty_grows_where_the_surface_is_steep(real_face):
 
 
 @pytest.mark.parametrize(
-    "channels", ["depth,position,normal,mask", "mask,position,depth"], ids=["all", "device"]
+    "channels",
+    ["depth,position,normal,mask", "mask,depth", "depth,uncertainty,normal,mask"],
+    ids=["device", "depth-mask", "host"],
 )
 def test_rendered_maps_match_the_reference_on_every_backend(backend, real_face, rng, channels):
-    """Every backend's rendered maps are the reference's; Warp renders depth, mask and
-    position on its device (``render_maps``), and with normals composes on the host and
-    rasterises with its kernels; device=True leaves the same maps on the device."""
+    """Every backend's rendered maps are the reference's; Warp renders depth, mask, position
+    and normal on its device (``render_maps``), and with uncertainty composes on the host and
+    rasterises with its kernels, as OpenCL does; device=True leaves the same maps on the
+    device."""
     faces = real_face + rng.normal(0.0, 1e-3, (2, *real_face.shape))
     want = bb.fit(faces, RENDERED)
     got = bb.fit(faces, RENDERED, backend=backend)

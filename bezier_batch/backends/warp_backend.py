@@ -466,6 +466,7 @@ class WarpBackend:
         displacement = self.evaluate_arrays(device_nets, nets.config, tess, ("position",))
         scale, rotation, shift = surface.decompose(nets.alignment)
         points = wp.empty((faces, tess.height * tess.width), dtype=wp.vec3, device=self.device)
+        composed = wp.empty_like(points)
         box = self.to_device(nets.box, wp.vec4)
         wp.launch(
             kernels.project,
@@ -480,24 +481,34 @@ class WarpBackend:
                 grid.width,
                 grid.height,
             ],
-            outputs=[points],
+            outputs=[composed, points],
             device=self.device,
         )
+        normals = wp.empty((0, 0), dtype=wp.vec3, device=self.device)
+        if "normal" in channels:
+            normals = wp.empty_like(points)
+            wp.launch(
+                kernels.vertex_normals,
+                dim=points.shape,
+                inputs=[composed, tess.width],
+                outputs=[normals],
+                device=self.device,
+            )
         winner, weight = self._zbuffer(points, tris, grid)
         outline = self.to_device(nets.outline, wp.vec2)
         inside = self.evaluate_arrays(device_nets, nets.config, grid, ("mask",), outline)
 
         def output(name: str):  # size 0 where not asked for: ``shade`` skips it
-            extra = (3,) if name == "position" else ()
+            extra = (3,) if CHANNELS[name] > 1 else ()
             size = shape + extra if name in channels else (0,) * (3 + len(extra))
             return wp.empty(size, dtype=float, device=self.device)
 
-        maps = {name: output(name) for name in ("depth", "mask", "position")}
+        maps = {name: output(name) for name in surface.DEVICE_RENDERED}
         wp.launch(
             kernels.shade,
             dim=shape,
-            inputs=[points, tris, winner, weight, inside, box],
-            outputs=[maps["depth"], maps["mask"], maps["position"]],
+            inputs=[points, tris, winner, weight, inside, box, normals],
+            outputs=[maps[name] for name in ("depth", "mask", "position", "normal")],
             device=self.device,
         )
         if self.device.is_cuda:
