@@ -13,9 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 
-import numpy as np
+from bench_stream import median_seconds
 
 import bezier_batch as bb
 
@@ -25,13 +24,7 @@ CANONICAL = bb.FitConfig(param="canonical")
 
 def rate(call, faces: int, repeats: int) -> float:
     """Median faces/s of ``call()`` over ``repeats`` runs after one warm-up."""
-    call()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return faces / float(np.median(times))
+    return faces / median_seconds(call, repeats)
 
 
 def main() -> None:
