@@ -50,6 +50,15 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_dispatch import Marks, settle  # noqa: E402
 
 
+def output_options(args) -> OutputOptions:
+    """The OutputOptions of the Ray benchmarks' --outputs, --grid and --shard-faces."""
+    return OutputOptions(
+        outputs=tuple(args.outputs.split(",")),
+        grid=GridSpec(args.grid),
+        shard_faces=args.shard_faces,
+    )
+
+
 def measure(engine: str, path: Path, options, args, directory: Path) -> dict:
     """Rates of one engine on the faces of ``path``, and for Ray its first block's latency."""
     marks = Marks(args.faces)
@@ -145,11 +154,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    options = OutputOptions(
-        outputs=tuple(args.outputs.split(",")),
-        grid=GridSpec(args.grid),
-        shard_faces=args.shard_faces,
-    )
+    options = output_options(args)
     if "zarr" in options.outputs and args.shard_faces is None:
         parser.error("--outputs zarr: give --shard-faces (a Ray block is a shard)")
     root = Path(tempfile.mkdtemp(prefix="bench-ray-"))

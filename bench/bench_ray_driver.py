@@ -32,10 +32,11 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+from bench_ray import output_options
+
 from bezier_batch import dispatch
-from bezier_batch.config import FitConfig, GridSpec
+from bezier_batch.config import FitConfig
 from bezier_batch.engines import ray_engine
-from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.io.store import StoreWriter
 from bezier_batch.params import outline_indices
 from bezier_batch.synth import write_synthetic
@@ -104,11 +105,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    options = OutputOptions(
-        outputs=tuple(args.outputs.split(",")),
-        grid=GridSpec(args.grid),
-        shard_faces=args.shard_faces,
-    )
+    options = output_options(args)
     with tempfile.TemporaryDirectory(prefix="bench-ray-driver-") as root:
         folder = Path(root)
         path = folder / "faces.npy"

@@ -24,11 +24,10 @@ import time
 from pathlib import Path
 
 import ray
+from bench_ray import output_options
 
-from bezier_batch.config import GridSpec
 from bezier_batch.dispatch import RunInterrupted
 from bezier_batch.engines import ray_engine
-from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.synth import write_synthetic
 
 
@@ -68,11 +67,7 @@ def main() -> None:
     parser.add_argument("--input", type=Path, help="an .npy of --faces faces (made if absent)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    options = OutputOptions(
-        outputs=tuple(args.outputs.split(",")),
-        grid=GridSpec(args.grid),
-        shard_faces=args.shard_faces,
-    )
+    options = output_options(args)
     with tempfile.TemporaryDirectory(prefix="bench-ray-first-") as root:
         path = args.input or Path(root) / "faces.npy"
         if not path.exists():
