@@ -3,12 +3,12 @@
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
 - fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; for bbox on
-  Warp the candidate kernel (v9, ``fitting = "staged"``) in the "v9" column beside today's
+  Warp the staged kernel (v9, ``fitting = "staged"``) in the "v9" column beside today's
   (``fitting = "auto"``: v3, ``fit_patches``);
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
-  beside its share of the write floor (bytes written / the copy rate of the same run), the
-  candidate for depth alone (v9, ``evaluation = "product"``) and the previous kernels (v3,
-  ``evaluation = "grid"``) beside the current ones (v4, ``evaluate_tiles``), same run;
+  beside its share of the write floor (bytes written / the copy rate of the same run); on
+  GPUs every Warp kernel (EVALUATIONS: v10 and v9 for depth alone, v4 tiles, v3 grid) beside
+  the default ("auto"), same run;
 - for Warp backends, device-resident times (inputs already on the device, outputs left there)
   beside the host round trip (NumPy in, NumPy out); the device's copy bandwidth (bytes read +
   written / time of a large device-to-device copy) as the roofline;
@@ -201,6 +201,10 @@ def bench_fit(
     return results
 
 
+#: the Warp dense-grid kernels timed beside the default: column -> ``WarpBackend.evaluation``
+EVALUATIONS = {"v10": "split", "v9": "product", "v4": "tiles", "v3": "grid"}
+
+
 def bench_evaluate(
     backend,
     name: str,
@@ -249,10 +253,9 @@ def bench_evaluate(
                 row["device_faces_per_s"] = count / median_time(run, backend, repeats)
             cpu_warp = hasattr(backend, "wp") and not is_gpu(backend)  # its depth is BLAS in both
             if "device_faces_per_s" in row and hasattr(backend, "evaluation") and not cpu_warp:
-                # the candidate (v9: evaluate_product, depth alone) and the previous kernels
-                # (v3: evaluate_grid), same run and buffers
-                for version, path in (("v9", "product"), ("v3", "grid")):
-                    if version == "v9" and channels != ("depth",):
+                # every kernel beside the default ("auto"), same run and buffers
+                for version, path in EVALUATIONS.items():
+                    if version in ("v9", "v10") and channels != ("depth",):
                         continue
                     backend.evaluation = path
                     try:
@@ -263,7 +266,7 @@ def bench_evaluate(
             best = row.get("device_faces_per_s", row["host_faces_per_s"])
             row["samples_per_s"] = best * size * size
             # roofline: the share of the write floor (bytes written / the copy rate measured)
-            keys = ("device_faces_per_s", "device_faces_per_s_v9", "device_faces_per_s_v3")
+            keys = ["device_faces_per_s", *(f"device_faces_per_s_{v}" for v in EVALUATIONS)]
             for key in (*keys, "host_faces_per_s"):
                 if key in row:
                     share = row[key] * row["bytes_per_face"] / copy_rate
@@ -395,8 +398,9 @@ def print_table(report: dict, sizes) -> None:
 
     head = f"{'backend':<16}{'what':<22}{'host faces/s':>14}{'device faces/s':>16}"
     print(
-        head + f"{'G samples/s':>13}{'of floor':>10}{'v9 device':>12}{'v9 floor':>10}"
-        f"{'v3 device':>12}{'v3 floor':>10}"
+        head
+        + f"{'G samples/s':>13}{'of floor':>10}"
+        + "".join(f"{v + ' device':>12}{v + ' floor':>10}" for v in EVALUATIONS)
     )
     for name, entry in report["backends"].items():
         print(f"{name:<16}{'copy GB/s':<22}{entry['copy']['bytes_per_s'] / 1e9:>14.1f}")
@@ -411,10 +415,12 @@ def print_table(report: dict, sizes) -> None:
             print(
                 f"{'':<16}{'eval ' + key:<22}{rate(row['host_faces_per_s']):>14}"
                 f"{rate(row.get('device_faces_per_s')):>16}{row['samples_per_s'] / 1e9:>13.2f}"
-                f"{share(floor):>10}{rate(row.get('device_faces_per_s_v9')):>12}"
-                f"{share(row.get('device_floor_share_v9')):>10}"
-                f"{rate(row.get('device_faces_per_s_v3')):>12}"
-                f"{share(row.get('device_floor_share_v3')):>10}"
+                f"{share(floor):>10}"
+                + "".join(
+                    f"{rate(row.get(f'device_faces_per_s_{v}')):>12}"
+                    f"{share(row.get(f'device_floor_share_{v}')):>10}"
+                    for v in EVALUATIONS
+                )
             )
         for key, value in entry.get("check", {}).items():
             if key.endswith("_rel") or key.endswith("_abs"):

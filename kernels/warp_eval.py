@@ -314,6 +314,32 @@ def product_kernel(kv: int, ku: int, tm: int = PRODUCT_TILE[0], tn: int = PRODUC
     return evaluate_product
 
 
+#: rows x columns of the stacked depth maps (F H x W) that one ``multiply_rows`` block forms
+SPLIT_TILE = (64, 64)
+
+
+@functools.cache
+def rows_product_kernel(kc: int, tm: int = SPLIT_TILE[0], tn: int = SPLIT_TILE[1]):
+    """``multiply_rows``: stacked depth maps S (F H, W) = R (F H, kc) U (kc, W), R the rows
+    pass's z coefficients (``blend_rows_depth``), U the dense column table, float32;
+    launch_tiled over (ceil(F H / tm), ceil(W / tn)), tiles past the edges cut."""
+    module = f"bezier_batch_warp_rows_product_{kc}_{tm}_{tn}"
+    wp.set_module_options({"enable_backward": False}, module=module)
+
+    @wp.kernel(name="multiply_rows", module=module)
+    def multiply_rows(
+        R: wp.array2d(dtype=float), U: wp.array2d(dtype=float), S: wp.array2d(dtype=float)
+    ):
+        i, j = wp.tid()
+        rows = wp.tile_load(R, shape=(tm, kc), offset=(i * tm, 0))
+        cols = wp.tile_load(U, shape=(kc, tn), offset=(0, j * tn))
+        depth = wp.tile_zeros(shape=(tm, tn), dtype=float)
+        wp.tile_matmul(rows, cols, depth)
+        wp.tile_store(S, depth, offset=(i * tm, j * tn))
+
+    return multiply_rows
+
+
 @functools.cache
 def eval_kernels(p: int, q: int) -> SimpleNamespace:
     """Kernels for degree (p, q), compiled once per process in one module:

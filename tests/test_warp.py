@@ -115,7 +115,7 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     result = bb.fit(faces, bb.FitConfig(), backend="numpy")
     grid = bb.GridSpec(24, 20)
     budget = warp_backend.ROWS_BUDGET
-    for evaluation in ("product", "tiles", "grid"):
+    for evaluation in ("product", "split", "tiles", "grid"):
         monkeypatch.setattr(cpu, "evaluation", evaluation)
         monkeypatch.setattr(warp_backend, "ROWS_BUDGET", budget)
         whole = cpu.evaluate(result.nets, grid, BACKEND_CHANNELS)
@@ -151,8 +151,8 @@ DENSE_CASES = [
     ((2, 4), (4, 4), (21, 28), 3),
 ]
 CHANNEL_SETS = [("depth",), ("depth", "mask"), BACKEND_CHANNELS, ("mask", "normal")]
-#: the dense-grid kernels: v9 (depth alone as a tiled product; other channels by v4), v4, v3
-EVALUATIONS = ["product", "tiles", "grid"]
+#: the dense-grid kernels: v9 and v10 (depth alone as tiled products; other channels by v4), v4, v3
+EVALUATIONS = ["product", "split", "tiles", "grid"]
 
 
 @pytest.mark.parametrize("evaluation", EVALUATIONS)

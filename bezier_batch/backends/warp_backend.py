@@ -266,10 +266,11 @@ class WarpBackend:
     """Fit and evaluate with Warp kernels (kernels/warp_fit.py, kernels/warp_eval.py).
 
     ``evaluation`` picks the dense-grid kernels: "auto" (on the CPU depth and mask by BLAS and
-    runs, else "tiles"), "product" (v9: ``evaluate_product``, depth alone as one tiled FP32
-    product a block, other channels by "tiles"; the GPU candidate for depth, not yet measured
-    on one), "tiles" (v4: ``evaluate_tiles_*``, dense products in registers, 16-byte stores)
-    or "grid" (v3: ``evaluate_grid_*``, kept for the benchmark's side-by-side figures).
+    runs, else "tiles"; on GPUs channel sets with normals by "grid"), "product" (v9:
+    ``evaluate_product``, depth alone as (V Z_f) U, two tiled FP32 products a block, other
+    channels by "tiles"), "split" (v10: depth alone as the rows pass R, then R U as one tiled
+    FP32 product, ``multiply_rows``), "tiles" (v4: ``evaluate_tiles_*``, dense products in
+    registers, 16-byte stores) or "grid" (v3: ``evaluate_grid_*``, one pixel column a thread).
     ``fitting`` picks the per-face fit the same way.
     """
 
@@ -791,14 +792,20 @@ class WarpBackend:
         path = self.evaluation
         if path == "auto":
             path = "blas" if self.device.is_cpu and mode <= 1 else "tiles"
-        if path == "product" and tuple(channels) != ("depth",):
-            path = "tiles"  # the product kernel forms depth alone
+            if not self.device.is_cpu and mode == 3:
+                path = "grid"  # normals: v3 measured 2.7x v4 on the H100 (bench/NOTES-warp.md)
+        if path in ("product", "split") and tuple(channels) != ("depth",):
+            path = "tiles"  # the product kernels form depth alone
         grid_kernel = getattr(kernels, f"evaluate_grid_{mode}")
         if path == "product":
             kv, ku = config.layout.rows * (config.degree[1] + 1), cols * pp
             grid_kernel = self.kernels_eval.product_kernel(kv, ku)
             tm, tn = self.kernels_eval.PRODUCT_TILE
             tiles = (-(-height // tm), -(-width // tn))
+        if path == "split":
+            grid_kernel = self.kernels_eval.rows_product_kernel(cols * pp)
+            tm, tn = self.kernels_eval.SPLIT_TILE
+        if path in ("product", "split"):
             self.wp.load_module(kernels.dense_z.module, device=self.device)  # before threads
         if path == "tiles":
             wide = self.kernels_eval.WIDE["scalar"]
@@ -908,6 +915,30 @@ class WarpBackend:
                         outputs=[rows, drows],
                         device=self.device,
                     )
+                if path == "split":  # S (n H, W) = R (n H, kc) U (kc, W), tiled
+                    stacked = (n * height, width)
+                    with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
+                        wp.launch_tiled(
+                            grid_kernel,
+                            dim=(-(-stacked[0] // tm), -(-width // tn)),
+                            inputs=[
+                                wp.array(
+                                    ptr=rows_depth.ptr,
+                                    dtype=float,
+                                    shape=(n * height, cols * pp),
+                                    device=self.device,
+                                ),
+                                tables.u_dense,
+                            ],
+                            outputs=[
+                                wp.array(
+                                    ptr=out[f0].ptr, dtype=float, shape=stacked, device=self.device
+                                )
+                            ],
+                            block_dim=self.kernels_eval.PRODUCT_BLOCK,
+                            device=self.device,
+                        )
+                    continue
                 if path == "tiles":
                     self._launch_tiles(
                         grid_kernel,
