@@ -39,21 +39,25 @@ MODES = {
     "canonical": {
         "paper mode": bb.FitConfig.paper(param="canonical"),
         "patch, no base (old default)": bb.FitConfig(
-            param="canonical", base="none", fit="patch", smoothness=1e-4
+            param="canonical", base="none", fit="patch", smoothness=1e-4, patches=4
         ),
-        "patch, canonical base": bb.FitConfig(param="canonical", fit="patch", smoothness=1e-4),
-        "patch, canonical base, auto": bb.FitConfig(param="canonical", fit="patch"),
-        "coupled, canonical base": bb.FitConfig(param="canonical", smoothness=1e-4),
-        "coupled, canonical base, auto (default)": bb.FitConfig(param="canonical"),
+        "patch, canonical base": bb.FitConfig(
+            param="canonical", fit="patch", smoothness=1e-4, patches=4
+        ),
+        "patch, canonical base, auto": bb.FitConfig(param="canonical", fit="patch", patches=4),
+        "coupled, canonical base": bb.FitConfig(
+            param="canonical", smoothness=1e-4, patches=4, penalty="differences"
+        ),
+        "coupled, canonical base, auto, 4x4 (previous default)": bb.FitConfig(
+            param="canonical", patches=4, penalty="differences"
+        ),
         "coupled, canonical base, auto, 6x6": bb.FitConfig(
-            param="canonical", fit="coupled", smoothness="auto", patches=6
+            param="canonical", patches=6, penalty="differences"
         ),
         "coupled, canonical base, auto, 8x8": bb.FitConfig(
-            param="canonical", fit="coupled", smoothness="auto", patches=8
+            param="canonical", patches=8, penalty="differences"
         ),
-        "coupled, canonical base, auto, bending, 8x8": bb.FitConfig(
-            param="canonical", patches=8, penalty="bending"
-        ),
+        "coupled, canonical base, auto, bending, 8x8 (default)": bb.FitConfig(param="canonical"),
         "coupled, canonical base, auto, bending, 10x10": bb.FitConfig(
             param="canonical", patches=10, penalty="bending"
         ),
@@ -65,11 +69,14 @@ MODES = {
         "coupled": bb.FitConfig(fit="coupled"),
         "coupled, auto": bb.FitConfig(fit="coupled", smoothness="auto"),
         "coupled, auto, 6x6": bb.FitConfig(fit="coupled", smoothness="auto", patches=6),
-        "canonical base, rendered": bb.FitConfig(base="canonical"),
-        "canonical base, rendered, 6x6": bb.FitConfig(base="canonical", patches=6),
-        "canonical base, rendered, bending, 10x10": bb.FitConfig(
-            base="canonical", patches=10, penalty="bending"
+        "canonical base, rendered, 4x4": bb.FitConfig(
+            base="canonical", patches=4, penalty="differences"
         ),
+        "canonical base, rendered, 6x6": bb.FitConfig(
+            base="canonical", patches=6, penalty="differences"
+        ),
+        "canonical base, rendered, bending, 8x8 (its default)": bb.FitConfig(base="canonical"),
+        "canonical base, rendered, bending, 10x10": bb.FitConfig(base="canonical", patches=10),
     },
 }
 RENDER_GRID = 512  # the map that rendered modes' held-out depth is read from

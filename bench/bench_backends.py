@@ -162,7 +162,8 @@ def bench_fit(
     """Fit rates per parameterisation. ``fit="coupled"``: a shared (canonical) uv is one
     linear map applied on the device (``device_faces_per_s``); per-face (bbox) systems are
     float64 solves on the host, timed on at most COUPLED_HOST_FACES faces. ``layout``: FitConfig
-    fields such as ``patches`` and ``penalty`` (default: the config's own)."""
+    fields such as ``patches`` and ``penalty`` (default: the config's own, 8 x 8 for
+    canonical)."""
     results = {}
     for param in params:
         config = bb.FitConfig(param=param, fit=fit, smoothness=1e-4, **(layout or {}))
@@ -212,12 +213,12 @@ def bench_evaluate(
     sizes,
     repeats: int,
     copy_rate: float,
-    patches: int | None = None,
+    patches: int = 4,
 ) -> dict:
     """Evaluate rates of DENSE channel sets; ``copy_rate`` (bytes read + written / s of the
     device's copy) makes the write floor, faces/s = copy_rate / bytes written a face.
-    ``patches``: the layout's side (default: the config's own)."""
-    layout = {"patches": patches} if patches else {}
+    ``patches``: the layout's side."""
+    layout = {"patches": patches}
     config = bb.FitConfig(param="canonical", fit="patch", smoothness=1e-4, **layout)
     uv, points, outline = prepared(faces, config)
     nets = backend.fit(uv, points, config)
@@ -336,15 +337,20 @@ def main(argv=None) -> int:
         help="the fit to time (FitConfig.fit; default patch)",
     )
     parser.add_argument(
-        "--patches", type=int, help="patches a side of the layout (default: FitConfig's, 4)"
+        "--patches",
+        type=int,
+        default=4,
+        help="patches a side of the layout (default 4: the figures' 4 x 4 bicubic, for both "
+        "parameterisations)",
     )
     parser.add_argument(
         "--penalty",
         choices=("differences", "bending"),
-        help="what the smoothness weighs (FitConfig.penalty; bending needs --fit coupled)",
+        help="what the smoothness weighs (FitConfig.penalty, default differences; bending "
+        "needs --fit coupled)",
     )
     args = parser.parse_args(argv)
-    layout = {k: v for k, v in (("patches", args.patches), ("penalty", args.penalty)) if v}
+    layout = {"patches": args.patches, "penalty": args.penalty or "differences"}
     names = args.backends.split(",") if args.backends else available_backends()
     sizes = [256] if args.quick else [int(s) for s in args.sizes.split(",") if s]
     repeats = 3 if args.quick else args.repeats

@@ -32,7 +32,7 @@ def median(fn, n=10):
     return statistics.median(times)
 
 
-config = bb.FitConfig(param="canonical")
+config = bb.FitConfig(param="canonical", patches=4, penalty="differences")
 faces = 2048
 uv, points, outline = bench.prepared(faces, config)
 nets = backend.device_nets(backend.fit(uv, points, config))

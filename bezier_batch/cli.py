@@ -160,9 +160,10 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     method.add_argument(
         "--patches",
         type=lambda t: _pair(t, "--patches"),
-        default=defaults.patches,
+        default=None,
         metavar="RxC",
-        help="patch rows x columns (default 4x4)",
+        help="patch rows x columns (default 8x8 for the coupled fit of a canonical base: "
+        "--param canonical, or --base canonical; else 4x4)",
     )
     method.add_argument(
         "--degree",
@@ -204,9 +205,10 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         help="canonical: fit the displacement from MediaPipe's canonical face, similarity-aligned "
         "to each face, over the canonical UV (default with --param canonical; the map is then "
         "that displacement, the alignment goes into the manifest). With --param bbox the same "
-        "surface is rendered over the face's x-y box: an image-aligned depth map 3x more "
-        "accurate on held-out landmarks than the paper's fit, but ~70x slower (15 faces/s at "
-        "512^2 on warp-cpu); none: fit the landmarks themselves (default with --param bbox)",
+        "surface is rendered over the face's x-y box: an image-aligned depth map 4x more "
+        "accurate on held-out landmarks than the paper's fit, but slow on CPUs (13 faces/s at "
+        "512^2 on warp-cpu, 2 cores); none: fit the landmarks themselves (default with "
+        "--param bbox)",
     )
     method.add_argument(
         "--fit",
@@ -243,10 +245,11 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     method.add_argument(
         "--penalty",
         choices=("differences", "bending"),
-        default=defaults.penalty,
-        help="what --smoothness weighs: differences (second differences of each control net, "
-        "default) or bending (with --fit coupled: each patch's thin-plate bending energy in "
-        "closed form; auto then searches 1e-9..1e-5)",
+        default=None,
+        help="what --smoothness weighs: differences (second differences of each control net) "
+        "or bending (with --fit coupled: each patch's thin-plate bending energy in closed form; "
+        "auto then searches 1e-9..1e-5). Default: bending where --patches defaults to 8x8, "
+        "else differences",
     )
     out = parser.add_argument_group("outputs")
     out.add_argument(

@@ -89,8 +89,13 @@ class PatchLayout:
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Every choice of the method (defaults: 4x4 patches, overlap 0.25, bicubic, smooth blend;
-    ``base``, ``fit`` and ``smoothness`` default by ``param``, resolved when built).
+    """Every choice of the method (defaults: overlap 0.25, bicubic, smooth blend; ``patches``,
+    ``base``, ``fit``, ``smoothness`` and ``penalty`` default by ``param``, resolved when built).
+
+    - ``patches``: (rows, cols) of the patch layout. Default: 8x8 for the coupled fit of a
+      canonical base (``param="canonical"``'s default, and the rendered bbox maps'; with the
+      bending penalty the most accurate there, bench/results/cpu-accuracy-v4*, -v6*), 4x4
+      otherwise.
 
     - ``degree``: (p, q), the Bezier degree in u and in v, 1..8 each.
     - ``blend``: ``smooth`` (weight (16 s(1-s) t(1-t))^2, zero with its first derivative at the
@@ -119,13 +124,14 @@ class FitConfig:
       map, applied on the device), ``patch`` otherwise (a per-face coupled system is solved on
       the host).
     - ``penalty``: what ``smoothness`` weighs: ``differences`` (second differences of each
-      control net, the default) or ``bending`` (``fit="coupled"`` only: each patch's thin-plate
-      bending energy, the integral of S_uu^2 + 2 S_uv^2 + S_vv^2 over its window inside
-      [0, 1]^2, in closed form; the same penalty at any patch size, so finer layouts pay;
-      ``auto`` then searches ``systems.BENDING_LAMBDAS``).
+      control net) or ``bending`` (``fit="coupled"`` only: each patch's thin-plate bending
+      energy, the integral of S_uu^2 + 2 S_uv^2 + S_vv^2 over its window inside [0, 1]^2, in
+      closed form; the same penalty at any patch size, so finer layouts pay; ``auto`` then
+      searches ``systems.BENDING_LAMBDAS``). Default: ``bending`` where ``patches`` defaults
+      to 8x8, ``differences`` otherwise.
     """
 
-    patches: tuple[int, int] = (4, 4)
+    patches: tuple[int, int] | None = None
     overlap: float = 0.25
     degree: tuple[int, int] = (3, 3)
     blend: Blend = "smooth"
@@ -136,23 +142,29 @@ class FitConfig:
     normalise: Normalise = "none"
     base: Base | Literal["auto"] = "auto"
     fit: Fit | None = None
-    penalty: Penalty = "differences"
+    penalty: Penalty | None = None
 
     def __post_init__(self) -> None:
+        canonical = self.param == "canonical"  # its defaults: the measured best (bench/)
+        if self.base == "auto":
+            object.__setattr__(self, "base", "canonical" if canonical else "none")
+        based = canonical or self.base == "canonical"  # a canonical-base fit's defaults
+        if self.fit is None:
+            object.__setattr__(self, "fit", "coupled" if based else "patch")
+        if self.smoothness is None:
+            object.__setattr__(self, "smoothness", "auto" if based else 1e-4)
+        # the coupled bending fit of the displacement pays from 8 x 8 (cpu-accuracy-v4, -v6)
+        finer = self.base == "canonical" and self.fit == "coupled"
+        if self.patches is None:
+            object.__setattr__(self, "patches", (8, 8) if finer else (4, 4))
+        if self.penalty is None:
+            object.__setattr__(self, "penalty", "bending" if finer else "differences")
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))
         object.__setattr__(self, "degree", _pair(self.degree, "degree"))
         object.__setattr__(self, "overlap", float(self.overlap))
         PatchLayout(*self.patches, self.overlap)  # validates patches and overlap
         if not all(1 <= d <= MAX_DEGREE for d in self.degree):
             raise ConfigError(f"degree must be 1..{MAX_DEGREE} per direction, got {self.degree}")
-        canonical = self.param == "canonical"  # its defaults: the measured best (bench/)
-        if self.base == "auto":
-            object.__setattr__(self, "base", "canonical" if canonical else "none")
-        canonical = canonical or self.base == "canonical"  # a canonical-base fit's defaults
-        if self.fit is None:
-            object.__setattr__(self, "fit", "coupled" if canonical else "patch")
-        if self.smoothness is None:
-            object.__setattr__(self, "smoothness", "auto" if canonical else 1e-4)
         choices = (
             ("blend", BLENDS),
             ("param", PARAMS),

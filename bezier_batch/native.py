@@ -9,9 +9,9 @@ from contextlib import contextmanager
 
 
 @contextmanager
-def dropping_native_stderr(drop: str):
+def dropping_native_stderr(*drop: str):
     """Capture file descriptor 2 within the block (native libraries write there), then write
-    back what it got, less the lines that contain ``drop``."""
+    back what it got, less the lines that contain any of ``drop``."""
     sys.stderr.flush()
     try:
         saved = os.dup(2)
@@ -28,4 +28,5 @@ def dropping_native_stderr(drop: str):
             os.close(saved)
             capture.seek(0)
             lines = capture.read().splitlines(keepends=True)
-            os.write(2, b"".join(line for line in lines if drop.encode() not in line))
+            marks = [text.encode() for text in drop]
+            os.write(2, b"".join(line for line in lines if not any(m in line for m in marks)))

@@ -383,27 +383,32 @@ def _gcv(n, rss, trace):
 
 def _choose_shared(uv, points, config, weights) -> np.ndarray:
     """``choose_smoothness`` of (F, L, 3) points at shared (L, 2) uv with (L,) weights, all
-    faces at once in chunks: ``coupled``, RSS = y^T W y - b^T Q b from one projection
-    b = phi^T W y (``Shared.quadratic``: one (K C)^2 GEMM per value); ``patch``, the residuals
-    phi S y - y (two GEMMs per value)."""
+    faces at once in chunks, by the cheaper of two exact forms of each value's RSS: for the
+    coupled fit with K C < L, y^T W y - b^T Q b from one projection b = phi^T W y
+    (``Shared.quadratic``: one (K C)^2 GEMM per value); otherwise the residuals (H - I) y
+    through the (L, L) hat matrix H = phi S (one L^2 GEMM per value: 4.8x fewer operations
+    than the projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks)."""
     phi = designs(uv, config)[0]  # (L, K C)
     shared = [shared_system(uv, weights, config, value) for value in lambdas(config)]
     faces, count = points.shape[:2]
+    projection = config.fit == "coupled" and phi.shape[1] < count
+    if not projection:
+        residuals = [phi @ one.operator - np.eye(count) for one in shared]  # (L, L) each
     out = np.empty(faces)
     step = 512
     for lo in range(0, faces, step):
         part = points[lo : lo + step]
         stacked = np.moveaxis(part, 0, 1).reshape(count, -1)  # (L, f 3)
-        if config.fit == "coupled":
+        if projection:
             total = weights @ (stacked * stacked).reshape(count, -1, 3).sum(axis=-1)  # (f,)
             projected = (phi * weights[:, None]).T @ stacked  # (K C, f 3)
         scores = []
-        for one in shared:
-            if config.fit == "coupled":
+        for k, one in enumerate(shared):
+            if projection:
                 explained = (one.quadratic @ projected) * projected
                 rss = total - explained.reshape(-1, part.shape[0], 3).sum(axis=(0, 2))
             else:
-                residual = phi @ (one.operator @ stacked) - stacked
+                residual = residuals[k] @ stacked
                 rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
             scores.append(_gcv(one.n, rss, one.trace))
         out[lo : lo + step] = np.asarray(lambdas(config))[np.argmin(np.stack(scores), axis=0)]

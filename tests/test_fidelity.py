@@ -236,12 +236,14 @@ def test_gcv_smooths_noisier_faces_more():
     clean = bb.synthetic_faces(6, seed=5, noise=1e-4)
     noisy = clean + np.random.default_rng(1).normal(0.0, 4e-3, clean.shape)
     for config in (
-        bb.FitConfig(param="canonical", smoothness="auto"),
-        bb.FitConfig(param="canonical", smoothness="auto", fit="coupled"),
+        bb.FitConfig(param="canonical", fit="patch"),
+        bb.FitConfig(param="canonical", fit="coupled", patches=4, penalty="differences"),
+        bb.FitConfig(param="canonical"),  # the default: coupled, bending, 8 x 8
     ):
+        assert config.smoothness == "auto"
         low = bb.fit(clean, config).smoothness
         high = bb.fit(noisy, config).smoothness
-        assert set(low) | set(high) <= set(systems.LAMBDAS)
+        assert set(low) | set(high) <= set(systems.lambdas(config))
         assert np.all(high >= low) and np.mean(np.log(high)) > np.mean(np.log(low)) + 1.0
 
 
@@ -256,14 +258,18 @@ def test_chosen_smoothness_is_recorded_and_reproduces_the_fit(real_face):
 
 def test_uncertainty_grows_in_a_hole(real_face):
     """The 82 landmarks within 0.1 (uv) of the face's centre left out: the surface's standard
-    deviation there doubles, and exceeds the rest of the face's."""
+    deviation there doubles (4 x 4; 1.98x for the default's finer 8 x 8 bending fit), and
+    exceeds the rest of the face's."""
     uv = params.canonical_face().uv
     hole = np.linalg.norm(uv - np.array([0.5, 0.5]), axis=1) < 0.1
-    for fit in ("patch", "coupled"):
-        config = bb.FitConfig(param="canonical", fit=fit)
+    for config, growth in (
+        (bb.FitConfig(param="canonical", fit="patch"), 2.0),
+        (bb.FitConfig(param="canonical", patches=4, penalty="differences"), 2.0),
+        (bb.FitConfig(param="canonical"), 1.9),
+    ):
         full = bb.fit(real_face, config).uncertainty_points(uv)[0]
         holed = bb.fit(real_face, config, weights=(~hole).astype(float)).uncertainty_points(uv)[0]
-        assert np.median(holed[hole]) > 2 * np.median(full[hole])
+        assert np.median(holed[hole]) > growth * np.median(full[hole])
         assert np.median(holed[hole]) > 1.4 * np.median(holed[~hole])
         assert np.all(holed > 0)
 

@@ -592,11 +592,12 @@ def test_ray_client_joins_again_when_its_server_failed_to_start(monkeypatch):
         def shutdown(self):
             pass
 
-    flaky = FakeRay(failures=2)
     monkeypatch.setattr(ray_engine, "_is_client", lambda ray: True)
-    with ray_engine._connected(flaky, "ray://127.0.0.1:1", quiet=False):
-        pass
-    assert flaky.calls == 3
+    zombie = "psutil.ZombieProcess: PID still exists but it's a zombie (pid=9593)"
+    for flaky in (FakeRay(failures=2), FakeRay(failures=2, message=zombie)):
+        with ray_engine._connected(flaky, "ray://127.0.0.1:1", quiet=False):
+            pass
+        assert flaky.calls == 3
     for fake in (FakeRay(failures=3), FakeRay(failures=1, message="no such host")):
         with pytest.raises(bb.ConfigError, match="cannot join the Ray cluster"):
             with ray_engine._connected(fake, "ray://127.0.0.1:1", quiet=False):

@@ -130,6 +130,27 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
 
 
+@pytest.mark.parametrize(
+    "config",
+    [
+        bb.FitConfig(param="canonical", smoothness=1e-4),  # coupled, 8 x 8: a dense operator
+        bb.FitConfig(param="canonical", fit="patch", patches=(3, 5), degree=(2, 4)),
+    ],
+    ids=["coupled-8x8", "patch-3x5"],
+)
+def test_shared_fit_kernel_matches_the_cpu_gemm(cpu, monkeypatch, config, real_face):
+    """warp-cpu fits a shared uv by one BLAS GEMM; ``fit_shared`` (the GPUs' kernel) agrees
+    with it on the CPU, and both with the float64 reference."""
+    faces = np.concatenate([synthetic_faces(4, seed=9), real_face[None]])
+    want = bb.fit(faces, config, backend="numpy").nets.nets
+    gemm = bb.fit(faces, config, backend=cpu).nets.nets
+    monkeypatch.setattr(cpu, "shared_fit", "kernel")
+    kernel = bb.fit(faces, config, backend=cpu).nets.nets
+    scale = np.abs(want).max()
+    assert np.abs(gemm - want).max() <= 1e-5 * scale
+    assert np.abs(kernel - want).max() <= 1e-5 * scale
+
+
 @pytest.fixture(scope="module", params=["warp-cpu", "warp-cuda"])
 def dense(request):
     """Both Warp devices for the dense-grid kernels (warp-cuda where a GPU is here)."""

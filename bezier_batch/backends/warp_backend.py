@@ -156,13 +156,15 @@ class GridTables:
 @dataclass(frozen=True)
 class SharedOperator:
     """Regularised pseudo-inverse of a shared parameterisation, per patch: operator (K, M) of
-    C float64 on the landmarks ``members`` (K, M) inside each window; counts and cond (K,)."""
+    C float64 on the landmarks ``members`` (K, M) inside each window; counts and cond (K,);
+    ``dense`` (K C, L) float64, the same map on the host (the CPU's fit by BLAS)."""
 
     operator: object
     members: object
     member_count: object
     counts: np.ndarray
     cond: np.ndarray
+    dense: np.ndarray
 
 
 def _page_lock(wp, device, array: np.ndarray) -> None:
@@ -280,6 +282,11 @@ class WarpBackend:
     #: solve_patches in float32 with a float64 fallback; the GPU candidate, not yet measured on
     #: one) or "thread" (v3: fit_patches, one thread per (patch, face))
     fitting = "auto"
+    #: the shared-parameterisation fit: "auto" (on the CPU one BLAS GEMM of the float64
+    #: operator for all faces: the 8 x 8 coupled operator is dense, 1.4 M multiply-adds a face,
+    #: which Warp's scalar CPU code runs ~10x slower; on GPUs ``fit_shared``) or "kernel"
+    #: (``fit_shared`` everywhere)
+    shared_fit = "auto"
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -731,6 +738,7 @@ class WarpBackend:
                 wp.array(inside.sum(axis=1).astype(np.int32), dtype=wp.int32, device=self.device),
                 counts,
                 cond,
+                operator.reshape(-1, operator.shape[-1]),
             )
         return self._operators[key]
 
@@ -739,6 +747,10 @@ class WarpBackend:
         wp = self.wp
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
+        if self.device.is_cpu and self.shared_fit == "auto":  # one BLAS GEMM for all faces
+            host = systems.apply(shared.dense, points.numpy()).astype(np.float32)
+            nets = wp.array(host.reshape(faces, k, c, 3), dtype=wp.vec3, device=self.device)
+            return DeviceNets(nets, None, None)
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
         kernel = self.kernels_fit.fit_kernels(*config.degree).fit_shared
         inputs = [shared.operator, shared.members, shared.member_count]

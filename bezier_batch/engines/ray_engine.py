@@ -88,6 +88,8 @@ INSTALL = 'pip install "bezier-batch[ray]"'
 BLOCK_RETRIES = 3
 CLIENT_ATTEMPTS = 3  # tries to join through Ray Client (ray://) when its server fails to start
 CLIENT_RETRY_S = 5.0
+#: what a Ray Client join's ConnectionError says when the head's server failed to start ours
+CLIENT_TRANSIENT = ("client server failed", "ZombieProcess")
 
 
 class RayUnavailable(ConfigError):
@@ -982,11 +984,12 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[bool]:
         saved_level = os.environ.get("RAY_BACKEND_LOG_LEVEL")
         if quiet:  # Ray's C++ side (this process's core worker, raylet, workers) says less
             os.environ["RAY_BACKEND_LOG_LEVEL"] = "fatal"
-        # Ray's C++ logger announces the level it read from the environment, on descriptor 2
-        announce = "Set ray log level from environment variable"
+        # Ray's C++ logger announces the level it read from the environment, and a fresh
+        # machine's first start the token it made, on descriptor 2
+        announce = ("Set ray log level from environment variable", "authentication token")
         client = address is not None and address.startswith("ray://")
         try:
-            with dropping_native_stderr(announce) if quiet else contextlib.nullcontext():
+            with dropping_native_stderr(*announce) if quiet else contextlib.nullcontext():
                 for attempt in range(CLIENT_ATTEMPTS if client else 1):
                     try:
                         ray.init(
@@ -998,8 +1001,10 @@ def _connected(ray, address: str | None, quiet: bool) -> Iterator[bool]:
                         break
                     except ConnectionError as exc:
                         # a head's client server can fail to start this client's server while
-                        # the head is still coming up or busy: seen on a loaded 2-core host
-                        if attempt + 1 == CLIENT_ATTEMPTS or "client server failed" not in str(exc):
+                        # the head is still coming up or busy (or see it die at its start, a
+                        # zombie): seen on a loaded 2-core host
+                        transient = any(text in str(exc) for text in CLIENT_TRANSIENT)
+                        if attempt + 1 == CLIENT_ATTEMPTS or not transient:
                             raise
                         ray.shutdown()
                         time.sleep(CLIENT_RETRY_S)
