@@ -7,8 +7,9 @@ share of the write floor (the bytes of S over the time of a bare 16-byte store k
 same run). Variants:
 
 - ``v8 tiles bN``: ``evaluate_tiles_1_1`` (today's dense kernel), block_dim N;
-- ``tile MxN bB``: Warp tiles: ``tile_load`` R (M x kc) and U (kc x N), ``tile_matmul`` in
-  FP32, ``tile_store``, block_dim B;
+- ``tile MxN bB``: the backend's ``multiply_rows`` (v10, ``evaluation="split"``) at tile
+  M x N: ``tile_load`` R (M x kc) and U (kc x N), ``tile_matmul`` in FP32, ``tile_store``,
+  block_dim B (the backend's: 64 x 64 b128);
 - ``fused MxN bB``: the backend's ``evaluate_product`` at tile M x N (the rows pass inside
   the same kernel: R's tile = V's tile (M x kc) times the face's dense net Z_f (kc x kc), then
   times U's tile; nothing but the maps written), block_dim B (the backend's: 32 x 64 b128);
@@ -66,19 +67,6 @@ scale = np.abs(exact).max()
 @wp.kernel
 def fill(out: wp.array(dtype=wp.vec4)):
     out[wp.tid()] = wp.vec4(1.0)
-
-
-def tile_kernel(tm: int, tn: int, kc: int):
-    @wp.kernel(module="unique")
-    def product(R: wp.array2d(dtype=float), U: wp.array2d(dtype=float), S: wp.array2d(dtype=float)):
-        i, j = wp.tid()
-        a = wp.tile_load(R, shape=(tm, kc), offset=(i * tm, 0))
-        b = wp.tile_load(U, shape=(kc, tn), offset=(0, j * tn))
-        c = wp.tile_zeros(shape=(tm, tn), dtype=float)
-        wp.tile_matmul(a, b, c)
-        wp.tile_store(S, c, offset=(i * tm, j * tn))
-
-    return product
 
 
 def timed(launch, n=args.repeats) -> float:
@@ -197,7 +185,8 @@ def record_tiled(name: str, kernel, dim, inputs, block: int, out=S) -> None:
 for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (128, 64, 256)):
     if (F * H) % tm == 0 and W % tn == 0:
         dim = ((F * H) // tm, W // tn)
-        record_tiled(f"tile {tm}x{tn} b{block}", tile_kernel(tm, tn, KC), dim, [R, U], block)
+        kernel = warp_eval.rows_product_kernel(KC, tm, tn)  # the backend's v10, any tile
+        record_tiled(f"tile {tm}x{tn} b{block}", kernel, dim, [R, U], block)
 
 for tm, tn, block in ((32, 64, 128), (64, 64, 128), (16, 128, 128), (32, 128, 256)):
     if H % tm == 0 and W % tn == 0:
