@@ -7,9 +7,11 @@
 #   tests     the Warp CUDA tests (backends, kernels, device maps, store decoding)
 #   variants  the depth product by v8 tiles, Warp tile_matmul and cuBLAS beside the write floor
 #   opencl    the backend benchmark on NVIDIA's OpenCL platform, Warp CUDA in the same run
-#   coupled   the coupled fit (canonical: one operator on the device; the patch fit is in kernels),
-#             also at 8 x 8 and 10 x 10 with the bending penalty, depth 512^2 beside it
-#   kernels   the backend benchmark: v3 and the dense v8 evaluation side by side, with each
+#   coupled   the coupled fit (canonical: one operator on the device; the patch fit is in kernels)
+#             at 4 x 4, and at 8 x 8 (the canonical default) and 10 x 10 with the bending
+#             penalty, depth 512^2 beside it
+#   kernels   the backend benchmark: every Warp evaluation kernel (v10, v9, v4, v3) beside the
+#             default, side by side, with each
 #             figure's share of the write floor (bench/NOTES-warp.md)
 #   data      bb.stream vs device-resident evaluate (and the zero-copy DLPack check), the Zarr
 #             store vs per-face EXR zip and nets only beside dd
@@ -61,7 +63,7 @@ if want coupled; then
   timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit coupled --params canonical \
     --sizes "" --no-check --json "$out/gpu-fit-coupled.json" 2>&1 | grep -v '^Module' \
     | tee "$out/gpu-fit-coupled.log"
-  for n in 8 10; do  # issue 17's more accurate layouts: the coupled bending fit and depth at 512^2
+  for n in 8 10; do  # the canonical default (8) and 10 x 10: the coupled bending fit, depth 512^2
     timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit coupled --params canonical \
       --patches $n --penalty bending --sizes 512 --no-check --json "$out/gpu-fit-coupled-bending-$n.json" \
       2>&1 | grep -v '^Module' | tee "$out/gpu-fit-coupled-bending-$n.log"
