@@ -338,15 +338,23 @@ def test_shared_coupled_fit_runs_on_the_device_and_matches(backend, real_face, r
     np.testing.assert_allclose(got.nets.cond, want.nets.cond, rtol=1e-9)
 
 
-@pytest.mark.parametrize("fit", ["coupled", "patch"])
+@pytest.mark.parametrize(
+    "fit, layout",
+    [
+        ("coupled", {"patches": (3, 4), "penalty": "differences"}),  # RSS by the projection
+        ("coupled", {}),  # the default, 8 x 8 bending: K C > L, RSS by the hat matrix
+        ("patch", {"patches": (3, 4)}),
+    ],
+    ids=["coupled", "coupled-8x8", "patch"],
+)
 @pytest.mark.parametrize("held_out", [False, True], ids=["all", "held-out"])
-def test_shared_gcv_is_the_per_face_gcv(fit, held_out, rng):
+def test_shared_gcv_is_the_per_face_gcv(fit, layout, held_out, rng):
     """Shared uv and weights (one cached operator per smoothness for all faces) choose the
     smoothness of one system per face, and fit the same nets (float64)."""
     faces = np.concatenate(
         [bb.synthetic_faces(4, seed=int(rng.integers(1 << 30)), noise=n) for n in (1e-4, 5e-3)]
     )
-    config = bb.FitConfig(param="canonical", fit=fit, patches=(3, 4))
+    config = bb.FitConfig(param="canonical", fit=fit, **layout)
     weights = (rng.random(468) > 0.2).astype(float) if held_out else np.ones(468)
     points = params.prepare(faces, "none")[0]
     uv = params.parameterise(points, config)
