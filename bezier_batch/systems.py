@@ -286,9 +286,11 @@ def shared_operator(
 class Shared:
     """One smoothness's fit of a shared (L, 2) uv with (L,) weights: ``operator`` (K C, L)
     A^-1 psi^T W (coefficients = operator @ points), ``trace`` tr H, ``n`` sum w, ``counts``
-    (K,) landmarks inside each window, ``cond`` (K,) A's condition number (the face's);
-    ``coupled`` only: ``quadratic`` (K C, K C) Q = A^-1 + n A^-1 R A^-1, so that with
-    b = phi^T W y, RSS = y^T W y - b^T Q b (as A P = b and G = A - n R: no residuals needed)."""
+    (K,) landmarks inside each window, ``cond`` (K,) A's condition number (the face's); for
+    GCV's RSS, whichever form is cheaper: ``quadratic`` (K C, K C) Q = A^-1 + n A^-1 R A^-1
+    (``coupled`` with K C < L), so that with b = phi^T W y, RSS = y^T W y - b^T Q b (as A P = b
+    and G = A - n R: no residuals needed), else ``residual`` (L, L) H - I = phi operator - I,
+    the residuals' map."""
 
     operator: np.ndarray
     trace: float
@@ -296,6 +298,7 @@ class Shared:
     counts: np.ndarray
     cond: np.ndarray
     quadratic: np.ndarray | None
+    residual: np.ndarray | None
 
 
 _SHARED: dict[tuple, Shared] = {}
@@ -314,19 +317,21 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
     system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
     n, r = system.n[0], penalty(config, smoothness)
     a = system.gram[0] + n * r
-    psi = designs(uv, config)[1]
+    phi, psi, _ = designs(uv, config)
     operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
     trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
     eig = np.linalg.eigvalsh(a)
     cond = np.full(config.layout.count, eig[-1] / eig[0])
-    quadratic = None
-    if config.fit == "coupled":
+    quadratic = residual = None
+    if config.fit == "coupled" and phi.shape[1] < phi.shape[0]:
         inverse = np.linalg.inv(a)
         quadratic = inverse + n * (inverse @ r @ inverse)
-        quadratic.flags.writeable = False
-    for array in (operator, system.counts[0], cond):
-        array.flags.writeable = False
-    found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic)
+    else:
+        residual = phi @ operator - np.eye(phi.shape[0])
+    for array in (operator, system.counts[0], cond, quadratic, residual):
+        if array is not None:
+            array.flags.writeable = False
+    found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic, residual)
     with _LOCK:  # dispatcher threads share the cache
         while len(_SHARED) >= SHARED_CACHE:
             _SHARED.pop(next(iter(_SHARED)))
@@ -383,17 +388,14 @@ def _gcv(n, rss, trace):
 
 def _choose_shared(uv, points, config, weights) -> np.ndarray:
     """``choose_smoothness`` of (F, L, 3) points at shared (L, 2) uv with (L,) weights, all
-    faces at once in chunks, by the cheaper of two exact forms of each value's RSS: for the
-    coupled fit with K C < L, y^T W y - b^T Q b from one projection b = phi^T W y
-    (``Shared.quadratic``: one (K C)^2 GEMM per value); otherwise the residuals (H - I) y
-    through the (L, L) hat matrix H = phi S (one L^2 GEMM per value: 4.8x fewer operations
-    than the projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks)."""
+    faces at once in chunks, by the cheaper of two exact forms of each value's RSS
+    (``Shared``): y^T W y - b^T Q b from one projection b = phi^T W y (one (K C)^2 GEMM per
+    value), or the residuals (H - I) y (one L^2 GEMM per value: 4.8x fewer operations than the
+    projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks)."""
     phi = designs(uv, config)[0]  # (L, K C)
     shared = [shared_system(uv, weights, config, value) for value in lambdas(config)]
     faces, count = points.shape[:2]
-    projection = config.fit == "coupled" and phi.shape[1] < count
-    if not projection:
-        residuals = [phi @ one.operator - np.eye(count) for one in shared]  # (L, L) each
+    projection = shared[0].quadratic is not None
     out = np.empty(faces)
     step = 512
     for lo in range(0, faces, step):
@@ -403,12 +405,12 @@ def _choose_shared(uv, points, config, weights) -> np.ndarray:
             total = weights @ (stacked * stacked).reshape(count, -1, 3).sum(axis=-1)  # (f,)
             projected = (phi * weights[:, None]).T @ stacked  # (K C, f 3)
         scores = []
-        for k, one in enumerate(shared):
+        for one in shared:
             if projection:
                 explained = (one.quadratic @ projected) * projected
                 rss = total - explained.reshape(-1, part.shape[0], 3).sum(axis=(0, 2))
             else:
-                residual = residuals[k] @ stacked
+                residual = one.residual @ stacked
                 rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
             scores.append(_gcv(one.n, rss, one.trace))
         out[lo : lo + step] = np.asarray(lambdas(config))[np.argmin(np.stack(scores), axis=0)]
