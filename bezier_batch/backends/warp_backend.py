@@ -881,18 +881,10 @@ class WarpBackend:
                         outputs=[z],
                         device=self.device,
                     )
-                    depth_maps = wp.array(
-                        ptr=out[f0].ptr, dtype=float, shape=(n, height, width), device=self.device
+                    inputs = [tables.v_dense, z, tables.u_dense]
+                    self._launch_product(
+                        grid_kernel, (n, *tiles), inputs, out[f0], (n, height, width)
                     )
-                    with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
-                        wp.launch_tiled(
-                            grid_kernel,
-                            dim=(n, *tiles),
-                            inputs=[tables.v_dense, z, tables.u_dense],
-                            outputs=[depth_maps],
-                            block_dim=self.kernels_eval.PRODUCT_BLOCK,
-                            device=self.device,
-                        )
                     continue
                 size = n * height * cols
                 if scratch["size"] < size:
@@ -928,28 +920,16 @@ class WarpBackend:
                         device=self.device,
                     )
                 if path == "split":  # S (n H, W) = R (n H, kc) U (kc, W), tiled
-                    stacked = (n * height, width)
-                    with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
-                        wp.launch_tiled(
-                            grid_kernel,
-                            dim=(-(-stacked[0] // tm), -(-width // tn)),
-                            inputs=[
-                                wp.array(
-                                    ptr=rows_depth.ptr,
-                                    dtype=float,
-                                    shape=(n * height, cols * pp),
-                                    device=self.device,
-                                ),
-                                tables.u_dense,
-                            ],
-                            outputs=[
-                                wp.array(
-                                    ptr=out[f0].ptr, dtype=float, shape=stacked, device=self.device
-                                )
-                            ],
-                            block_dim=self.kernels_eval.PRODUCT_BLOCK,
-                            device=self.device,
-                        )
+                    r = wp.array(
+                        ptr=rows_depth.ptr,
+                        dtype=float,
+                        shape=(n * height, cols * pp),
+                        device=self.device,
+                    )
+                    dim = (-(-(n * height) // tm), -(-width // tn))
+                    self._launch_product(
+                        grid_kernel, dim, [r, tables.u_dense], out[f0], (n * height, width)
+                    )
                     continue
                 if path == "tiles":
                     self._launch_tiles(
@@ -989,6 +969,20 @@ class WarpBackend:
 
         self._split(grid_kernel, faces, run)
         return out
+
+    def _launch_product(self, kernel, dim, inputs, start, shape) -> None:
+        """Launch a tiled depth product (``evaluate_product``, ``multiply_rows``) over dim into
+        the float32 maps of ``shape`` that begin at ``start`` (the chunk's first face)."""
+        maps = self.wp.array(ptr=start.ptr, dtype=float, shape=shape, device=self.device)
+        with _CPU_TILES if self.device.is_cpu else contextlib.nullcontext():
+            self.wp.launch_tiled(
+                kernel,
+                dim=dim,
+                inputs=inputs,
+                outputs=[maps],
+                block_dim=self.kernels_eval.PRODUCT_BLOCK,
+                device=self.device,
+            )
 
     def _launch_tiles(self, kernel, dim, scratch, count, tables, outlines, sizes, slots, flat):
         """Launch ``evaluate_tiles_*`` over dim (faces, row tiles, column groups) on the row
