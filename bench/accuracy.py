@@ -8,13 +8,15 @@ landmark is predicted by a fit that did not see it (its weight 0, as ``holdout_r
 landmarks' bounding box); the table gives medians over all (face, landmark) pairs. Peers
 (``scipy.interpolate.RBFInterpolator``, thin-plate and cubic at a few smoothings) fit the same
 uv -> xyz on the same folds; "RBF on displacement" fits the displacement from the aligned
-canonical face (alignment from the training landmarks, as ours). Face sets: the one real
-bundled face (the astronaut photograph; the other bundled face is the canonical face itself,
-which the canonical base fits exactly) and synthetic faces (``bb.synthetic_faces``: the
-canonical face deformed by smooth random fields, posed and noised, so they flatter the base).
+canonical face (alignment from the training landmarks, as ours). Face sets: six real faces
+(``bench/data/real_faces.npz``: public-domain photographs, the bundled astronaut first; made by
+``scripts/extract_real_faces.py``, read isotropic as every landmark file with image sizes) and
+synthetic faces (``bb.synthetic_faces``: the canonical face deformed by smooth random fields,
+posed and noised, so they flatter the base).
 
 Also: continuity (the largest neighbour-to-neighbour jump of the position map inside the mask
-at 1024^2 divided by that at 256^2: about 0.25 for a continuous surface, about 1 for a seam)
+at 1024^2 divided by that at 256^2, of the first real face: about 0.25 for a continuous
+surface, about 1 for a seam)
 and, for modes with uncertainty, its calibration on the held-out landmarks (share of z errors
 within 2 sigma; Spearman correlation of sigma with |z error|).
 """
@@ -34,6 +36,7 @@ from scipy.stats import spearmanr
 
 import bezier_batch as bb
 from bezier_batch import params, render, surface
+from bezier_batch.io import landmarks as landmark_io
 
 MODES = {
     "canonical": {
@@ -79,6 +82,7 @@ MODES = {
         "canonical base, rendered, bending, 10x10": bb.FitConfig(base="canonical", patches=10),
     },
 }
+REAL = landmark_io.read(Path(__file__).parent / "data" / "real_faces.npz")
 RENDER_GRID = 512  # the map that rendered modes' held-out depth is read from
 PEERS = [("thin_plate_spline", s) for s in (0.0, 1e-5, 1e-4, 1e-3)] + [
     ("cubic", s) for s in (1e-5, 1e-4, 1e-3, 1e-2)
@@ -237,7 +241,7 @@ def main() -> None:
     args = parser.parse_args()
     sets = {}
     if "real" in args.sets.split(","):
-        sets["astronaut (real)"] = bb.sample_faces()["astronaut"][None]
+        sets[f"{len(REAL.ids)} real"] = REAL.frame()
     if "synthetic" in args.sets.split(",") and args.synthetic > 0:
         sets["synthetic"] = bb.synthetic_faces(args.synthetic, seed=17)
     rows = []
@@ -259,7 +263,7 @@ def main() -> None:
             for mode, config in MODES[param].items():
                 prediction, calibration = ours(faces, config, fold)
                 extra = {"config": config.to_dict()}
-                if set_name.startswith("astronaut"):
+                if set_name.endswith("real"):
                     extra["jump_ratio"] = jump_ratio(faces[0], config)
                     if param == "canonical":
                         extra["jump_ratio_off_lips"] = jump_ratio(faces[0], config, True)

@@ -439,7 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
         ".npy/.npz arrays of shape (L, 3) or (F, L, 3) (an .npz may hold 'ids'), CSV (a row "
         "per face: id, x0, y0, z0, x1, ...; or id, index, x, y, z), JSON (a list of faces, "
         "each a list of {x, y, z}), Parquet (needs pyarrow), or directories of them. "
-        "`bezier-batch landmarks` makes them from photographs.",
+        "`bezier-batch landmarks` makes them from photographs. A file that gives image sizes "
+        "(npz/json 'image_sizes', csv/parquet image_width, image_height) is fitted in one "
+        "isotropic frame (x W / M, y H / M, z W / M, M the larger side), so faces of non-square "
+        "photographs keep their shape.",
         epilog=FIT_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

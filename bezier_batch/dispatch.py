@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import surface
+from . import params, surface
 from ._version import __version__
 from .api import FitResult, fit_checked, split_channels
 from .backends import Backend, get_backend, no_wait
@@ -118,8 +118,10 @@ def fingerprints_of(block: np.ndarray) -> list[str]:
 
 @dataclass(frozen=True)
 class Face:
-    """One face to process: ``landmarks`` (L, 3) as given (MediaPipe's normalised image
-    coordinates), or ``problem`` when it could not be read; ``photo`` its photograph, if known."""
+    """One face to process: ``landmarks`` (L, 3) as fitted (MediaPipe's normalised image
+    coordinates, made isotropic where the file gives the ``image_size`` (width, height):
+    ``params.isotropic``), or ``problem`` when it could not be read; ``photo`` its photograph,
+    if known."""
 
     id: str
     landmarks: np.ndarray | None = None
@@ -129,6 +131,7 @@ class Face:
     source: str = ""  # where it was read: "file" or "file, face k" (for messages)
     fingerprint: str | None = None  # of its landmarks (``fingerprint``), given by the reader
     index: int = -1  # its place in the store (input order), given by the reader with a store
+    image_size: tuple[int, int] | None = None  # its image's (width, height), where known
 
 
 @dataclass
@@ -203,9 +206,7 @@ def faces_from_files(
         several, where, blank = len(batch.ids) > 1, str(path), Face("")
         for start in range(0, len(batch.ids), READ_BLOCK):  # a block: one copy, hashed together
             stop = start + READ_BLOCK
-            block = np.ascontiguousarray(batch.landmarks[start:stop], np.float64)
-            if isinstance(block, np.memmap):  # float64 in the file: a plain view, not a copy
-                block = np.array(block)
+            block = batch.frame(slice(start, stop))
             sums = fingerprints(block)
             for k, (face_id, landmarks, photo, digest) in enumerate(
                 zip(batch.ids[start:stop], block, photos[start:stop], sums, strict=True),
@@ -219,6 +220,7 @@ def faces_from_files(
                     photo=photo,
                     source=source,
                     fingerprint=digest,
+                    image_size=batch.image_size(k),
                 )
 
 
@@ -876,6 +878,16 @@ def launch_chunk(
     return chunk
 
 
+def photo_of(face: Face) -> Photo | None:
+    """The preview's photograph of a face, with its landmarks back in MediaPipe's normalised
+    image coordinates (``Photo``), or None without one."""
+    if face.photo is None:
+        return None
+    if face.image_size is None:
+        return Photo(face.photo, face.landmarks)
+    return Photo(face.photo, face.landmarks / params.isotropic_factors(face.image_size))
+
+
 def write_jobs(chunk: _Chunk, maps: dict, options: OutputOptions, per_job: int) -> list[WriteJob]:
     """A fitted chunk's write jobs of ``per_job`` faces; ``maps``: its arrived maps (output
     kind -> (buffer, channels))."""
@@ -886,7 +898,7 @@ def write_jobs(chunk: _Chunk, maps: dict, options: OutputOptions, per_job: int) 
     for start in range(0, len(faces), per_job):
         end = min(start + per_job, len(faces))
         part = faces[start:end]
-        photos = [Photo(f.photo, f.landmarks) if f.photo is not None else None for f in part]
+        photos = [photo_of(f) for f in part]
         jobs.append(
             WriteJob(
                 first=start,

@@ -4,6 +4,9 @@ Input landmarks are MediaPipe's normalised image coordinates: x right and y down
 the image, z a relative depth (smaller is nearer the camera). ``prepare`` negates y and z, which
 gives a right-handed frame with x right, y up and z toward the camera (the nose tip has the
 largest z), then centres each face on its centroid and optionally normalises its scale.
+MediaPipe normalises x by the image's width and y by its height, so a face found in a non-square
+photograph is stretched in those coordinates; ``isotropic`` undoes that where the image size is
+known (landmark files with ``image_sizes``, as ``bezier-batch landmarks`` writes them).
 """
 
 from __future__ import annotations
@@ -155,6 +158,24 @@ def face_problems(faces: list[np.ndarray], ids: list[str], param: str) -> list[s
             except FaceError as exc:
                 problems[index] = exc.problem
     return problems
+
+
+def isotropic_factors(image_sizes: np.ndarray) -> np.ndarray:
+    """(..., 3) factors x W / M, y H / M, z W / M (M = max(W, H)) of (..., 2) image widths and
+    heights: ``landmarks * factors[..., None, :]`` puts MediaPipe's per-axis normalised image
+    coordinates (z on x's scale) in one isotropic frame, every axis in units of the image's
+    larger side; a square image's factors are 1."""
+    size = np.asarray(image_sizes, np.float64)
+    width, height = size[..., 0], size[..., 1]
+    return np.stack([width, height, width], axis=-1) / np.maximum(width, height)[..., None]
+
+
+def isotropic(landmarks: np.ndarray, image_sizes: np.ndarray) -> np.ndarray:
+    """(..., L, 3) landmarks of images of (..., 2) width and height in pixels, each axis in units
+    of its image's larger side (``isotropic_factors``): a face of a 2:3 portrait keeps its
+    shape instead of being 1.5 times too wide. ``bb.fit`` takes landmarks in any isotropic frame
+    (pixels too); the files that carry image sizes are converted on reading."""
+    return np.asarray(landmarks, np.float64) * isotropic_factors(image_sizes)[..., None, :]
 
 
 def bounds(points: np.ndarray, axes: int = 2) -> tuple[np.ndarray, np.ndarray]:

@@ -19,7 +19,9 @@ import pytest
 import bezier_batch as bb
 from bezier_batch import dispatch
 from bezier_batch.io import exr, manifest
+from bezier_batch.io import landmarks as landmark_io
 from bezier_batch.io.outputs import OutputOptions
+from bezier_batch.params import isotropic
 from bezier_batch.synth import write_synthetic
 
 FIT = [sys.executable, "-m", "bezier_batch.cli", "fit"]
@@ -492,3 +494,24 @@ def test_both_pools_write_the_same_files(tmp_path, pool):
         np.testing.assert_array_equal(channels["A"], want["mask"][i])
         assert metadata["face_id"] == str(i)
     assert set(Path("/dev/shm").glob("psm_*")) <= segments  # the shared buffers are unlinked
+
+
+def test_a_file_with_image_sizes_is_fitted_isotropic_and_previewed_on_its_photo(tmp_path):
+    # MediaPipe's x / W, y / H of a 2:3 portrait, made isotropic on reading; the preview's photo
+    # panel gets the landmarks back as normalised, as it draws them
+    raw = bb.synthetic_faces(3, seed=2)
+    sizes = np.array([[400, 600], [600, 400], [500, 500]])
+    source = tmp_path / "faces.npz"
+    landmark_io.write(source, raw, ["tall", "wide", "square"], image_sizes=sizes)
+    faces = list(dispatch.faces_from_files([source]))
+    assert [f.image_size for f in faces] == [(400, 600), (600, 400), (500, 500)]
+    np.testing.assert_array_equal(faces[2].landmarks, raw[2])
+    photo = dispatch.photo_of(dispatch.evolve(faces[0], photo=tmp_path / "tall.png"))
+    np.testing.assert_allclose(photo.landmarks, raw[0], rtol=1e-12)
+    options = OutputOptions(outputs=())
+    summary = dispatch.run(faces, tmp_path / "out", options=options, progress=False)
+    assert summary.ok == 3
+    rmse = {row["id"]: row["rmse"] for row in rows_of(tmp_path / "out")}
+    expected = bb.fit(isotropic(raw, sizes)).rmse
+    np.testing.assert_allclose([rmse[k] for k in ("tall", "wide", "square")], expected, rtol=1e-6)
+    assert abs(rmse["tall"] - bb.fit(raw[:1]).rmse[0]) > 1e-3 * rmse["tall"]

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from bezier_batch import surface
 from bezier_batch.cli import main
 from bezier_batch.io import landmarks as landmark_io
 from bezier_batch.io.landmarks import LandmarkFileError
@@ -285,3 +287,42 @@ def _without_sources(tmp_path, batch):
     path = tmp_path / "by_id.csv"
     landmark_io.write(path, batch, ["anna#0", "anna#1", "bob"])
     return path
+
+
+def test_files_with_image_sizes_are_read_in_one_isotropic_frame(tmp_path, rng):
+    # faces in the pixels of their photographs, as MediaPipe normalises them: x / W, y / H, z / W
+    sizes = np.array([[640, 480], [300, 900], [512, 512]])
+    pixels = rng.uniform(0, 300, (3, 468, 3))
+    normalised = pixels / sizes[:, None, [0, 1, 0]]
+    landmark_io.write(tmp_path / "sized.npz", normalised, image_sizes=sizes)
+    back = landmark_io.read(tmp_path / "sized.npz")
+    expected = pixels / sizes.max(axis=1)[:, None, None]  # one scale for every axis
+    np.testing.assert_allclose(back.frame(), expected, rtol=1e-12)
+    np.testing.assert_array_equal(back.frame(slice(2, 3))[0], normalised[2])  # square: as is
+    np.testing.assert_array_equal(back.frame(slice(1, 2)), back.frame()[1:2])
+    assert back.image_size(0) == (640, 480)
+    landmark_io.write(tmp_path / "plain.npz", normalised)
+    plain = landmark_io.read(tmp_path / "plain.npz")
+    np.testing.assert_array_equal(plain.frame(), normalised)
+    assert plain.image_size(0) is None
+
+
+def _shape_error(moved: np.ndarray, target: np.ndarray) -> float:
+    """RMS distance of (L, 3) landmarks from (L, 3) target after the best similarity, over the
+    target's x-y extent."""
+    alignment = surface.umeyama(moved, target[None])
+    fitted = surface.compose(alignment, moved, np.zeros((1,) + moved.shape))[0]
+    return float(np.sqrt(((fitted - target) ** 2).sum(-1).mean()) / np.ptp(target[:, :2], 0).max())
+
+
+def test_mediapipe_landmarks_of_a_padded_photograph_keep_their_shape_read_isotropic():
+    # MediaPipe on the astronaut and on it padded to 768 x 512 and 512 x 768 (tests/data): read
+    # isotropic, the padded faces have the square one's shape up to MediaPipe's own variation;
+    # taken as normalised they are squashed to 2/3 in x or in y
+    found = landmark_io.read(Path(__file__).parent / "data" / "astronaut_padded.npz")
+    square, raw, isotropic = found.frame()[0], np.asarray(found.landmarks), found.frame()
+    for k in (1, 2):
+        as_is, made = _shape_error(raw[k], square), _shape_error(isotropic[k], square)
+        assert made < 0.04 and made < 0.9 * as_is, (found.ids[k], made, as_is)
+    wide = raw[1] * [768, 512, 512] / 768  # z taken on y's scale: MediaPipe's is x's
+    assert _shape_error(isotropic[1], square) < 0.8 * _shape_error(wide, square)

@@ -26,8 +26,10 @@ import zarr
 import bezier_batch as bb
 from bezier_batch import dispatch
 from bezier_batch.config import GridSpec
+from bezier_batch.io import landmarks as landmark_io
 from bezier_batch.io.outputs import OutputOptions, write_face
 from bezier_batch.io.store import RECORDS, STORE_NAME, read_records
+from bezier_batch.params import isotropic
 from bezier_batch.synth import synthetic_faces
 
 try:
@@ -217,10 +219,13 @@ def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
 def test_the_cli_runs_the_ray_engine(tmp_path, capsys):
     from bezier_batch.cli import main
 
-    np.save(tmp_path / "faces.npy", synthetic_faces(12, seed=1))
-    common = [str(tmp_path / "faces.npy"), "-o", str(tmp_path / "out"), "--grid", "32", "-q"]
+    faces, sizes = synthetic_faces(12, seed=1), np.array([[400, 600]] * 6 + [[600, 400]] * 6)
+    landmark_io.write(tmp_path / "faces.npz", faces, image_sizes=sizes)  # read isotropic
+    common = [str(tmp_path / "faces.npz"), "-o", str(tmp_path / "out"), "--grid", "32", "-q"]
     assert main(["fit", *common, "--engine", "ray", "--chunk", "4"]) == 0
-    assert "12 face(s)" in capsys.readouterr().out and len(rows_of(tmp_path / "out")) == 12
+    assert "12 face(s)" in capsys.readouterr().out
+    rmse = [by_id(tmp_path / "out")[f"faces#{k}"]["rmse"] for k in range(12)]
+    np.testing.assert_allclose(rmse, bb.fit(isotropic(faces, sizes)).rmse, rtol=1e-6)
     assert main(["fit", *common, "--actors", "2"]) == 2
     assert "--actors need --engine ray" in capsys.readouterr().err
 

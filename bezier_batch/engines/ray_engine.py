@@ -757,9 +757,9 @@ class BlockFitter:
         items = []
         for k in range(len(offsets) - 1):
             row = {name: columns[name][k] for name in names}
-            problem, points = row["problem"], None
+            problem, points, size = row["problem"], None, None
             if problem is None and row["path"] is not None:
-                points, problem = self._read(row["path"], row["position"], row["id"])
+                points, problem, size = self._read(row["path"], row["position"], row["id"])
             elif problem is None:
                 points = values[offsets[k] : offsets[k + 1]].reshape(-1, 3)
             face = Face(
@@ -771,13 +771,17 @@ class BlockFitter:
                 source=row["source"],
                 fingerprint=fingerprint(points) if points is not None else None,
                 index=row["index"],
+                image_size=size,
             )
             items.append((face, _Seen(*(columns[name][k] for name in extra))))
         return items
 
-    def _read(self, path: str, position: int, face_id: str) -> tuple[np.ndarray | None, str]:
+    def _read(
+        self, path: str, position: int, face_id: str
+    ) -> tuple[np.ndarray | None, str | None, tuple[int, int] | None]:
         """Face ``position`` of the landmark file ``path`` (the last file read is kept: a
-        block's faces come from one or a few files), or why it cannot be read."""
+        block's faces come from one or a few files) and its image size, or why it cannot be
+        read."""
         with self.reading:
             if self.file is None or self.file[0] != path:
                 self.file = None  # the last one freed first
@@ -787,13 +791,11 @@ class BlockFitter:
                     self.file = (path, None, str(exc))
             _, batch, problem = self.file
         if batch is None:
-            return None, problem
+            return None, problem, None
         if position >= len(batch.ids) or batch.ids[position] != face_id:
-            return None, (
-                f"{path} changed during the run: its face {position} is not {face_id!r} any "
-                "more; rerun"
-            )
-        return np.asarray(batch.landmarks[position], np.float64), None
+            problem = f"{path} changed during the run: its face {position} is not {face_id!r} any "
+            return None, problem + "more; rerun", None
+        return batch.frame(slice(position, position + 1))[0], None, batch.image_size(position)
 
     def _shard_of(self, item: tuple[Face, _Seen]) -> int | None:
         face = item[0]

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..params import isotropic
 from .atomic import write_bytes
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -78,6 +79,21 @@ class LandmarkFile:
     image_sizes: np.ndarray | None = None
     sources: list[str] | None = None
     skipped: dict[str, str] = field(default_factory=dict)
+
+    def frame(self, select: slice = slice(None)) -> np.ndarray:
+        """(F', L, 3) float64 landmarks of the faces ``select`` as the fit takes them: in one
+        isotropic frame where the file records image sizes (``params.isotropic``: MediaPipe's
+        x / width, y / height become units of the larger side), else as stored."""
+        block = np.ascontiguousarray(self.landmarks[select], np.float64)
+        if isinstance(block, np.memmap):  # float64 in the file: a plain view, not a copy
+            block = np.array(block)
+        if self.image_sizes is not None:
+            block = isotropic(block, self.image_sizes[select])
+        return block
+
+    def image_size(self, k: int) -> tuple[int, int] | None:
+        """Face k's image (width, height) in pixels, if the file records it."""
+        return None if self.image_sizes is None else tuple(map(int, self.image_sizes[k]))
 
 
 def read(path: str | Path, max_bytes: int = DEFAULT_MAX_BYTES) -> LandmarkFile:
