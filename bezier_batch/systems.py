@@ -290,7 +290,7 @@ class Shared:
     GCV's RSS, whichever form is cheaper: ``quadratic`` (K C, K C) Q = A^-1 + n A^-1 R A^-1
     (``coupled`` with K C < L), so that with b = phi^T W y, RSS = y^T W y - b^T Q b (as A P = b
     and G = A - n R: no residuals needed), else ``residual`` (L, L) H - I = phi operator - I,
-    the residuals' map."""
+    the residuals' map, and ``residual_single``, the same in float32 (GCV's screening pass)."""
 
     operator: np.ndarray
     trace: float
@@ -299,6 +299,7 @@ class Shared:
     cond: np.ndarray
     quadratic: np.ndarray | None
     residual: np.ndarray | None
+    residual_single: np.ndarray | None
 
 
 _SHARED: dict[tuple, Shared] = {}
@@ -322,16 +323,17 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
     trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
     eig = np.linalg.eigvalsh(a)
     cond = np.full(config.layout.count, eig[-1] / eig[0])
-    quadratic = residual = None
+    quadratic = residual = single = None
     if config.fit == "coupled" and phi.shape[1] < phi.shape[0]:
         inverse = np.linalg.inv(a)
         quadratic = inverse + n * (inverse @ r @ inverse)
     else:
         residual = phi @ operator - np.eye(phi.shape[0])
-    for array in (operator, system.counts[0], cond, quadratic, residual):
+        single = residual.astype(np.float32)
+    for array in (operator, system.counts[0], cond, quadratic, residual, single):
         if array is not None:
             array.flags.writeable = False
-    found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic, residual)
+    found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic, residual, single)
     with _LOCK:  # dispatcher threads share the cache
         while len(_SHARED) >= SHARED_CACHE:
             _SHARED.pop(next(iter(_SHARED)))
@@ -391,30 +393,62 @@ def _choose_shared(uv, points, config, weights) -> np.ndarray:
     faces at once in chunks, by the cheaper of two exact forms of each value's RSS
     (``Shared``): y^T W y - b^T Q b from one projection b = phi^T W y (one (K C)^2 GEMM per
     value), or the residuals (H - I) y (one L^2 GEMM per value: 4.8x fewer operations than the
-    projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks)."""
+    projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks). The residuals are screened
+    in float32 (half the float64 GEMM's time) and rescored in float64 for the faces whose two
+    best scores are within ``SCREEN_MARGIN``: the choice is float64's."""
     phi = designs(uv, config)[0]  # (L, K C)
     shared = [shared_system(uv, weights, config, value) for value in lambdas(config)]
     faces, count = points.shape[:2]
-    projection = shared[0].quadratic is not None
     out = np.empty(faces)
     step = 512
     for lo in range(0, faces, step):
         part = points[lo : lo + step]
-        stacked = np.moveaxis(part, 0, 1).reshape(count, -1)  # (L, f 3)
-        if projection:
-            total = weights @ (stacked * stacked).reshape(count, -1, 3).sum(axis=-1)  # (f,)
-            projected = (phi * weights[:, None]).T @ stacked  # (K C, f 3)
-        scores = []
-        for one in shared:
-            if projection:
-                explained = (one.quadratic @ projected) * projected
-                rss = total - explained.reshape(-1, part.shape[0], 3).sum(axis=(0, 2))
-            else:
-                residual = one.residual @ stacked
-                rss = weights @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
-            scores.append(_gcv(one.n, rss, one.trace))
-        out[lo : lo + step] = np.asarray(lambdas(config))[np.argmin(np.stack(scores), axis=0)]
+        if shared[0].quadratic is not None:
+            scores = _projected_scores(shared, phi, part, weights)
+        else:
+            scores = _residual_scores(shared, part, weights, np.float32)
+            ordered = np.sort(scores, axis=0)
+            close = ordered[1] - ordered[0] <= SCREEN_MARGIN * ordered[0]
+            if close.any():
+                scores[:, close] = _residual_scores(shared, part[close], weights, np.float64)
+        out[lo : lo + step] = np.asarray(lambdas(config))[np.argmin(scores, axis=0)]
     return out
+
+
+#: GCV scores of the float32 screening decide where the best two differ by more than this
+#: share of the best (their RSS differs from float64's by at most 5e-7 relative on 2,000
+#: synthetic faces at 8 x 8; the closest best two there differ by 3.6e-5): the rest are
+#: rescored in float64
+SCREEN_MARGIN = 1e-4
+
+
+def _projected_scores(shared: list[Shared], phi, part, weights) -> np.ndarray:
+    """(values, f) GCV scores of (f, L, 3) points from the projection b = phi^T W y."""
+    count = part.shape[1]
+    stacked = np.moveaxis(part, 0, 1).reshape(count, -1)  # (L, f 3)
+    total = weights @ (stacked * stacked).reshape(count, -1, 3).sum(axis=-1)  # (f,)
+    projected = (phi * weights[:, None]).T @ stacked  # (K C, f 3)
+    scores = []
+    for one in shared:
+        explained = (one.quadratic @ projected) * projected
+        rss = total - explained.reshape(-1, part.shape[0], 3).sum(axis=(0, 2))
+        scores.append(_gcv(one.n, rss, one.trace))
+    return np.stack(scores)
+
+
+def _residual_scores(shared: list[Shared], part, weights, dtype) -> np.ndarray:
+    """(values, f) GCV scores of (f, L, 3) points from their residuals (H - I) y, in ``dtype``
+    (float32 or float64)."""
+    count = part.shape[1]
+    stacked = np.moveaxis(part, 0, 1).reshape(count, -1).astype(dtype)  # (L, f 3)
+    w = weights.astype(dtype)
+    scores = []
+    for one in shared:
+        matrix = one.residual if dtype == np.float64 else one.residual_single
+        residual = matrix @ stacked
+        rss = w @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
+        scores.append(_gcv(one.n, rss.astype(np.float64), one.trace))
+    return np.stack(scores)
 
 
 def uncertainty(
