@@ -793,8 +793,11 @@ class BlockFitter:
         if batch is None:
             return None, problem, None
         if position >= len(batch.ids) or batch.ids[position] != face_id:
-            problem = f"{path} changed during the run: its face {position} is not {face_id!r} any "
-            return None, problem + "more; rerun", None
+            problem = (
+                f"{path} changed during the run: its face {position} is not {face_id!r} any "
+                "more; rerun"
+            )
+            return None, problem, None
         return batch.frame(slice(position, position + 1))[0], None, batch.image_size(position)
 
     def _shard_of(self, item: tuple[Face, _Seen]) -> int | None:
