@@ -95,7 +95,8 @@ class FitResult:
 
     @cached_property
     def smoothness(self) -> np.ndarray:
-        """(F,) the smoothness each face was fitted with (chosen by GCV for ``auto``)."""
+        """(F,) the smoothness each face was fitted with (chosen by GCV for ``auto``, by k-fold
+        CV for ``cv``)."""
         if self.nets.smoothness is not None:
             return self.nets.smoothness
         return np.full(len(self), float(self.config.smoothness))
@@ -288,10 +289,10 @@ def fit_nets(
     config: FitConfig,
     weights: np.ndarray | None,
 ) -> ControlNets:
-    """``engine.fit``; with ``smoothness="auto"``, each face's smoothness is chosen by GCV
-    (``systems.choose_smoothness``, float64 on the host) and the engine fits the faces of each
-    chosen value together; ``nets.smoothness`` records the choice."""
-    if config.smoothness != "auto":
+    """``engine.fit``; with ``smoothness="auto"`` (or ``"cv"``), each face's smoothness is
+    chosen by GCV (or k-fold CV: ``systems.choose_smoothness``, on the host) and the engine
+    fits the faces of each chosen value together; ``nets.smoothness`` records the choice."""
+    if not isinstance(config.smoothness, str):
         return engine.fit(uv, points, config, weights)
     chosen = systems.choose_smoothness(uv, points, config, weights)
     parts, order = [], []

@@ -143,14 +143,14 @@ VERBOSE_HELP = "show the device libraries' messages (Warp's banner and module lo
 
 
 def _smoothness(text: str) -> float | str:
-    """'auto' or a number."""
-    if text == "auto":
+    """'auto', 'cv' or a number."""
+    if text in ("auto", "cv"):
         return text
     try:
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"--smoothness must be a number or auto, got {text!r}"
+            f"--smoothness must be a number, auto or cv, got {text!r}"
         ) from None
 
 
@@ -236,11 +236,13 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         "--smoothness",
         type=_smoothness,
         default=None,
-        metavar="X|auto",
+        metavar="X|auto|cv",
         help=f"second-difference penalty on the control net (default {defaults.smoothness:g}; "
         "auto with --param canonical or --base canonical); auto: chosen per face by generalised "
-        "cross-validation over 1e-6..1e-2, on the host (the choice goes into the manifest as "
-        "'smoothness')",
+        "cross-validation over 1e-6..1e-2 (1e-9..1e-5 with --penalty bending), on the host; cv: "
+        "the same by 5-fold cross-validation over the landmarks, more accurate on real faces "
+        "(MediaPipe's landmark errors are not independent, which makes GCV oversmooth) and as "
+        "fast for shared uv; the choice goes into the manifest as 'smoothness'",
     )
     method.add_argument(
         "--penalty",

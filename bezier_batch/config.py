@@ -26,6 +26,7 @@ NORMALISES = ("none", "bbox", "interocular")
 BASES = ("canonical", "none")
 FITS = ("patch", "coupled")
 PENALTIES = ("differences", "bending")
+SMOOTHINGS = ("auto", "cv")  # smoothness chosen per face: GCV, k-fold cross-validation
 MAX_DEGREE = 8
 
 #: channel name -> number of components, in the order maps are stacked.
@@ -106,7 +107,10 @@ class FitConfig:
       the expected number of landmarks in a window (L times the window's area), so one value
       works for any landmark density. ``ridge`` pulls control points toward the face's centroid,
       ``smoothness`` penalises second differences of the control net along u and along v;
-      ``"auto"`` picks it per face by generalised cross-validation (``bezier_batch.systems``).
+      ``"auto"`` picks it per face by generalised cross-validation, ``"cv"`` by 5-fold
+      cross-validation over the landmarks (the same cost with a shared uv; more accurate on
+      real faces, whose landmark errors are not independent: ``bench/smoothing_probe.py``),
+      both over ``bezier_batch.systems.lambdas``.
       Default: ``auto`` for ``param="canonical"`` or a canonical base, 1e-4 otherwise.
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
@@ -137,7 +141,7 @@ class FitConfig:
     blend: Blend = "smooth"
     sigma: float = 0.25
     ridge: float = 1e-6
-    smoothness: float | Literal["auto"] | None = None
+    smoothness: float | Literal["auto", "cv"] | None = None
     param: Param = "bbox"
     normalise: Normalise = "none"
     base: Base | Literal["auto"] = "auto"
@@ -192,10 +196,11 @@ class FitConfig:
             raise ConfigError(f"sigma must be > 0, got {self.sigma}")
         for name in ("ridge", "smoothness"):
             value = getattr(self, name)
-            if name == "smoothness" and value == "auto":
+            if name == "smoothness" and value in SMOOTHINGS:
                 continue
             if isinstance(value, str):
-                raise ConfigError(f"{name} must be a number{' or auto' * (name == 'smoothness')}")
+                choices = ", auto or cv" if name == "smoothness" else ""
+                raise ConfigError(f"{name} must be a number{choices}, got {value!r}")
             if not (np.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {value}")
             object.__setattr__(self, name, float(value))

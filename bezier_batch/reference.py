@@ -38,7 +38,8 @@ class ControlNets:
     the face region's polygon in (u, v), for the mask channel; ``alignment`` (F, 4, 4) the
     similarity from the canonical face onto each face when ``config.base == "canonical"``: the
     nets then hold the displacement and ``bezier_batch.surface`` composes the surface;
-    ``smoothness`` (F,) each face's smoothness when ``config.smoothness == "auto"``; ``box``
+    ``smoothness`` (F,) each face's smoothness when ``config.smoothness`` is "auto" or "cv";
+    ``box``
     (F, 4) each face's x-y box lo_x, lo_y, hi_x, hi_y (prepared frame) when the maps are
     rendered over it (``config.rendered``; ``outline`` is then the face's in the box's uv).
     """

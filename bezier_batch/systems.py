@@ -45,12 +45,13 @@ FACE_CHUNK = 16  # faces per vectorised step: bounds memory at (chunk, K C, K C)
 
 
 def require_fixed(config: FitConfig) -> None:
-    """Raise ValueError for ``smoothness="auto"``: a backend fits one given smoothness;
-    ``bezier_batch.fit`` chooses one per face (``choose_smoothness``) and fits each group."""
-    if config.smoothness == "auto":
+    """Raise ValueError for ``smoothness="auto"`` or ``"cv"``: a backend fits one given
+    smoothness; ``bezier_batch.fit`` chooses one per face (``choose_smoothness``) and fits each
+    group."""
+    if isinstance(config.smoothness, str):
         raise ValueError(
-            "backends fit one smoothness; smoothness='auto' is chosen per face by "
-            "bezier_batch.fit (bezier_batch.api.fit_nets)"
+            f"backends fit one smoothness; smoothness={config.smoothness!r} is chosen per face "
+            "by bezier_batch.fit (bezier_batch.api.fit_nets)"
         )
 
 
@@ -307,11 +308,26 @@ _LOCK = threading.Lock()
 SHARED_CACHE = 64  # entries of ``shared_system``'s cache (about K C L 8 bytes each)
 
 
-def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> Shared:
-    """``Shared`` of ``config.fit`` at ``smoothness``, cached per (uv, weights, config, value)."""
+def _cache_key(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> tuple:
+    """The key of one smoothness's shared matrices (``shared_system``, ``cv_map``)."""
     digest = hashlib.sha1(np.ascontiguousarray(uv, np.float64).tobytes())
     digest.update(np.ascontiguousarray(weights, np.float64).tobytes())
-    key = (dataclasses.replace(config, smoothness=float(smoothness)), uv.shape, digest.digest())
+    return (dataclasses.replace(config, smoothness=float(smoothness)), uv.shape, digest.digest())
+
+
+def _remember(cache: dict, key: tuple, value):
+    """``value`` stored in ``cache`` under ``key``, the oldest entries dropped past
+    ``SHARED_CACHE``; returns ``value``."""
+    with _LOCK:  # dispatcher threads share the caches
+        while len(cache) >= SHARED_CACHE:
+            cache.pop(next(iter(cache)))
+        cache[key] = value
+    return value
+
+
+def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> Shared:
+    """``Shared`` of ``config.fit`` at ``smoothness``, cached per (uv, weights, config, value)."""
+    key = _cache_key(uv, weights, config, smoothness)
     found = _SHARED.get(key)
     if found is not None:
         return found
@@ -334,11 +350,7 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
         if array is not None:
             array.flags.writeable = False
     found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic, residual, single)
-    with _LOCK:  # dispatcher threads share the cache
-        while len(_SHARED) >= SHARED_CACHE:
-            _SHARED.pop(next(iter(_SHARED)))
-        _SHARED[key] = found
-    return found
+    return _remember(_SHARED, key, found)
 
 
 def _select(system: Normal, chosen: np.ndarray) -> Normal:
@@ -360,26 +372,96 @@ def _groups(smoothness: np.ndarray):
 def choose_smoothness(
     uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray | None = None
 ) -> np.ndarray:
-    """(F,) smoothness from ``lambdas(config)`` minimising each face's generalised cross-validation
-    score n RSS / (n - tr H)^2, with H the hat matrix phi A^-1 psi^T W of ``config.fit``.
-    Shared (L, 2) uv and (L,) weights: one cached operator per value for all faces
-    (``shared_system``); otherwise one system per face."""
+    """(F,) smoothness from ``lambdas(config)`` minimising each face's score: for
+    ``smoothness="auto"`` the generalised cross-validation score n RSS / (n - tr H)^2, with H
+    the hat matrix phi A^-1 psi^T W of ``config.fit``; for ``"cv"`` the k-fold cross-validation
+    error, sum_m w_m |y_m - S_-f(m)(u_m)|^2 with S_-f the fit without the landmarks of inner
+    fold f (``CV_FOLDS`` folds of a seeded permutation, ``inner_folds``). Shared (L, 2) uv and
+    (L,) weights: cached maps per value for all faces (``shared_system``, ``cv_map``);
+    otherwise systems per face."""
     weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
     if uv.ndim == 2 and weights.ndim == 1:
         return _choose_shared(uv, points, config, weights)
     out = []
     for part_uv, part, part_w in _chunks(uv, points, weights):
-        phi = designs(part_uv, config)[0]
-        system = normal(part_uv, part, config, part_w)
-        scores = []
-        for value in lambdas(config):
-            a, coefficients = solve(system, config, value)
-            trace = np.einsum("fii->f", np.linalg.solve(a, system.cross))
-            fitted = phi @ coefficients  # (F, L, 3)
-            rss = (np.sum((fitted - part) ** 2, axis=-1) * part_w).sum(axis=-1)
-            scores.append(_gcv(system.n, rss, trace))
-        out.append(np.asarray(lambdas(config))[np.argmin(np.stack(scores), axis=0)])
+        if config.smoothness == "cv":
+            scores = _cv_per_face(part_uv, part, config, part_w)
+        else:
+            scores = _gcv_per_face(part_uv, part, config, part_w)
+        out.append(np.asarray(lambdas(config))[np.argmin(scores, axis=0)])
     return np.concatenate(out)
+
+
+def _gcv_per_face(uv, points, config, weights) -> np.ndarray:
+    """(values, f) GCV scores of f faces' own systems."""
+    phi = designs(uv, config)[0]
+    system = normal(uv, points, config, weights)
+    scores = []
+    for value in lambdas(config):
+        a, coefficients = solve(system, config, value)
+        trace = np.einsum("fii->f", np.linalg.solve(a, system.cross))
+        fitted = phi @ coefficients  # (F, L, 3)
+        rss = (np.sum((fitted - points) ** 2, axis=-1) * weights).sum(axis=-1)
+        scores.append(_gcv(system.n, rss, trace))
+    return np.stack(scores)
+
+
+CV_FOLDS, CV_SEED = 5, 1  # ``smoothness="cv"``'s inner folds (seed 0 is holdout_rmse's)
+
+
+def inner_folds(count: int) -> np.ndarray:
+    """(count,) inner fold of each landmark for ``smoothness="cv"``."""
+    return np.random.default_rng(CV_SEED).permutation(count) % CV_FOLDS
+
+
+def _cv_per_face(uv, points, config, weights) -> np.ndarray:
+    """(values, f) k-fold CV errors of f faces' own systems."""
+    phi = designs(uv, config)[0]  # (f, L, K C)
+    scores = np.zeros((len(lambdas(config)), points.shape[0]))
+    inner = inner_folds(points.shape[1])
+    for k in range(CV_FOLDS):
+        held = inner == k
+        system = normal(uv, points, config, weights * ~held)
+        for i, value in enumerate(lambdas(config)):
+            predicted = phi[:, held] @ solve(system, config, value)[1]  # (f, held, 3)
+            error = np.sum((predicted - points[:, held]) ** 2, axis=-1)
+            scores[i] += (error * weights[:, held]).sum(axis=-1)
+    return scores
+
+
+@dataclasses.dataclass(frozen=True)
+class CrossValidation:
+    """One smoothness's k-fold CV map of a shared (L, 2) uv with (L,) weights: ``error`` (L, L),
+    row m maps a face's targets y to S_-f(m)(u_m) - y_m (0 where w_m = 0), so the CV error is
+    sum_m w_m |(error y)_m|^2; ``error_single`` the same in float32 (the screening pass)."""
+
+    error: np.ndarray
+    error_single: np.ndarray
+
+
+_CV: dict[tuple, CrossValidation] = {}
+
+
+def cv_map(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> CrossValidation:
+    """``CrossValidation`` of ``config.fit`` at ``smoothness``, cached as ``shared_system``."""
+    key = _cache_key(uv, weights, config, smoothness)
+    found = _CV.get(key)
+    if found is not None:
+        return found
+    phi, psi, _ = designs(uv, config)
+    r = penalty(config, smoothness)
+    inner = inner_folds(uv.shape[0])
+    error = np.zeros((uv.shape[0], uv.shape[0]))
+    for k in range(CV_FOLDS):
+        held = (inner == k) & (weights > 0)
+        kept = weights * (inner != k)
+        system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, kept)
+        operator = np.linalg.solve(system.gram[0] + system.n[0] * r, (psi * kept[:, None]).T)
+        error[held] = phi[held] @ operator
+        error[held, np.flatnonzero(held)] -= 1.0
+    single = error.astype(np.float32)
+    error.flags.writeable = single.flags.writeable = False
+    return _remember(_CV, key, CrossValidation(error, single))
 
 
 def _gcv(n, rss, trace):
@@ -390,28 +472,38 @@ def _gcv(n, rss, trace):
 
 def _choose_shared(uv, points, config, weights) -> np.ndarray:
     """``choose_smoothness`` of (F, L, 3) points at shared (L, 2) uv with (L,) weights, all
-    faces at once in chunks, by the cheaper of two exact forms of each value's RSS
+    faces at once in chunks. GCV by the cheaper of two exact forms of each value's RSS
     (``Shared``): y^T W y - b^T Q b from one projection b = phi^T W y (one (K C)^2 GEMM per
     value), or the residuals (H - I) y (one L^2 GEMM per value: 4.8x fewer operations than the
-    projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks). The residuals are screened
-    in float32 (half the float64 GEMM's time) and rescored in float64 for the faces whose two
-    best scores are within ``SCREEN_MARGIN``: the choice is float64's."""
-    phi = designs(uv, config)[0]  # (L, K C)
-    shared = [shared_system(uv, weights, config, value) for value in lambdas(config)]
-    faces, count = points.shape[:2]
-    out = np.empty(faces)
+    projection at 8 x 8 bicubic, K C = 1024 against 468 landmarks); CV by its error map (one
+    L^2 GEMM per value, ``cv_map``). Residuals and CV errors are screened in float32 (half the
+    float64 GEMM's time) and rescored in float64 for the faces whose two best scores are within
+    ``SCREEN_MARGIN``: the choice is float64's."""
+    values = lambdas(config)
+    if config.smoothness == "cv":
+        maps = [cv_map(uv, weights, config, value) for value in values]
+
+        def scores_of(part, dtype):
+            return _cv_scores(maps, part, weights, dtype)
+    else:
+        shared = [shared_system(uv, weights, config, value) for value in values]
+        phi = designs(uv, config)[0]  # (L, K C)
+
+        def scores_of(part, dtype):
+            if shared[0].quadratic is not None:  # float64: (K C)^2 is small here
+                return _projected_scores(shared, phi, part, weights)
+            return _residual_scores(shared, part, weights, dtype)
+
+    out = np.empty(points.shape[0])
     step = 512
-    for lo in range(0, faces, step):
+    for lo in range(0, points.shape[0], step):
         part = points[lo : lo + step]
-        if shared[0].quadratic is not None:
-            scores = _projected_scores(shared, phi, part, weights)
-        else:
-            scores = _residual_scores(shared, part, weights, np.float32)
-            ordered = np.sort(scores, axis=0)
-            close = ordered[1] - ordered[0] <= SCREEN_MARGIN * ordered[0]
-            if close.any():
-                scores[:, close] = _residual_scores(shared, part[close], weights, np.float64)
-        out[lo : lo + step] = np.asarray(lambdas(config))[np.argmin(scores, axis=0)]
+        scores = scores_of(part, np.float32)
+        ordered = np.sort(scores, axis=0)
+        close = ordered[1] - ordered[0] <= SCREEN_MARGIN * ordered[0]
+        if close.any():
+            scores[:, close] = scores_of(part[close], np.float64)
+        out[lo : lo + step] = np.asarray(values)[np.argmin(scores, axis=0)]
     return out
 
 
@@ -436,19 +528,31 @@ def _projected_scores(shared: list[Shared], phi, part, weights) -> np.ndarray:
     return np.stack(scores)
 
 
-def _residual_scores(shared: list[Shared], part, weights, dtype) -> np.ndarray:
-    """(values, f) GCV scores of (f, L, 3) points from their residuals (H - I) y, in ``dtype``
-    (float32 or float64)."""
+def _weighted_rss(matrices: list[np.ndarray], part, weights, dtype) -> np.ndarray:
+    """(values, f) sum_m w_m |(M y)_m|^2 of (f, L, 3) points for each (L, L) M, in ``dtype``."""
     count = part.shape[1]
     stacked = np.moveaxis(part, 0, 1).reshape(count, -1).astype(dtype)  # (L, f 3)
     w = weights.astype(dtype)
-    scores = []
-    for one in shared:
-        matrix = one.residual if dtype == np.float64 else one.residual_single
-        residual = matrix @ stacked
-        rss = w @ (residual * residual).reshape(count, -1, 3).sum(axis=-1)
-        scores.append(_gcv(one.n, rss.astype(np.float64), one.trace))
-    return np.stack(scores)
+    out = []
+    for matrix in matrices:
+        mapped = matrix @ stacked
+        out.append(w @ (mapped * mapped).reshape(count, -1, 3).sum(axis=-1))
+    return np.stack(out).astype(np.float64)
+
+
+def _residual_scores(shared: list[Shared], part, weights, dtype) -> np.ndarray:
+    """(values, f) GCV scores of (f, L, 3) points from their residuals (H - I) y, in ``dtype``
+    (float32 or float64)."""
+    single = dtype == np.float32
+    matrices = [one.residual_single if single else one.residual for one in shared]
+    rss = _weighted_rss(matrices, part, weights, dtype)
+    return np.stack([_gcv(one.n, r, one.trace) for one, r in zip(shared, rss, strict=True)])
+
+
+def _cv_scores(maps: list[CrossValidation], part, weights, dtype) -> np.ndarray:
+    """(values, f) k-fold CV errors of (f, L, 3) points, in ``dtype``."""
+    matrices = [m.error_single if dtype == np.float32 else m.error for m in maps]
+    return _weighted_rss(matrices, part, weights, dtype)
 
 
 def uncertainty(

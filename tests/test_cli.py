@@ -205,3 +205,16 @@ def test_images_put_the_photograph_in_the_preview_and_a_contact_sheet_is_written
         assert with_photo.size[0] > plain.size[0]  # the extra Fig. 1 panel
     with Image.open(out / "contact_sheet.png") as sheet:
         assert sheet.size[0] > 0 and np.asarray(sheet.convert("L")).std() > 10
+
+
+def test_smoothness_cv_from_the_cli_is_recorded_per_face(tmp_path, capsys):
+    np.save(tmp_path / "faces.npy", bb.synthetic_faces(3, seed=2))
+    common = [str(tmp_path / "faces.npy"), "-o", str(tmp_path / "out"), "--outputs", "none"]
+    assert main(["fit", *common, "--param", "canonical", "--smoothness", "cv", "-q"]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "out" / "manifest.jsonl").open()]
+    config = bb.FitConfig(param="canonical", smoothness="cv")
+    expected = bb.fit(bb.synthetic_faces(3, seed=2), config).smoothness
+    assert [row["smoothness"] for row in rows] == list(expected)
+    with pytest.raises(SystemExit):
+        main(["fit", *common, "--smoothness", "gcv"])
+    assert "--smoothness must be a number, auto or cv, got 'gcv'" in capsys.readouterr().err

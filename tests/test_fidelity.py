@@ -232,15 +232,17 @@ def test_coupled_fit_reproduces_polynomials_across_patch_boundaries(backend, rng
     assert np.abs(bb.reference.evaluate_points(alone, query)[0] - want).max() > 1e-2 * scale
 
 
-def test_gcv_smooths_noisier_faces_more():
+@pytest.mark.parametrize("smoothing", ["auto", "cv"], ids=["gcv", "cv"])
+def test_gcv_and_cv_smooth_noisier_faces_more(smoothing):
     clean = bb.synthetic_faces(6, seed=5, noise=1e-4)
     noisy = clean + np.random.default_rng(1).normal(0.0, 4e-3, clean.shape)
     for config in (
-        bb.FitConfig(param="canonical", fit="patch"),
-        bb.FitConfig(param="canonical", fit="coupled", patches=4, penalty="differences"),
-        bb.FitConfig(param="canonical"),  # the default: coupled, bending, 8 x 8
+        bb.FitConfig(param="canonical", fit="patch", smoothness=smoothing),
+        bb.FitConfig(
+            param="canonical", fit="coupled", patches=4, penalty="differences", smoothness=smoothing
+        ),
+        bb.FitConfig(param="canonical", smoothness=smoothing),  # coupled, bending, 8 x 8
     ):
-        assert config.smoothness == "auto"
         low = bb.fit(clean, config).smoothness
         high = bb.fit(noisy, config).smoothness
         assert set(low) | set(high) <= set(systems.lambdas(config))
@@ -385,13 +387,14 @@ def test_gcv_screened_in_float32_chooses_as_float64(monkeypatch, real_face):
     ids=["coupled", "coupled-8x8", "patch"],
 )
 @pytest.mark.parametrize("held_out", [False, True], ids=["all", "held-out"])
-def test_shared_gcv_is_the_per_face_gcv(fit, layout, held_out, rng):
-    """Shared uv and weights (one cached operator per smoothness for all faces) choose the
-    smoothness of one system per face, and fit the same nets (float64)."""
+@pytest.mark.parametrize("smoothing", ["auto", "cv"], ids=["gcv", "cv"])
+def test_shared_gcv_is_the_per_face_gcv(fit, layout, held_out, smoothing, rng):
+    """Shared uv and weights (one cached operator, or CV map, per smoothness for all faces)
+    choose the smoothness of one system per face, and fit the same nets (float64)."""
     faces = np.concatenate(
         [bb.synthetic_faces(4, seed=int(rng.integers(1 << 30)), noise=n) for n in (1e-4, 5e-3)]
     )
-    config = bb.FitConfig(param="canonical", fit=fit, **layout)
+    config = bb.FitConfig(param="canonical", fit=fit, smoothness=smoothing, **layout)
     weights = (rng.random(468) > 0.2).astype(float) if held_out else np.ones(468)
     points = params.prepare(faces, "none")[0]
     uv = params.parameterise(points, config)
