@@ -64,8 +64,10 @@ def test_astronaut_gives_the_bundled_landmarks_inside_the_face(tmp_path, mesh, a
     assert main(["landmarks", str(photo), "-o", str(out)]) == 0
     faces = landmark_io.read(out)
     assert faces.ids == ["astronaut#0"] and faces.landmarks.shape == (1, 468, 3)
+    # the float32 network's XNNPACK kernels differ by CPU in the last bits: 3.8e-6 between this
+    # CI's CPU and the one that made the bundled file, 0.002 pixels of the 512^2 photograph
     np.testing.assert_allclose(
-        faces.landmarks[0], bb.sample_faces()["astronaut"], rtol=0, atol=1e-6
+        faces.landmarks[0], bb.sample_faces()["astronaut"], rtol=0, atol=2e-5
     )
     np.testing.assert_array_equal(faces.image_sizes, [[512, 512]])
     assert faces.sources == ["../photos/astronaut.png"]
