@@ -490,19 +490,21 @@ def _choose_shared(uv, points, config, weights) -> np.ndarray:
         phi = designs(uv, config)[0]  # (L, K C)
 
         def scores_of(part, dtype):
-            if shared[0].quadratic is not None:  # float64: (K C)^2 is small here
-                return _projected_scores(shared, phi, part, weights)
             return _residual_scores(shared, part, weights, dtype)
 
+    projected = config.smoothness != "cv" and shared[0].quadratic is not None
     out = np.empty(points.shape[0])
     step = 512
     for lo in range(0, points.shape[0], step):
         part = points[lo : lo + step]
-        scores = scores_of(part, np.float32)
-        ordered = np.sort(scores, axis=0)
-        close = ordered[1] - ordered[0] <= SCREEN_MARGIN * ordered[0]
-        if close.any():
-            scores[:, close] = scores_of(part[close], np.float64)
+        if projected:  # float64 only: (K C)^2 is small here
+            scores = _projected_scores(shared, phi, part, weights)
+        else:
+            scores = scores_of(part, np.float32)
+            ordered = np.sort(scores, axis=0)
+            close = ordered[1] - ordered[0] <= SCREEN_MARGIN * ordered[0]
+            if close.any():
+                scores[:, close] = scores_of(part[close], np.float64)
         out[lo : lo + step] = np.asarray(values)[np.argmin(scores, axis=0)]
     return out
 
