@@ -288,6 +288,8 @@ def main() -> None:
             args.json.write_text(json.dumps({"codec_table": table}, indent=2))
         return
 
+    if args.dir:
+        args.dir.mkdir(parents=True, exist_ok=True)
     root = Path(tempfile.mkdtemp(prefix="bench_store_", dir=args.dir))
     try:
         faces, nets_faces = root / "faces.npy", root / "nets.npy"

@@ -14,7 +14,7 @@
 #             default, side by side, with each
 #             figure's share of the write floor (bench/NOTES-warp.md)
 #   data      bb.stream vs device-resident evaluate (and the zero-copy DLPack check), the Zarr
-#             store vs per-face EXR zip and nets only beside dd
+#             store vs per-face EXR zip and nets only beside dd (its halves: stream, store)
 #   dispatch  the dispatcher end to end vs the encode ceiling, steady-state, medians of 3
 #   ray       the Ray engine beside the local engine, EXR and the store at 256^2 (needs Ray installed)
 #   render    rendered bbox maps (--param bbox --base canonical) beside the canonical UV map
@@ -48,9 +48,11 @@ if want render; then
   timeout ${RENDER_S:-90} python3 bench/bench_render.py --backends warp-cuda --faces 256 --sizes 256,512 \
     --json "$out/gpu-render.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-render.log"
 fi
-if want data; then
+if want data || want stream; then
   timeout ${STREAM_S:-100} python3 bench/bench_stream.py --backend warp-cuda --faces 32768 --batch 1024 --grid 512 \
     --channels depth --json "$out/gpu-stream-depth.json" 2>&1 | tee "$out/gpu-stream.log" | tail -12
+fi
+if want data || want store; then
   timeout ${STORE_S:-200} python3 bench/bench_store.py --backend warp-cuda --faces 20000 --nets-faces 200000 \
     --codecs lz4,none --dir /tmp/store-bench --json "$out/gpu-store.json" 2>&1 \
     | tee "$out/gpu-store.log" | tail -14
