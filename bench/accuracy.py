@@ -64,6 +64,12 @@ MODES = {
         "coupled, canonical base, auto, bending, 10x10": bb.FitConfig(
             param="canonical", patches=10, penalty="bending"
         ),
+        "coupled, canonical base, cv, bending, 8x8": bb.FitConfig(
+            param="canonical", smoothness="cv"
+        ),
+        "coupled, canonical base, cv, bending, 10x10": bb.FitConfig(
+            param="canonical", patches=10, smoothness="cv"
+        ),
     },
     "bbox": {
         "paper mode": bb.FitConfig.paper(),
@@ -238,6 +244,9 @@ def main() -> None:
     parser.add_argument("--params", default="canonical,bbox")
     parser.add_argument("--sets", default="real,synthetic", help="face sets (default both)")
     parser.add_argument("--out", type=Path, help="write OUT.json and OUT.md")
+    parser.add_argument(
+        "--modes", help="only our modes whose name contains this text, and no peers (a quick look)"
+    )
     args = parser.parse_args()
     sets = {}
     if "real" in args.sets.split(","):
@@ -261,6 +270,8 @@ def main() -> None:
                 print(json.dumps(row), flush=True)
 
             for mode, config in MODES[param].items():
+                if args.modes and args.modes not in mode:
+                    continue
                 prediction, calibration = ours(faces, config, fold)
                 extra = {"config": config.to_dict()}
                 if set_name.endswith("real"):
@@ -268,6 +279,8 @@ def main() -> None:
                     if param == "canonical":
                         extra["jump_ratio_off_lips"] = jump_ratio(faces[0], config, True)
                 add(mode, prediction, calibration, extra)
+            if args.modes:
+                continue
             if param == "canonical":
                 add("canonical face alone (aligned, not fitted)", canonical_alone(points, fold))
             for kernel, smoothing in PEERS:

@@ -4,11 +4,12 @@
         [--json OUT.json]
 
 Modes: the old default (canonical uv, no base, patch fit, smoothness 1e-4), the canonical
-coupled fit at a fixed smoothness 1e-4, and the canonical default (``FitConfig(param=
-"canonical")``). Each mode is fitted once to warm its caches (kernels, shared operators), then
-timed in ``--repeats`` interleaved rounds on the same synthetic faces; the table gives medians
-of wall time (faces/s) and of process CPU time, and each mode's time over that of the
-fixed-smoothness coupled fit (issue 17: GCV adds at most 2x).
+coupled fit at a fixed smoothness 1e-4, with GCV, with cv at 8 x 8, and the canonical default
+(``FitConfig(param="canonical")``: 10 x 10, cv). Each mode is fitted once to warm its caches
+(kernels, shared operators), then timed in ``--repeats`` interleaved rounds on the same
+synthetic faces; the table gives medians of wall time (faces/s) and of process CPU time, and
+each mode's time over that of the fixed-smoothness coupled fit (issue 17: the automatic
+smoothing adds at most 2x).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ MODES = {
     ),
     FIXED: dict(param="canonical", smoothness=1e-4),
     "canonical coupled, auto (GCV)": dict(param="canonical", smoothness="auto"),
+    "canonical coupled, cv, 8x8 (the previous layout)": dict(param="canonical", patches=8),
     "canonical default": dict(param="canonical"),
 }
 

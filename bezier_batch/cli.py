@@ -162,7 +162,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         type=lambda t: _pair(t, "--patches"),
         default=None,
         metavar="RxC",
-        help="patch rows x columns (default 8x8 for the coupled fit of a canonical base: "
+        help="patch rows x columns (default 10x10 for the coupled fit of a canonical base: "
         "--param canonical, or --base canonical; else 4x4)",
     )
     method.add_argument(
@@ -238,11 +238,11 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="X|auto|cv",
         help=f"second-difference penalty on the control net (default {defaults.smoothness:g}; "
-        "auto with --param canonical or --base canonical); auto: chosen per face by generalised "
-        "cross-validation over 1e-6..1e-2 (1e-9..1e-5 with --penalty bending), on the host; cv: "
-        "the same by 5-fold cross-validation over the landmarks, more accurate on real faces "
-        "(MediaPipe's landmark errors are not independent, which makes GCV oversmooth) and as "
-        "fast for shared uv; the choice goes into the manifest as 'smoothness'",
+        "cv with --param canonical or --base canonical); cv: chosen per face by 5-fold "
+        "cross-validation over the landmarks from 1e-6..1e-2 (1e-9..1e-5 with --penalty "
+        "bending), on the host; auto: the same by generalised cross-validation, which "
+        "oversmooths real faces (MediaPipe's landmark errors are not independent); the choice "
+        "goes into the manifest as 'smoothness'",
     )
     method.add_argument(
         "--penalty",
@@ -250,7 +250,7 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="what --smoothness weighs: differences (second differences of each control net) "
         "or bending (with --fit coupled: each patch's thin-plate bending energy in closed form; "
-        "auto then searches 1e-9..1e-5). Default: bending where --patches defaults to 8x8, "
+        "auto and cv then search 1e-9..1e-5). Default: bending where --patches defaults to 10x10, "
         "else differences",
     )
     out = parser.add_argument_group("outputs")

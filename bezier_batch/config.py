@@ -93,10 +93,10 @@ class FitConfig:
     """Every choice of the method (defaults: overlap 0.25, bicubic, smooth blend; ``patches``,
     ``base``, ``fit``, ``smoothness`` and ``penalty`` default by ``param``, resolved when built).
 
-    - ``patches``: (rows, cols) of the patch layout. Default: 8x8 for the coupled fit of a
+    - ``patches``: (rows, cols) of the patch layout. Default: 10x10 for the coupled fit of a
       canonical base (``param="canonical"``'s default, and the rendered bbox maps'; with the
-      bending penalty the most accurate there, bench/results/cpu-accuracy-v4*, -v6*), 4x4
-      otherwise.
+      bending penalty and ``smoothness="cv"`` the most accurate there on real faces,
+      bench/results/cpu-accuracy-v8-real*), 4x4 otherwise.
 
     - ``degree``: (p, q), the Bezier degree in u and in v, 1..8 each.
     - ``blend``: ``smooth`` (weight (16 s(1-s) t(1-t))^2, zero with its first derivative at the
@@ -111,7 +111,7 @@ class FitConfig:
       cross-validation over the landmarks (the same cost with a shared uv; more accurate on
       real faces, whose landmark errors are not independent: ``bench/smoothing_probe.py``),
       both over ``bezier_batch.systems.lambdas``.
-      Default: ``auto`` for ``param="canonical"`` or a canonical base, 1e-4 otherwise.
+      Default: ``cv`` for ``param="canonical"`` or a canonical base, 1e-4 otherwise.
     - ``param``: ``bbox`` (the paper), ``canonical`` (MediaPipe's canonical UVs) or ``given``.
     - ``normalise``: scale normalisation after centring: ``none``, ``bbox`` (largest side of the
       x-y bounding box becomes 1) or ``interocular`` (outer eye corners 33 and 263 at distance 1).
@@ -132,7 +132,7 @@ class FitConfig:
       energy, the integral of S_uu^2 + 2 S_uv^2 + S_vv^2 over its window inside [0, 1]^2, in
       closed form; the same penalty at any patch size, so finer layouts pay; ``auto`` then
       searches ``systems.BENDING_LAMBDAS``). Default: ``bending`` where ``patches`` defaults
-      to 8x8, ``differences`` otherwise.
+      to 10x10, ``differences`` otherwise.
     """
 
     patches: tuple[int, int] | None = None
@@ -156,11 +156,12 @@ class FitConfig:
         if self.fit is None:
             object.__setattr__(self, "fit", "coupled" if based else "patch")
         if self.smoothness is None:
-            object.__setattr__(self, "smoothness", "auto" if based else 1e-4)
+            object.__setattr__(self, "smoothness", "cv" if based else 1e-4)
         # the coupled bending fit of the displacement pays from 8 x 8 (cpu-accuracy-v4, -v6)
+        # and with cv's choice most at 10 x 10 (cpu-accuracy-v8-real)
         finer = self.base == "canonical" and self.fit == "coupled"
         if self.patches is None:
-            object.__setattr__(self, "patches", (8, 8) if finer else (4, 4))
+            object.__setattr__(self, "patches", (10, 10) if finer else (4, 4))
         if self.penalty is None:
             object.__setattr__(self, "penalty", "bending" if finer else "differences")
         object.__setattr__(self, "patches", _pair(self.patches, "patches"))

@@ -99,10 +99,18 @@ def _penalties(
         smooth = np.kron(np.diag(area), reference.smoothness_matrix(p, q))
     coupling = np.zeros_like(ridge)
     k = layout.count
+    overlaps = {}  # (window, window, degree) -> _overlap_grams: patches share their 1-D windows
+
+    def grams(first, second, degree):
+        key = (*first, *second, degree)
+        if key not in overlaps:
+            overlaps[key] = _overlap_grams(first, second, degree)
+        return overlaps[key]
+
     for a in range(k):
         for b in range(a + 1, k):
-            gu = _overlap_grams(windows[a, :2], windows[b, :2], p)
-            gv = _overlap_grams(windows[a, 2:], windows[b, 2:], q)
+            gu = grams(windows[a, :2], windows[b, :2], p)
+            gv = grams(windows[a, 2:], windows[b, 2:], q)
             if gu is None or gv is None:
                 continue
             blocks = [[np.kron(gu[i][j], gv[i][j]) for j in range(2)] for i in range(2)]
@@ -336,7 +344,7 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
     a = system.gram[0] + n * r
     phi, psi, _ = designs(uv, config)
     operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
-    trace = float(np.trace(np.linalg.solve(a, system.cross[0])))
+    trace = float(np.einsum("lc,cl->", phi, operator))  # tr H, H = phi operator
     eig = np.linalg.eigvalsh(a)
     cond = np.full(config.layout.count, eig[-1] / eig[0])
     quadratic = residual = single = None
@@ -376,7 +384,9 @@ def choose_smoothness(
     ``smoothness="auto"`` the generalised cross-validation score n RSS / (n - tr H)^2, with H
     the hat matrix phi A^-1 psi^T W of ``config.fit``; for ``"cv"`` the k-fold cross-validation
     error, sum_m w_m |y_m - S_-f(m)(u_m)|^2 with S_-f the fit without the landmarks of inner
-    fold f (``CV_FOLDS`` folds of a seeded permutation, ``inner_folds``). Shared (L, 2) uv and
+    fold f (``CV_FOLDS`` folds of a seeded permutation, ``inner_folds``) and with the full
+    fit's penalty n R (n = sum w of all landmarks: the penalty the chosen fit is made with, and
+    what makes the coupled fit's fold errors exact from its hat matrix). Shared (L, 2) uv and
     (L,) weights: cached maps per value for all faces (``shared_system``, ``cv_map``);
     otherwise systems per face."""
     weights = np.ones(uv.shape[:-1]) if weights is None else np.asarray(weights, np.float64)
@@ -392,17 +402,22 @@ def choose_smoothness(
     return np.concatenate(out)
 
 
+def _hats(designed, weights, system: Normal, config: FitConfig, value) -> np.ndarray:
+    """(f, L, L) hat matrices H = phi A^-1 psi^T W of f faces' own systems (``system``, with
+    ``designed`` = ``designs(uv, config)``) at smoothness ``value``: fitted values = H y."""
+    phi, psi, _ = designed
+    a = system.gram + system.n[:, None, None] * penalty(config, value)
+    return phi @ np.linalg.solve(a, np.swapaxes(psi * weights[..., None], -1, -2))
+
+
 def _gcv_per_face(uv, points, config, weights) -> np.ndarray:
     """(values, f) GCV scores of f faces' own systems."""
-    phi = designs(uv, config)[0]
-    system = normal(uv, points, config, weights)
+    system, designed = normal(uv, points, config, weights), designs(uv, config)
     scores = []
     for value in lambdas(config):
-        a, coefficients = solve(system, config, value)
-        trace = np.einsum("fii->f", np.linalg.solve(a, system.cross))
-        fitted = phi @ coefficients  # (F, L, 3)
-        rss = (np.sum((fitted - points) ** 2, axis=-1) * weights).sum(axis=-1)
-        scores.append(_gcv(system.n, rss, trace))
+        hat = _hats(designed, weights, system, config, value)
+        rss = (np.sum((hat @ points - points) ** 2, axis=-1) * weights).sum(axis=-1)
+        scores.append(_gcv(system.n, rss, np.einsum("fll->f", hat)))
     return np.stack(scores)
 
 
@@ -415,13 +430,27 @@ def inner_folds(count: int) -> np.ndarray:
 
 
 def _cv_per_face(uv, points, config, weights) -> np.ndarray:
-    """(values, f) k-fold CV errors of f faces' own systems."""
-    phi = designs(uv, config)[0]  # (f, L, K C)
+    """(values, f) k-fold CV errors of f faces' own systems (``coupled``: from each face's hat
+    matrix, as ``cv_map``; ``patch``: each fold's systems solved)."""
     scores = np.zeros((len(lambdas(config)), points.shape[0]))
     inner = inner_folds(points.shape[1])
+    if config.fit == "coupled":
+        system, designed = normal(uv, points, config, weights), designs(uv, config)
+        for i, value in enumerate(lambdas(config)):
+            hat = _hats(designed, weights, system, config, value)
+            residual = hat @ points - points  # (f, L, 3)
+            for k in range(CV_FOLDS):
+                held = np.flatnonzero(inner == k)
+                own = np.eye(held.size) - hat[:, held][:, :, held]  # (f, h, h): I - H_ff
+                error = np.linalg.solve(own, residual[:, held])  # S_-f(u) - y at f's landmarks
+                scores[i] += (np.sum(error**2, axis=-1) * weights[:, held]).sum(axis=-1)
+        return scores
+    phi = designs(uv, config)[0]  # (f, L, K C)
+    n = weights.sum(axis=-1)
     for k in range(CV_FOLDS):
         held = inner == k
-        system = normal(uv, points, config, weights * ~held)
+        kept = normal(uv, points, config, weights * ~held)
+        system = dataclasses.replace(kept, n=n)  # the full fit's penalty (``choose_smoothness``)
         for i, value in enumerate(lambdas(config)):
             predicted = phi[:, held] @ solve(system, config, value)[1]  # (f, held, 3)
             error = np.sum((predicted - points[:, held]) ** 2, axis=-1)
@@ -443,22 +472,34 @@ _CV: dict[tuple, CrossValidation] = {}
 
 
 def cv_map(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> CrossValidation:
-    """``CrossValidation`` of ``config.fit`` at ``smoothness``, cached as ``shared_system``."""
+    """``CrossValidation`` of ``config.fit`` at ``smoothness``, cached as ``shared_system``.
+    ``coupled`` (psi = phi): from the full fit's hat matrix H alone, as the errors of a fold f
+    refitted with the same penalty are exactly (I - H_ff)^-1 ((H - I) y)_f (H_ff: H's rows and
+    columns of f's landmarks), one small solve a fold; ``patch``: each fold's system solved."""
     key = _cache_key(uv, weights, config, smoothness)
     found = _CV.get(key)
     if found is not None:
         return found
     phi, psi, _ = designs(uv, config)
-    r = penalty(config, smoothness)
     inner = inner_folds(uv.shape[0])
     error = np.zeros((uv.shape[0], uv.shape[0]))
+    if config.fit == "coupled":
+        operator = shared_system(uv, weights, config, smoothness).operator
+    r = weights.sum() * penalty(config, smoothness)
     for k in range(CV_FOLDS):
         held = (inner == k) & (weights > 0)
-        kept = weights * (inner != k)
-        system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, kept)
-        operator = np.linalg.solve(system.gram[0] + system.n[0] * r, (psi * kept[:, None]).T)
-        error[held] = phi[held] @ operator
-        error[held, np.flatnonzero(held)] -= 1.0
+        index = np.flatnonzero(held)
+        if config.fit == "coupled":
+            rows = phi[held] @ operator  # (h, L): H's rows of the fold
+            own = np.eye(index.size) - rows[:, index]  # I - H_ff
+            rows[np.arange(index.size), index] -= 1.0  # (H - I)'s rows
+            error[held] = np.linalg.solve(own, rows)
+        else:
+            kept = weights * (inner != k)
+            system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, kept)
+            fold = np.linalg.solve(system.gram[0] + r, (psi * kept[:, None]).T)
+            error[held] = phi[held] @ fold
+            error[held, index] -= 1.0
     single = error.astype(np.float32)
     error.flags.writeable = single.flags.writeable = False
     return _remember(_CV, key, CrossValidation(error, single))
@@ -598,8 +639,7 @@ def uncertainty(
         # patches share landmarks, so their estimates are correlated)
         gram = np.swapaxes(psi * f_w[..., None], -1, -2) @ psi
         covariance = inverse @ gram @ inverse
-        rule = "lc,fcd,ld->fl" if phi.ndim == 2 else "flc,fcd,fld->fl"
-        leverage = f_w * np.einsum(rule, phi, inverse, psi)
+        leverage = f_w * np.sum((phi @ inverse) * psi, axis=-1)  # w_m phi_m A^-1 psi_m^T
         trace = leverage.sum(axis=-1)
         squared = residuals[chosen] ** 2
         overall = (squared * f_w).sum(axis=-1) / np.maximum(sub.n - trace, 1e-12)  # (F,)

@@ -340,20 +340,29 @@ def test_shared_coupled_fit_runs_on_the_device_and_matches(backend, real_face, r
     np.testing.assert_allclose(got.nets.cond, want.nets.cond, rtol=1e-9)
 
 
-def test_gcv_screened_in_float32_chooses_as_float64(monkeypatch, real_face):
-    """The 8 x 8 default's float32 screening picks float64's smoothness, also for a face made a
-    near-tie (bisected between two faces that choose differently), which it rescores."""
-    config = bb.FitConfig(param="canonical")
+@pytest.mark.parametrize("smoothing", ["auto", "cv"], ids=["gcv", "cv"])
+def test_screened_in_float32_chooses_as_float64(monkeypatch, real_face, smoothing):
+    """GCV's and cv's float32 screening (8 x 8 bending) picks float64's smoothness, also for a
+    face made a near-tie (bisected between two faces that choose differently), which it
+    rescores."""
+    config = bb.FitConfig(param="canonical", patches=8, smoothness=smoothing)
     faces = np.concatenate([bb.synthetic_faces(6, seed=9, noise=n) for n in (1e-4, 5e-3)])
     points = params.prepare(np.concatenate([faces, real_face[None]]), "none")[0]
     uv = params.parameterise(points, config)
     weights = np.ones(points.shape[1])
     targets = surface.align(points, config, weights)[0]
-    shared = [systems.shared_system(uv, weights, config, v) for v in systems.lambdas(config)]
-    exact = systems._residual_scores  # float64: the reference choice
+    values = systems.lambdas(config)
+    if smoothing == "cv":
+        name, maps = "_cv_scores", [systems.cv_map(uv, weights, config, v) for v in values]
+    else:
+        name, maps = (
+            "_residual_scores",
+            [systems.shared_system(uv, weights, config, v) for v in values],
+        )
+    exact = getattr(systems, name)  # float64: the reference choice
 
     def choice(part):
-        return np.argmin(exact(shared, part, weights, np.float64), axis=0)
+        return np.argmin(exact(maps, part, weights, np.float64), axis=0)
 
     first = choice(targets)
     a, b = targets[0], targets[int(np.flatnonzero(first != first[0])[0])]
@@ -362,18 +371,18 @@ def test_gcv_screened_in_float32_chooses_as_float64(monkeypatch, real_face):
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if choice(((1 - mid) * a + mid * b)[None])[0] == first[0] else (lo, mid)
     tie = ((1 - lo) * a + lo * b)[None]
-    best = np.sort(exact(shared, tie, weights, np.float64)[:, 0])
+    best = np.sort(exact(maps, tie, weights, np.float64)[:, 0])
     assert best[1] - best[0] < systems.SCREEN_MARGIN * best[0]
     batch = np.concatenate([targets, tie])
     rescored = []
 
-    def spy(shared, part, weights, dtype):
+    def spy(maps, part, weights, dtype):
         rescored.extend([len(part)] if dtype == np.float64 else [])
-        return exact(shared, part, weights, dtype)
+        return exact(maps, part, weights, dtype)
 
-    monkeypatch.setattr(systems, "_residual_scores", spy)
+    monkeypatch.setattr(systems, name, spy)
     chosen = systems.choose_smoothness(uv, batch, config, weights)
-    np.testing.assert_array_equal(chosen, np.asarray(systems.lambdas(config))[choice(batch)])
+    np.testing.assert_array_equal(chosen, np.asarray(values)[choice(batch)])
     assert rescored and sum(rescored) < len(batch)  # the near-tie, not every face
 
 

@@ -95,7 +95,7 @@ def test_large_triangles_are_rasterised_too():
 
 
 def test_the_mode_defaults_and_refusals():
-    assert RENDERED.rendered and RENDERED.fit == "coupled" and RENDERED.smoothness == "auto"
+    assert RENDERED.rendered and RENDERED.fit == "coupled" and RENDERED.smoothness == "cv"
     assert not bb.FitConfig().rendered and not bb.FitConfig(param="canonical").rendered
     with pytest.raises(bb.ConfigError, match="param='canonical' or 'bbox'"):
         bb.FitConfig(param="given", base="canonical")

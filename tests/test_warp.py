@@ -133,10 +133,10 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
 @pytest.mark.parametrize(
     "config",
     [
-        bb.FitConfig(param="canonical", smoothness=1e-4),  # coupled, 8 x 8: a dense operator
+        bb.FitConfig(param="canonical", smoothness=1e-4),  # coupled, 10 x 10: a dense operator
         bb.FitConfig(param="canonical", fit="patch", patches=(3, 5), degree=(2, 4)),
     ],
-    ids=["coupled-8x8", "patch-3x5"],
+    ids=["coupled-10x10", "patch-3x5"],
 )
 def test_shared_fit_kernel_matches_the_cpu_gemm(cpu, monkeypatch, config, real_face):
     """warp-cpu fits a shared uv by one BLAS GEMM; ``fit_shared`` (the GPUs' kernel) agrees

@@ -283,7 +283,7 @@ class WarpBackend:
     #: one) or "thread" (v3: fit_patches, one thread per (patch, face))
     fitting = "auto"
     #: the shared-parameterisation fit: "auto" (on the CPU one BLAS GEMM of the float64
-    #: operator for all faces: the 8 x 8 coupled operator is dense, 1.4 M multiply-adds a face,
+    #: operator for all faces: the 10 x 10 coupled operator is dense, 2.2 M multiply-adds a face,
     #: which Warp's scalar CPU code runs ~10x slower; on GPUs ``fit_shared``) or "kernel"
     #: (``fit_shared`` everywhere)
     shared_fit = "auto"
