@@ -672,10 +672,26 @@ def _local_variance(uv, weights, squared, overall, query) -> np.ndarray:
 
 def _quadratic(matrix: np.ndarray, query: np.ndarray, config: FitConfig) -> np.ndarray:
     """phi(u)^T M phi(u) (F or 1, N) at (N, 2) or (F, N, 2) query uv for (F or 1, K C, K C)
-    ``matrix`` M, in chunks of points."""
-    step = 8192
-    parts = []
-    for lo in range(0, query.shape[-2], step):
-        phi = designs(query[..., lo : lo + step, :], config)[0]  # (..., n, K C)
-        parts.append(np.einsum("...nc,...nc->...n", phi @ matrix, phi))
-    return np.concatenate(parts, axis=-1)
+    ``matrix`` M, in chunks of points. phi(u) is zero off the patches whose windows hold u, so
+    the points that share those patches (a few dozen groups) use M's block of their
+    coefficients alone: (4 C)^2 operations a point instead of (K C)^2."""
+    if query.ndim == 3:  # per-face points: each face's own groups
+        rows = [
+            _quadratic(matrix[min(f, len(matrix) - 1)][None], query[f], config)
+            for f in range(len(query))
+        ]
+        return np.concatenate(rows)
+    c, step = config.coefficients, 8192
+    out = np.empty((matrix.shape[0], query.shape[0]))
+    for lo in range(0, query.shape[0], step):
+        phi, _, inside = designs(query[lo : lo + step], config)  # (n, K C), (K, n)
+        keys = np.ascontiguousarray(np.packbits(inside, axis=0).T)  # (n, K / 8): the patch set
+        keys = keys.view(np.dtype((np.void, keys.shape[1]))).ravel()
+        _, first, group = np.unique(keys, return_index=True, return_inverse=True)
+        for g, at in enumerate(first):
+            points = np.flatnonzero(group.ravel() == g)
+            cols = (np.flatnonzero(inside[:, at])[:, None] * c + np.arange(c)).ravel()
+            block = matrix[:, cols[:, None], cols]  # (F or 1, m, m)
+            part = phi[points[:, None], cols]  # (n_g, m)
+            out[:, lo + points] = np.einsum("fnc,nc->fn", part @ block, part)
+    return out

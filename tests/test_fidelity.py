@@ -258,6 +258,21 @@ def test_chosen_smoothness_is_recorded_and_reproduces_the_fit(real_face):
     np.testing.assert_allclose(result.nets.nets, fixed.nets.nets, atol=1e-12)
 
 
+@pytest.mark.parametrize("patches", [(1, 1), (3, 5), (10, 10)])
+def test_uncertainty_quadratic_skips_only_zeros(patches, rng):
+    """``_quadratic`` sums phi^T M phi over each point's covering patches alone: the dense
+    product's values, for shared and per-face points (window borders and corners included)."""
+    config = bb.FitConfig(param="canonical", patches=patches)
+    size = config.layout.count * config.coefficients
+    matrix = rng.normal(size=(2, size, size))
+    edges = np.array([[0.0, 0.0], [1.0, 1.0], [0.5, 0.25], [0.3125, 0.6875]])
+    query = np.concatenate([rng.random((2, 300, 2)), np.broadcast_to(edges, (2, 4, 2))], axis=1)
+    for m, q in ((matrix[:1], query[0]), (matrix, query), (matrix[:1], query)):
+        phi = systems.designs(q, config)[0]
+        want = np.einsum("...nc,...nc->...n", phi @ m, phi)
+        np.testing.assert_allclose(systems._quadratic(m, q, config), want, rtol=1e-10, atol=1e-12)
+
+
 def test_uncertainty_grows_in_a_hole(real_face):
     """The 82 landmarks within 0.1 (uv) of the face's centre left out: the surface's standard
     deviation there doubles (4 x 4; 1.98x for the default's finer 8 x 8 bending fit), and
