@@ -38,7 +38,7 @@ import bezier_batch as bb
 from bezier_batch import params, render, surface
 from bezier_batch.io import landmarks as landmark_io
 
-MODES = {
+MODES = {  # every smoothness explicit, so a name stays true when a default changes
     "canonical": {
         "paper mode": bb.FitConfig.paper(param="canonical"),
         "patch, no base (old default)": bb.FitConfig(
@@ -47,29 +47,31 @@ MODES = {
         "patch, canonical base": bb.FitConfig(
             param="canonical", fit="patch", smoothness=1e-4, patches=4
         ),
-        "patch, canonical base, auto": bb.FitConfig(param="canonical", fit="patch", patches=4),
+        "patch, canonical base, auto": bb.FitConfig(
+            param="canonical", fit="patch", smoothness="auto", patches=4
+        ),
         "coupled, canonical base": bb.FitConfig(
             param="canonical", smoothness=1e-4, patches=4, penalty="differences"
         ),
-        "coupled, canonical base, auto, 4x4 (previous default)": bb.FitConfig(
-            param="canonical", patches=4, penalty="differences"
+        "coupled, canonical base, auto, 4x4": bb.FitConfig(
+            param="canonical", smoothness="auto", patches=4, penalty="differences"
         ),
         "coupled, canonical base, auto, 6x6": bb.FitConfig(
-            param="canonical", patches=6, penalty="differences"
+            param="canonical", smoothness="auto", patches=6, penalty="differences"
         ),
         "coupled, canonical base, auto, 8x8": bb.FitConfig(
-            param="canonical", patches=8, penalty="differences"
+            param="canonical", smoothness="auto", patches=8, penalty="differences"
         ),
-        "coupled, canonical base, auto, bending, 8x8 (default)": bb.FitConfig(param="canonical"),
+        "coupled, canonical base, auto, bending, 8x8 (previous default)": bb.FitConfig(
+            param="canonical", smoothness="auto", patches=8
+        ),
         "coupled, canonical base, auto, bending, 10x10": bb.FitConfig(
-            param="canonical", patches=10, penalty="bending"
+            param="canonical", smoothness="auto", patches=10
         ),
         "coupled, canonical base, cv, bending, 8x8": bb.FitConfig(
-            param="canonical", smoothness="cv"
+            param="canonical", smoothness="cv", patches=8
         ),
-        "coupled, canonical base, cv, bending, 10x10": bb.FitConfig(
-            param="canonical", patches=10, smoothness="cv"
-        ),
+        "coupled, canonical base, cv, bending, 10x10 (default)": bb.FitConfig(param="canonical"),
     },
     "bbox": {
         "paper mode": bb.FitConfig.paper(),
@@ -78,14 +80,18 @@ MODES = {
         "coupled": bb.FitConfig(fit="coupled"),
         "coupled, auto": bb.FitConfig(fit="coupled", smoothness="auto"),
         "coupled, auto, 6x6": bb.FitConfig(fit="coupled", smoothness="auto", patches=6),
-        "canonical base, rendered, 4x4": bb.FitConfig(
-            base="canonical", patches=4, penalty="differences"
+        "canonical base, rendered, auto, 4x4": bb.FitConfig(
+            base="canonical", smoothness="auto", patches=4, penalty="differences"
         ),
-        "canonical base, rendered, 6x6": bb.FitConfig(
-            base="canonical", patches=6, penalty="differences"
+        "canonical base, rendered, auto, 6x6": bb.FitConfig(
+            base="canonical", smoothness="auto", patches=6, penalty="differences"
         ),
-        "canonical base, rendered, bending, 8x8 (its default)": bb.FitConfig(base="canonical"),
-        "canonical base, rendered, bending, 10x10": bb.FitConfig(base="canonical", patches=10),
+        "canonical base, rendered, auto, bending, 8x8 (its previous default)": bb.FitConfig(
+            base="canonical", smoothness="auto", patches=8
+        ),
+        "canonical base, rendered, cv, bending, 10x10 (its default)": bb.FitConfig(
+            base="canonical"
+        ),
     },
 }
 REAL = landmark_io.read(Path(__file__).parent / "data" / "real_faces.npz")
