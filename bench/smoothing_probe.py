@@ -31,7 +31,7 @@ def main() -> None:
     points, _, extent = accuracy.prepared(faces, "canonical")
     rows = []
     for patches in map(int, args.patches.split(",")):
-        modes = [("GCV (auto, the default)", "auto"), ("k-fold CV (cv)", "cv")]
+        modes = [("GCV (auto)", "auto"), ("k-fold CV (cv, the default)", "cv")]
         modes += [(f"fixed {v}", float(v)) for v in args.fixed.split(",")]
         for name, smoothness in modes:
             config = bb.FitConfig(param="canonical", patches=patches, smoothness=smoothness)
