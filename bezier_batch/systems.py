@@ -180,12 +180,11 @@ def penalty(config: FitConfig, smoothness) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class Normal:
-    """Penalty-free normal equations of F faces: ``gram`` psi^T W psi and ``cross``
-    psi^T W phi (F or 1, K C, K C), ``rhs`` psi^T W X (F, K C, 3), ``n`` (F or 1,) = sum w,
-    ``counts`` (F or 1, K) landmarks inside each window."""
+    """Penalty-free normal equations of F faces: ``gram`` psi^T W psi (F or 1, K C, K C),
+    ``rhs`` psi^T W X (F, K C, 3), ``n`` (F or 1,) = sum w, ``counts`` (F or 1, K) landmarks
+    inside each window."""
 
     gram: np.ndarray
-    cross: np.ndarray
     rhs: np.ndarray
     n: np.ndarray
     counts: np.ndarray
@@ -194,7 +193,7 @@ class Normal:
 def normal(uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.ndarray) -> Normal:
     """``Normal`` of (F, L, 3) points at (L, 2) or (F, L, 2) uv with (L,) or (F, L) weights;
     shared uv and weights give shared (1, ...) matrices."""
-    phi, psi, inside = designs(uv, config)
+    _, psi, inside = designs(uv, config)
     psi_w = np.swapaxes(psi * weights[..., None], -1, -2)  # (..., K C, L)
     gram = psi_w @ psi
     if config.fit == "patch":  # K separate systems: keep the diagonal blocks
@@ -206,7 +205,7 @@ def normal(uv: np.ndarray, points: np.ndarray, config: FitConfig, weights: np.nd
     shared = psi_w.ndim == 2
     expand = (lambda a: a[None]) if shared else (lambda a: a)
     n = np.atleast_1d(weights.sum(axis=-1))
-    return Normal(expand(gram), expand(psi_w @ phi), rhs, n, expand(counts))
+    return Normal(expand(gram), rhs, n, expand(counts))
 
 
 def solve(system: Normal, config: FitConfig, smoothness) -> tuple[np.ndarray, np.ndarray]:
@@ -365,7 +364,6 @@ def _select(system: Normal, chosen: np.ndarray) -> Normal:
     """The faces ``chosen`` (F,) bool of a per-face ``Normal``."""
     return Normal(
         system.gram[chosen],
-        system.cross[chosen],
         system.rhs[chosen],
         system.n[chosen],
         system.counts[chosen],
