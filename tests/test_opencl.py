@@ -149,6 +149,25 @@ def test_fp64_request_on_device_without_it(monkeypatch):
         ob.OpenCLBackend(fp64=True)
 
 
+def test_pocl_that_does_not_know_the_cpu_says_what_to_install(cl_backend, monkeypatch):
+    cl = pytest.importorskip("pyopencl")
+
+    class OldLLVM:  # what PoCL 3.0 (LLVM 14) answers on a Zen 5 host
+        def __init__(self, context, source):
+            pass
+
+        def build(self, options):
+            raise cl.RuntimeError("clBuildProgram failed: error: unknown target CPU 'generic'")
+
+    monkeypatch.setattr(cl, "Program", OldLLVM)
+    context = ob._context(cl, cl_backend.device)
+    with pytest.raises(bb.BackendUnavailable) as info:
+        ob.program(cl, context, cl_backend.device, "fit.cl", ("-DUNSEEN_OPTION",))
+    message = str(info.value)
+    assert cl_backend.device.name.strip() in message
+    assert "apt-get install pocl-opencl-icd" in message and "opencl:Portable:N" in message
+
+
 # -- caches and buffers ----------------------------------------------------------------------
 
 
@@ -406,3 +425,23 @@ def test_dense_depth_matches_the_grid_kernel_and_the_reference(
         np.testing.assert_array_equal(cl_backend.evaluate(nets, grid, channels), dense)
         want = reference.evaluate(nets, grid, channels)
         assert np.abs(dense[..., 0] - want[..., 0]).max() <= EVAL_TOL * max(np.ptp(want), 1.0)
+
+
+def test_default_device_skips_one_that_cannot_compile(monkeypatch):
+    cl = pytest.importorskip("pyopencl")
+
+    class Fake:
+        type = cl.device_type.CPU
+
+        def __init__(self, name):
+            self.name = name
+            self.platform = type("Platform", (), {"name": name, "version": "PoCL 3.0 LLVM 14"})
+
+    old, new = Fake("Old PoCL"), Fake("New PoCL")
+    monkeypatch.setattr(ob, "_devices", lambda cl: [("Old PoCL", [old]), ("New PoCL", [new])])
+    monkeypatch.setattr(ob, "_compiles", lambda cl, device: device is new)
+    assert ob.select_device(cl, None) == (new, "opencl:New:0")
+    assert ob.select_device(cl, "Old") == (old, "opencl:Old:0")  # asked for by name: as asked
+    monkeypatch.setattr(ob, "_compiles", lambda cl, device: False)
+    with pytest.raises(bb.BackendUnavailable, match="'Old PoCL' cannot compile kernels"):
+        ob.select_device(cl, None)

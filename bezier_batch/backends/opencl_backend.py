@@ -4,7 +4,7 @@ Device names: ``opencl[:<platform substring>[:<device index>]]``, e.g. ``opencl:
 (PoCL on the CPU) or ``opencl:NVIDIA``; the platform substring is matched case-insensitively and
 the index counts that platform's devices. Without one, ``BEZIER_BATCH_OPENCL_DEVICE`` (the same
 syntax, with or without the ``opencl:`` prefix) chooses; without that, the first GPU, else the
-first device.
+first device, that can build kernels (PoCL built with an LLVM older than the CPU cannot).
 
 Precision: grid evaluation is float32. The fit (normal equations, Cholesky solve), the shared
 operator product, local coordinates and the mask's edge crossings run in float64 where the device
@@ -103,16 +103,18 @@ def select_device(cl, spec: str | None):
     """(device, backend name) for ``<platform substring>[:<index>]``, else the environment's.
 
     The index counts the devices of every platform whose name holds the substring (default 0);
-    without a spec: the first GPU, else the first device."""
+    without a spec: the first GPU, else the first device, that builds kernels (``_compiles``)."""
     named = _named(_devices(cl))
     spec = spec or os.environ.get(ENV_DEVICE, "")
     if spec.lower().startswith("opencl:"):
         spec = spec[len("opencl:") :]
     listing = ", ".join(name for name, _ in named)
-    if not spec:
-        gpus = [(name, d) for name, d in named if d.type & cl.device_type.GPU]
-        name, device = gpus[0] if gpus else named[0]
-        return device, name
+    if not spec:  # GPUs first, then the rest; the first that can build kernels
+        ordered = sorted(named, key=lambda item: not item[1].type & cl.device_type.GPU)
+        for name, device in ordered:
+            if _compiles(cl, device):
+                return device, name
+        raise BackendUnavailable(unknown_cpu_message(ordered[0][1]))
     wanted, _, index_text = spec.partition(":")
     try:
         index = int(index_text) if index_text else 0
@@ -130,6 +132,27 @@ def select_device(cl, spec: str | None):
         )
     name, device = matches[index]
     return device, name
+
+
+def unknown_cpu_message(device) -> str:
+    """Why ``device`` (PoCL on a CPU newer than its LLVM) cannot build, and the way out."""
+    platform = device.platform.version.strip()
+    return (
+        f"OpenCL device {device.name.strip()!r} cannot compile kernels: its PoCL ({platform}) "
+        "was built with an LLVM that does not know this CPU and asks for target CPU 'generic'. "
+        "Install a PoCL whose LLVM does (Debian's: apt-get install pocl-opencl-icd), then choose "
+        "it by platform name, e.g. --backend opencl:Portable:N (bezier-batch info lists the "
+        f"devices), or set {ENV_DEVICE}"
+    )
+
+
+def _compiles(cl, device) -> bool:
+    """Whether ``device`` builds a trivial kernel (False only for PoCL's unknown-CPU error)."""
+    try:
+        program(cl, _context(cl, device), device, None, ())
+    except BackendUnavailable:
+        return False
+    return True
 
 
 @dataclass
@@ -150,14 +173,22 @@ def _context(cl, device):
     return _CONTEXTS[device]
 
 
-def program(cl, context, device, file: str, options: tuple[str, ...]) -> Program:
-    """``kernels/opencl/<file>`` built with ``options`` (plus -I for its headers), memoised."""
+PROBE = "__kernel void probe(__global int *out) { out[get_global_id(0)] = 1; }"
+
+
+def program(cl, context, device, file: str | None, options: tuple[str, ...]) -> Program:
+    """``kernels/opencl/<file>`` built with ``options`` (plus -I for its headers), memoised;
+    ``file`` None builds ``PROBE``."""
     key = (context, file, options)
     if key not in _PROGRAMS:
         folder = kernel_dir() / "opencl"
-        built = cl.Program(context, (folder / file).read_text()).build(
-            options=[f"-I{folder}", *options]
-        )
+        source = PROBE if file is None else (folder / file).read_text()
+        try:
+            built = cl.Program(context, source).build(options=[f"-I{folder}", *options])
+        except cl.RuntimeError as exc:
+            if "unknown target CPU" in str(exc):  # PoCL's LLVM predates this CPU
+                raise BackendUnavailable(unknown_cpu_message(device)) from None
+            raise
         info = cl.kernel_work_group_info.WORK_GROUP_SIZE
         local = {
             k.function_name: 1
