@@ -252,7 +252,8 @@ def fit(
         for value, chosen in _groups(lam):
             shared = shared_system(uv, weights, config, value)
             coefficients[chosen] = apply(shared.operator, points[chosen])
-            counts[chosen], cond[chosen] = shared.counts, shared.cond
+            counts[chosen] = shared.counts
+            cond[chosen] = shared_condition(uv, weights, config, value)
         return ControlNets(config, coefficients.reshape(shape), counts, cond)
     nets, counts, cond, done = [], [], [], 0
     for part_uv, part, part_w in _chunks(uv, points, weights):
@@ -287,14 +288,15 @@ def shared_operator(
         return operator, counts, np.linalg.cond(system)
     k = config.layout.count
     shared = shared_system(uv, weights, config, config.smoothness)
-    return shared.operator.reshape(k, config.coefficients, -1), shared.counts, shared.cond
+    cond = shared_condition(uv, weights, config, config.smoothness)
+    return shared.operator.reshape(k, config.coefficients, -1), shared.counts, cond
 
 
 @dataclasses.dataclass(frozen=True)
 class Shared:
     """One smoothness's fit of a shared (L, 2) uv with (L,) weights: ``operator`` (K C, L)
     A^-1 psi^T W (coefficients = operator @ points), ``trace`` tr H, ``n`` sum w, ``counts``
-    (K,) landmarks inside each window, ``cond`` (K,) A's condition number (the face's); for
+    (K,) landmarks inside each window (A's condition number: ``shared_condition``); for
     GCV's RSS, whichever form is cheaper: ``quadratic`` (K C, K C) Q = A^-1 + n A^-1 R A^-1
     (``coupled`` with K C < L), so that with b = phi^T W y, RSS = y^T W y - b^T Q b (as A P = b
     and G = A - n R: no residuals needed), else ``residual`` (L, L) H - I = phi operator - I,
@@ -304,7 +306,6 @@ class Shared:
     trace: float
     n: float
     counts: np.ndarray
-    cond: np.ndarray
     quadratic: np.ndarray | None
     residual: np.ndarray | None
     residual_single: np.ndarray | None
@@ -332,20 +333,33 @@ def _remember(cache: dict, key: tuple, value):
     return value
 
 
+_NORMAL: dict[tuple, Normal] = {}
+
+
+def _shared_normal(uv: np.ndarray, weights: np.ndarray, config: FitConfig) -> Normal:
+    """``normal`` of a shared (L, 2) uv with (L,) weights and no points (its gram, n and
+    counts), cached: every smoothness of ``shared_system`` shares it (a K C x L x K C GEMM)."""
+    key = _cache_key(uv, weights, config, 0.0)
+    found = _NORMAL.get(key)
+    if found is None:
+        found = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
+        found.gram.flags.writeable = False
+        found = _remember(_NORMAL, key, found)
+    return found
+
+
 def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> Shared:
     """``Shared`` of ``config.fit`` at ``smoothness``, cached per (uv, weights, config, value)."""
     key = _cache_key(uv, weights, config, smoothness)
     found = _SHARED.get(key)
     if found is not None:
         return found
-    system = normal(uv, np.zeros((1, uv.shape[0], 3)), config, weights)
+    system = _shared_normal(uv, weights, config)
     n, r = system.n[0], penalty(config, smoothness)
     a = system.gram[0] + n * r
     phi, psi, _ = designs(uv, config)
     operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
     trace = float(np.einsum("lc,cl->", phi, operator))  # tr H, H = phi operator
-    eig = np.linalg.eigvalsh(a)
-    cond = np.full(config.layout.count, eig[-1] / eig[0])
     quadratic = residual = single = None
     if config.fit == "coupled" and phi.shape[1] < phi.shape[0]:
         inverse = np.linalg.inv(a)
@@ -353,11 +367,29 @@ def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smooth
     else:
         residual = phi @ operator - np.eye(phi.shape[0])
         single = residual.astype(np.float32)
-    for array in (operator, system.counts[0], cond, quadratic, residual, single):
+    for array in (operator, system.counts[0], quadratic, residual, single):
         if array is not None:
             array.flags.writeable = False
-    found = Shared(operator, trace, float(n), system.counts[0], cond, quadratic, residual, single)
+    found = Shared(operator, trace, float(n), system.counts[0], quadratic, residual, single)
     return _remember(_SHARED, key, found)
+
+
+_COND: dict[tuple, np.ndarray] = {}
+
+
+def shared_condition(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness):
+    """(K,) the 2-norm condition number of ``shared_system``'s A at ``smoothness`` (the face's,
+    for each patch), cached apart from it: only the values a fit uses pay for the eigenvalues
+    (smoothness selection builds every value's system)."""
+    key = _cache_key(uv, weights, config, smoothness)
+    found = _COND.get(key)
+    if found is None:
+        system = _shared_normal(uv, weights, config)
+        eig = np.linalg.eigvalsh(system.gram[0] + system.n[0] * penalty(config, smoothness))
+        found = np.full(config.layout.count, eig[-1] / eig[0])
+        found.flags.writeable = False
+        found = _remember(_COND, key, found)
+    return found
 
 
 def _select(system: Normal, chosen: np.ndarray) -> Normal:
@@ -483,7 +515,8 @@ def cv_map(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -
     error = np.zeros((uv.shape[0], uv.shape[0]))
     if config.fit == "coupled":
         operator = shared_system(uv, weights, config, smoothness).operator
-    r = weights.sum() * penalty(config, smoothness)
+    else:
+        r = weights.sum() * penalty(config, smoothness)
     for k in range(CV_FOLDS):
         held = (inner == k) & (weights > 0)
         index = np.flatnonzero(held)
