@@ -15,7 +15,9 @@ to measure), each measurement starting on a settled disk (the previous outputs d
   bytes/s written, beside **dd**: the disk's own sequential write rate (``dd conv=fdatasync``);
 - **nets only, host** (``--host``): the same run on a backend that computes nothing (zero nets,
   zero residuals), so the rate and the CPU seconds a face are the host's work alone: what a GPU
-  leaves to the host. ``--nets-only`` runs the nets-only cases alone (no maps, no dd);
+  leaves to the host; with maps also **exr zip, host** and **store CODEC, host** (the maps are
+  what the host buffers hold: a GPU's copies fill them without the host's CPU).
+  ``--nets-only`` runs the nets-only cases alone (no maps, no dd);
   ``--nets-only --backend host-only`` the host's work alone.
 
 After a warm-up run of each case (backend start, kernel loads), rates are faces over the whole
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import re
@@ -44,6 +47,7 @@ import numpy as np
 
 import bezier_batch as bb
 from bezier_batch import dispatch
+from bezier_batch.backends import no_wait
 from bezier_batch.io import store as store_io
 from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.synth import write_synthetic
@@ -66,9 +70,14 @@ def settle(directory: Path) -> None:
 
 class HostOnly:
     """A backend that computes nothing (zero nets, zero surface): a run on it measures the
-    host's work alone."""
+    host's work alone. Its map buffers hold ``sample`` (H, W, C: one real face's stacked maps,
+    so that codecs see real data) in every row from the start, and evaluating leaves them as
+    they are, as a GPU's copy fills them without the host's CPU."""
 
     name = "host-only"
+
+    def __init__(self, sample: np.ndarray | None = None):
+        self.sample = sample
 
     def fit(self, uv, points, config, weights=None):
         from bezier_batch.reference import ControlNets
@@ -79,17 +88,50 @@ class HostOnly:
         return ControlNets(config, nets, np.full((faces, patches), 16), np.ones((faces, patches)))
 
     def evaluate(self, nets, grid, channels):
-        raise ValueError("the host-only backend measures nets only: run it with --channels none")
+        raise ValueError("the host-only backend fills host buffers only (evaluate_async)")
+
+    def host_array(self, shape, memory=None):
+        array = (
+            np.zeros(shape, np.float32)
+            if memory is None
+            else np.ndarray(shape, np.float32, buffer=memory)
+        )
+        if self.sample is not None:
+            array[...] = self.sample
+        return array
+
+    def evaluate_async(self, nets, grid, channels, out):
+        return no_wait
 
     def evaluate_points(self, nets, uv):
         return np.zeros((nets.faces, uv.shape[-2], 3))
 
 
+def sample_maps(source: Path, grid, channels) -> np.ndarray:
+    """(H, W, C) stacked maps of the first face of the .npy ``source`` (numpy backend)."""
+    result = bb.fit(np.load(source)[:1], bb.FitConfig(), backend="numpy")
+    maps = result.evaluate(grid, channels)
+    return np.concatenate([np.atleast_3d(maps[c][0]) for c in channels], axis=-1)
+
+
+def machine_cpu_seconds() -> float:
+    """Busy CPU seconds of the whole machine since boot (every process: /proc/stat), or NaN
+    where there is no /proc. Writer processes are children of a fork server, not of this
+    process, so neither ``time.process_time`` nor RUSAGE_CHILDREN sees their CPU."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+    except OSError:
+        return float("nan")
+    user, nice, system, idle, iowait, irq, softirq, steal = (int(f) for f in fields[:8])
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
 def timed_run(source: Path, out: Path, options: OutputOptions, args, backend=None) -> dict:
-    """One ``dispatch.run`` of the .npy ``source`` into ``out``: faces/s, bytes, seconds, and
-    the process's CPU seconds a face (every thread)."""
+    """One ``dispatch.run`` of the .npy ``source`` into ``out``: faces/s, bytes, seconds, the
+    process's CPU seconds a face (every thread) and the machine's (writer processes too, and
+    whatever else runs: exact on an otherwise idle machine)."""
     faces = dispatch.count_faces([source])
-    started, cpu = time.perf_counter(), time.process_time()
+    started, cpu, machine = time.perf_counter(), time.process_time(), machine_cpu_seconds()
     summary = dispatch.run(
         dispatch.faces_from_files([source]),
         out,
@@ -101,7 +143,7 @@ def timed_run(source: Path, out: Path, options: OutputOptions, args, backend=Non
         overwrite=True,
     )
     call = time.perf_counter() - started
-    cpu = time.process_time() - cpu
+    cpu, machine = time.process_time() - cpu, machine_cpu_seconds() - machine
     os.sync()
     synced = time.perf_counter() - started
     assert summary.ok == faces, (summary.ok, summary.failed)
@@ -115,6 +157,7 @@ def timed_run(source: Path, out: Path, options: OutputOptions, args, backend=Non
         "bytes_per_face": size / faces,
         "bytes_per_s": size / call,
         "cpu_us_per_face": cpu / faces * 1e6,
+        "machine_cpu_us_per_face": machine / faces * 1e6,
     }
 
 
@@ -309,6 +352,12 @@ def main() -> None:
         cases[f"nets only (store {nets.store_codec})"] = (nets_faces, nets, alone)
         if args.host:
             cases["nets only, host"] = (nets_faces, nets, HostOnly())
+            if not args.nets_only:
+                sample = sample_maps(faces, grid, exr.channels)
+                cases["exr zip, host"] = (faces, exr, HostOnly(sample))
+                for codec in args.codecs.split(","):
+                    options = OutputOptions(outputs=("zarr",), store_codec=codec, **maps)
+                    cases[f"store {codec}, host"] = (faces, options, HostOnly(sample))
         warm = root / "warm.npy"
         write_synthetic(warm, 32, seed=3)
         for _, options, backend in cases.values():  # backend start, kernel loads: not measured
@@ -328,7 +377,6 @@ def main() -> None:
         shutil.rmtree(root, ignore_errors=True)
 
     engine = "host-only" if args.backend == "host-only" else bb.get_backend(args.backend).name
-    exr_rate = results["exr zip"]["faces_per_s"] if "exr zip" in results else float("nan")
     print(
         f"backend {engine}, {args.writers} writers ({args.pool}), {args.faces} faces at "
         f"{args.grid}^2 {args.dtype} {args.channels}; nets only: {args.nets_faces} faces; "
@@ -336,14 +384,15 @@ def main() -> None:
     )
     print(
         f"{'':24s} {'faces/s':>10s} {'+sync':>10s} {'x exr':>6s} {'KiB/face':>9s} {'MB/s':>8s} "
-        f"{'CPU us/face':>11s}"
+        f"{'CPU us/face':>11s} {'machine us':>10s}"
     )
     for name, r in results.items():
-        ratio = r["faces_per_s"] / exr_rate if not name.startswith("nets") else float("nan")
+        base = results.get("exr zip, host" if name.endswith(", host") else "exr zip")
+        ratio = r["faces_per_s"] / base["faces_per_s"] if base and "nets" not in name else math.nan
         print(
             f"{name:24s} {r['faces_per_s']:10.1f} {r['faces_per_s_synced']:10.1f} "
             f"{ratio:6.2f} {r['bytes_per_face'] / 1024:9.1f} {r['bytes_per_s'] / 1e6:8.1f} "
-            f"{r['cpu_us_per_face']:11.1f}"
+            f"{r['cpu_us_per_face']:11.1f} {r['machine_cpu_us_per_face']:10.1f}"
         )
     print(f"{'disk (dd conv=fdatasync)':24s} {'':10s} {'':10s} {'':6s} {'':9s} {disk / 1e6:8.1f}")
     print_table(table)
