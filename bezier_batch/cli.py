@@ -334,9 +334,10 @@ def _add_fit_options(parser: argparse.ArgumentParser) -> None:
     run_group = parser.add_argument_group("run")
     run_group.add_argument(
         "--backend",
-        default="numpy",
-        help="numpy, warp-cpu, warp-cuda[:N], opencl[:PLATFORM:N] or auto "
-        "(default numpy; `bezier-batch info` lists what runs here)",
+        default="auto",
+        help="auto (default: warp-cuda where a CUDA GPU is visible, else warp-cpu, else "
+        "opencl, else numpy), numpy (the float64 reference), warp-cpu, warp-cuda[:N] or "
+        "opencl[:PLATFORM:N]; `bezier-batch info` lists what runs here",
     )
     run_group.add_argument(
         "--devices",
@@ -431,7 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=Path("bezier-batch-demo"),
         help="output directory (default ./bezier-batch-demo)",
     )
-    demo.add_argument("--backend", default="numpy", help="backend to fit with (default numpy)")
+    demo.add_argument(
+        "--backend", default="auto", help="backend to fit with (default auto, as for fit)"
+    )
     demo.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
 
     fit = commands.add_parser(
@@ -548,7 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument(
         "--dtype", choices=tuple(exr.DTYPES), help="EXR pixel type (default the store's)"
     )
-    export.add_argument("--backend", default="numpy", help="backend that decodes nets")
+    export.add_argument(
+        "--backend", default="auto", help="backend that decodes nets (default auto, as for fit)"
+    )
     return parser
 
 

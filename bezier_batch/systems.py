@@ -74,6 +74,18 @@ def designs(uv: np.ndarray, config: FitConfig) -> tuple[np.ndarray, np.ndarray, 
     return phi, psi, inside
 
 
+def eigenvalues(a: np.ndarray) -> np.ndarray:
+    """``np.linalg.eigvalsh`` of symmetric (..., n, n) ``a`` on one BLAS thread: its
+    tridiagonal reduction gains nothing from threads at these sizes (0.12-0.16 s at n = 1,600 on
+    the idle 2-core machine either way), while OpenBLAS's threads, spinning on a busy machine,
+    made one take 0.2-11 s there, and the first canonical fit of a process 8-16 s (4.3 s with
+    this; 1.4 s with OPENBLAS_NUM_THREADS=1, which slows the idle machine's by 1.4x)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return np.linalg.eigvalsh(a)
+
+
 def lambdas(config: FitConfig) -> tuple[float, ...]:
     """The smoothness grid that ``smoothness="auto"`` searches for ``config.penalty``."""
     return BENDING_LAMBDAS if config.penalty == "bending" else LAMBDAS
@@ -265,7 +277,7 @@ def fit(
         for value in values:
             chosen = lam[done : done + f] == value
             a, coefficients[chosen] = solve(_select(system, chosen), config, value)
-            eig = np.linalg.eigvalsh(a)
+            eig = eigenvalues(a)
             condition[chosen] = eig[..., -1] / eig[..., 0]
         nets.append(coefficients)
         counts.append(np.broadcast_to(system.counts, (f, config.layout.count)))
@@ -385,7 +397,7 @@ def shared_condition(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smo
     found = _COND.get(key)
     if found is None:
         system = _shared_normal(uv, weights, config)
-        eig = np.linalg.eigvalsh(system.gram[0] + system.n[0] * penalty(config, smoothness))
+        eig = eigenvalues(system.gram[0] + system.n[0] * penalty(config, smoothness))
         found = np.full(config.layout.count, eig[-1] / eig[0])
         found.flags.writeable = False
         found = _remember(_COND, key, found)

@@ -542,6 +542,7 @@ def fit_through(head, address: str, tmp_path: Path) -> None:
     out, local = tmp_path / "out", tmp_path / "local"
     command = [sys.executable, "-m", "bezier_batch.cli", "fit", str(tmp_path / "faces.npy")]
     command += ["-o", str(out), "--grid", "32", "-q", "--engine", "ray", "--chunk", "4"]
+    command += ["--backend", "numpy"]  # as dispatch.run below: bit-for-bit the same rows
     done = subprocess.run(
         [*command, "--ray-address", address],
         env=head.env,

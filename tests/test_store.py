@@ -20,7 +20,9 @@ from bezier_batch.io.outputs import OutputOptions
 from bezier_batch.io.store import (
     ID_BYTES,
     RECORDS,
+    SHARD_WRITERS,
     STORE_NAME,
+    WRITES_WAITING,
     StoreError,
     decode_ids,
     encode_ids,
@@ -207,7 +209,7 @@ def test_sigkill_mid_run_then_rerun_gives_every_face_once(tmp_path):
     child.wait()
     recorded = read_records(out / STORE_NAME)
     assert 3 <= len(recorded) < 25, "the kill came too late to test a resume"
-    check_consistent(out)  # what a kill leaves: only recorded shards count, all readable
+    check_consistent(out, killed=True)  # what a kill leaves: recorded shards count, readable
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert f"{len(recorded) * 16} already done" in done.stdout
@@ -219,8 +221,13 @@ def test_sigkill_mid_run_then_rerun_gives_every_face_once(tmp_path):
     assert store.ids == [f"faces#{i}" for i in range(400)]
 
 
-def check_consistent(out: Path) -> None:
-    """Every recorded shard is whole on disk and its faces have manifest rows; no partials."""
+def check_consistent(out: Path, killed: bool = False) -> None:
+    """Every recorded shard is whole on disk and its faces have manifest rows; no partials.
+    ``killed`` (the run was killed): a shard's rows reach the manifest before its record, so
+    the shards between the two (at most those in flight) may have rows and no record yet: each
+    whole on disk and redone by a re-run; and writes cut off leave their temporary files
+    (hidden, ``.partial``), which a re-run removes. Otherwise rows and recorded faces are the
+    same and no temporary file is left."""
     path = out / STORE_NAME
     group = zarr.open_group(path, mode="r")
     rows = manifest.latest(out)
@@ -231,8 +238,19 @@ def check_consistent(out: Path) -> None:
         assert np.isfinite(group["depth"][first : first + count]).all()
         assert all(rows[i]["status"] == "ok" for i in record["ids"]), shard
     stored = {i for r in read_records(path).values() for i in r["ids"]}
-    assert set(rows) == stored  # no row without its shard recorded
-    assert not [p for p in path.rglob(".*partial")]
+    assert stored <= set(rows)  # no recorded shard without its rows
+    unrecorded = set(rows) - stored
+    if not killed:
+        assert not unrecorded  # no row without its shard recorded
+    ids = decode_ids(group["ids"][:])
+    shard_faces = group.attrs["bezier_batch"]["store"]["shard_faces"]
+    index = {face: n for n, face in enumerate(ids)}
+    shards = {index[face] // shard_faces for face in unrecorded}
+    assert len(shards) <= WRITES_WAITING + SHARD_WRITERS, shards
+    for face in unrecorded:  # written whole before their rows
+        assert group["status"][index[face]] == 1 and rows[face]["status"] == "ok"
+    partials = list(path.rglob(".*partial"))  # a kill mid-write leaves its temporary file
+    assert not partials or killed, partials  # a re-run removes them
 
 
 def test_a_store_of_another_configuration_is_refused(tmp_path):
