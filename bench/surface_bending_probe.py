@@ -1,6 +1,6 @@
 """Probe: the canonical default's penalty replaced by the bending energy of the blended surface.
 
-    python bench/surface_bending_probe.py [--grid 97] [--json bench/results/NAME.json]
+    python bench/surface_bending_probe.py [--grid 97] [--knobs] [--json bench/results/NAME.json]
 
 The coupled fit's ``penalty="bending"`` sums each patch's own thin-plate energy over its window
 plus an overlap-agreement term (``BENDING_COUPLING``). Here the smoothness part is instead the
@@ -9,7 +9,9 @@ S_vv^2, from second differences of the blended basis on a ``--grid`` x ``--grid`
 approximation: the blend weights' second derivatives are not in closed form here), with the
 overlap term kept or dropped. Held-out error by ``accuracy.py``'s protocol (5 folds, medians
 of 3-D and z error over the extent) on its real and synthetic faces, canonical uv, beside the
-default. A probe, not a mode: it patches ``systems._penalties`` for its own runs.
+default. ``--knobs`` adds the default's own neighbours on the real faces (overlap coupling,
+ridge, overlap, layouts, half-decade smoothness steps). A probe, not a mode: it patches
+``systems`` for its own runs.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ def held_out(faces: np.ndarray, config: bb.FitConfig) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", type=int, default=97)
+    parser.add_argument("--knobs", action="store_true", help="the default's neighbours too")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     config = bb.FitConfig(param="canonical")
@@ -93,6 +96,26 @@ def main() -> None:
                 )
         finally:
             systems._penalties, systems.BENDING_LAMBDAS = original, grid_values
+    if args.knobs:
+        canonical = {"param": "canonical"}
+        knobs = {
+            **{f"overlap coupling {c:g}": ({"BENDING_COUPLING": c}, {}) for c in (0.1, 1.0, 3.0)},
+            **{f"ridge {r:g}": ({}, {"ridge": r}) for r in (1e-8, 1e-7, 1e-5)},
+            **{f"overlap {o:g}": ({}, {"overlap": o}) for o in (0.15, 0.35, 0.5)},
+            **{f"{n} x {n}": ({}, {"patches": n}) for n in (12, 14)},
+            "half-decade lambdas": ({"BENDING_LAMBDAS": FINER}, {}),
+        }
+        for name, (constants, fields) in knobs.items():
+            saved = {key: getattr(systems, key) for key in constants}
+            for key, value in constants.items():
+                setattr(systems, key, value)
+            try:
+                row = held_out(sets["real"], bb.FitConfig(**canonical, **fields))
+            finally:
+                for key, value in saved.items():
+                    setattr(systems, key, value)
+            rows.append({"variant": f"default, {name}", "faces": "real", **row})
+            print(f"default, {name:35s} real      3-D {row['error_3d']:.5f} z {row['error_z']:.5f}")
     if args.json:
         meta = {"grid": args.grid, "energy_seconds": made, "config": config.to_dict()}
         args.json.parent.mkdir(parents=True, exist_ok=True)
