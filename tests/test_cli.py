@@ -189,6 +189,16 @@ def test_help_teaches():
         assert text in done.stdout
 
 
+def test_fit_runs_on_the_fastest_backend_here_by_default(tmp_path, real_face):
+    """No --backend: auto (warp-cuda, else warp-cpu, else opencl, else numpy), said in --help
+    and in the summary line."""
+    assert "auto (default" in cli("fit", "--help").stdout
+    np.save(tmp_path / "face.npy", real_face)
+    done = cli("fit", str(tmp_path / "face.npy"), "-o", str(tmp_path / "out"), "--outputs", "none")
+    assert done.returncode == 0, done.stderr
+    assert f"on {bb.get_backend('auto').name}," in done.stdout
+
+
 def test_images_put_the_photograph_in_the_preview_and_a_contact_sheet_is_written(
     tmp_path, real_face
 ):
