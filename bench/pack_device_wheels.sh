@@ -29,7 +29,7 @@ dl() {
 }
 dl "$tmp/warp" "warp-lang==$ver"
 dl "$tmp/base" pyopencl openexr trimesh pytools platformdirs siphash24 tqdm zarr==3.1.6 \
-  numcodecs donfig google-crc32c
+  numcodecs donfig google-crc32c threadpoolctl
 archives=(warp base)
 if ((ray)); then
   dl "$tmp/ray" "ray==2.61.0" jsonschema jsonschema-specifications referencing rpds-py
