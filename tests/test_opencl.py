@@ -83,7 +83,10 @@ def test_device_names_build_backends(cl_backend):
     assert cl_backend.name in names
     for name in names:
         assert name.startswith("opencl:") and name.count(":") == 2
-        assert bb.get_backend(name).name == name
+        try:
+            assert bb.get_backend(name).name == name
+        except bb.BackendUnavailable as exc:  # a PoCL whose LLVM predates this CPU
+            assert "cannot compile kernels" in str(exc) and name != cl_backend.name
 
 
 def test_name_syntax_platform_substring_and_index(cl_backend):
@@ -368,9 +371,11 @@ def test_agrees_with_warp_cpu(cl_backend, faces, param):
     np.testing.assert_allclose(on_cl.rmse, on_warp.rmse, rtol=1e-3)
 
 
-def test_two_platforms_of_one_name_get_distinct_device_names():
+def test_two_platforms_of_one_name_get_distinct_device_names(monkeypatch):
     """Two installed copies of one driver (two PoCL ICDs, as on the GPU host) stay apart."""
     from types import SimpleNamespace
+
+    monkeypatch.setattr(ob, "_compiles", lambda cl, device: True)  # fake devices
 
     def platform(name, count):
         plat = SimpleNamespace(name=name)
@@ -427,7 +432,7 @@ def test_dense_depth_matches_the_grid_kernel_and_the_reference(
         assert np.abs(dense[..., 0] - want[..., 0]).max() <= EVAL_TOL * max(np.ptp(want), 1.0)
 
 
-def test_default_device_skips_one_that_cannot_compile(monkeypatch):
+def test_a_device_that_cannot_compile_is_skipped_or_refused(monkeypatch):
     cl = pytest.importorskip("pyopencl")
 
     class Fake:
@@ -441,7 +446,9 @@ def test_default_device_skips_one_that_cannot_compile(monkeypatch):
     monkeypatch.setattr(ob, "_devices", lambda cl: [("Old PoCL", [old]), ("New PoCL", [new])])
     monkeypatch.setattr(ob, "_compiles", lambda cl, device: device is new)
     assert ob.select_device(cl, None) == (new, "opencl:New:0")
-    assert ob.select_device(cl, "Old") == (old, "opencl:Old:0")  # asked for by name: as asked
+    assert ob.select_device(cl, "New") == (new, "opencl:New:0")
+    with pytest.raises(bb.BackendUnavailable, match="'Old PoCL' cannot compile kernels"):
+        ob.select_device(cl, "Old")  # asked for by name: refused at once, with the fix
     monkeypatch.setattr(ob, "_compiles", lambda cl, device: False)
     with pytest.raises(bb.BackendUnavailable, match="'Old PoCL' cannot compile kernels"):
         ob.select_device(cl, None)

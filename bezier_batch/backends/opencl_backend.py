@@ -103,7 +103,8 @@ def select_device(cl, spec: str | None):
     """(device, backend name) for ``<platform substring>[:<index>]``, else the environment's.
 
     The index counts the devices of every platform whose name holds the substring (default 0);
-    without a spec: the first GPU, else the first device, that builds kernels (``_compiles``)."""
+    without a spec: the first GPU, else the first device, that builds kernels (``_compiles``);
+    a named device that cannot is refused (BackendUnavailable)."""
     named = _named(_devices(cl))
     spec = spec or os.environ.get(ENV_DEVICE, "")
     if spec.lower().startswith("opencl:"):
@@ -131,6 +132,8 @@ def select_device(cl, spec: str | None):
             f"devices here: {listing}"
         )
     name, device = matches[index]
+    if not _compiles(cl, device):  # refused now, not face by face once the run is going
+        raise BackendUnavailable(unknown_cpu_message(device))
     return device, name
 
 
