@@ -769,7 +769,8 @@ def _report(summary: Summary, quiet: bool) -> None:
     rate = summary.total / summary.seconds if summary.seconds > 0 else 0.0
     print(
         f"wrote {summary.ok} face(s) to {summary.directory}/ ({summary.failed} failed{skipped}; "
-        f"{rate:.1f} faces/s on {', '.join(summary.backends)}, {summary.writers} writers); "
+        f"{summary.seconds:.1f} s, {rate:.1f} faces/s on {', '.join(summary.backends)}, "
+        f"{summary.writers} writers); "
         f"see {summary.directory / 'manifest.jsonl'} and {summary.directory / 'report.html'}"
     )
 
