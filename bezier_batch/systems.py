@@ -360,15 +360,21 @@ def _shared_normal(uv: np.ndarray, weights: np.ndarray, config: FitConfig) -> No
     return found
 
 
+def _shared_matrix(uv, weights, config: FitConfig, smoothness):
+    """(the shared ``Normal``, R, A = psi^T W psi + n R) at ``smoothness``."""
+    system = _shared_normal(uv, weights, config)
+    r = penalty(config, smoothness)
+    return system, r, system.gram[0] + system.n[0] * r
+
+
 def shared_system(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smoothness) -> Shared:
     """``Shared`` of ``config.fit`` at ``smoothness``, cached per (uv, weights, config, value)."""
     key = _cache_key(uv, weights, config, smoothness)
     found = _SHARED.get(key)
     if found is not None:
         return found
-    system = _shared_normal(uv, weights, config)
-    n, r = system.n[0], penalty(config, smoothness)
-    a = system.gram[0] + n * r
+    system, r, a = _shared_matrix(uv, weights, config, smoothness)
+    n = system.n[0]
     phi, psi, _ = designs(uv, config)
     operator = np.linalg.solve(a, (psi * weights[:, None]).T)  # (K C, L)
     trace = float(np.einsum("lc,cl->", phi, operator))  # tr H, H = phi operator
@@ -396,8 +402,7 @@ def shared_condition(uv: np.ndarray, weights: np.ndarray, config: FitConfig, smo
     key = _cache_key(uv, weights, config, smoothness)
     found = _COND.get(key)
     if found is None:
-        system = _shared_normal(uv, weights, config)
-        eig = eigenvalues(system.gram[0] + system.n[0] * penalty(config, smoothness))
+        eig = eigenvalues(_shared_matrix(uv, weights, config, smoothness)[2])
         found = np.full(config.layout.count, eig[-1] / eig[0])
         found.flags.writeable = False
         found = _remember(_COND, key, found)
