@@ -2,9 +2,11 @@
 
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
-- fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; for bbox on
-  Warp the staged kernel (v9, ``fitting = "staged"``) in the "v9" column beside today's
-  (``fitting = "auto"``: v3, ``fit_patches``);
+- fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; on Warp the
+  other kernel beside the default, same run: for bbox the staged v9 (``fitting = "staged"``)
+  beside v3 (``fit_patches``), for canonical the float64 v3 (``shared_fit = "float64"``,
+  ``fit_shared``) and v11 at two faces a thread (``shared_per_thread = 2``) beside v11 (on
+  GPUs: ``fit_shared32``, float32 on transposed points; on the CPU one BLAS GEMM);
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
   beside its share of the write floor (bytes written / the copy rate of the same run); on
   GPUs every Warp kernel (EVALUATIONS: v10 and v9 for depth alone, v4 tiles, v3 grid) beside
@@ -191,17 +193,33 @@ def bench_fit(
                     backend.fit_shared_arrays(shared, points_dev, config)  # noqa: B023
 
             row["device_faces_per_s"] = faces / median_time(run, backend, repeats)
-            if param == "bbox" and hasattr(backend, "fitting"):
-                # the candidate per-face kernel (v9: staged), same run, same buffers
-                backend.fitting = "staged"
+            # the other kernels beside the default, same run, same buffers: per face the staged
+            # v9; shared the float64 v3 (``fit_shared``) and v11 at two faces a thread
+            variants = FIT_VARIANTS["bbox" if param == "bbox" else "shared"]
+            for label, knobs in variants.items():
+                if not all(hasattr(backend, knob) for knob in knobs):
+                    continue
+                before = {knob: getattr(backend, knob) for knob in knobs}
+                for knob, value in knobs.items():
+                    setattr(backend, knob, value)
                 try:
-                    row["device_faces_per_s_v9"] = faces / median_time(run, backend, repeats)
+                    rate = faces / median_time(run, backend, repeats)
+                    row.setdefault("device_faces_per_s_kernels", {})[label] = rate
                 finally:
-                    backend.fitting = "auto"
+                    for knob, value in before.items():
+                        setattr(backend, knob, value)
         results[param] = row
     return results
 
 
+#: the Warp fit kernels timed beside the default: label -> WarpBackend attributes
+FIT_VARIANTS = {
+    "bbox": {"v9": {"fitting": "staged"}},
+    "shared": {
+        "v3": {"shared_fit": "float64"},
+        "v11x2": {"shared_fit": "float32", "shared_per_thread": 2},
+    },
+}
 #: the Warp dense-grid kernels timed beside the default: column -> ``WarpBackend.evaluation``
 EVALUATIONS = {"v10": "split", "v9": "product", "v4": "tiles", "v3": "grid"}
 
@@ -413,8 +431,11 @@ def print_table(report: dict, sizes) -> None:
         for param, row in entry["fit"].items():
             print(
                 f"{'':<16}{'fit ' + param:<22}{rate(row['host_faces_per_s']):>14}"
-                f"{rate(row.get('device_faces_per_s')):>16}{'':>23}"
-                f"{rate(row.get('device_faces_per_s_v9')):>12}"
+                f"{rate(row.get('device_faces_per_s')):>16}"
+                + "".join(
+                    f"   {label} {rate(value)}"
+                    for label, value in row.get("device_faces_per_s_kernels", {}).items()
+                )
             )
         for key, row in entry["evaluate"].items():
             floor = row.get("device_floor_share", row.get("host_floor_share"))

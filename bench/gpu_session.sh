@@ -7,6 +7,9 @@
 #   tests     the Warp CUDA tests (backends, kernels, device maps, store decoding)
 #   variants  the depth product by v8 tiles, Warp tile_matmul and cuBLAS beside the write floor
 #   opencl    the backend benchmark on NVIDIA's OpenCL platform, Warp CUDA in the same run
+#   fits      the fit kernels alone (bbox and canonical, 4 x 4 bicubic: v11 fit_shared32 beside
+#             the float64 v3 and v11 at two faces a thread; the staged v9 beside v3), checked
+#   modes     bb.fit end to end in its modes (issue 17: GCV and cv beside the fixed smoothness)
 #   coupled   the coupled fit (canonical: one operator on the device; the patch fit is in kernels)
 #             at 4 x 4, and at 8 x 8 (the canonical default) and 10 x 10 with the bending
 #             penalty, depth 512^2 beside it
@@ -60,6 +63,14 @@ fi
 if want opencl; then
   timeout 250 python3 bench/bench_backends.py --backends warp-cuda,opencl:NVIDIA --sizes 256,512 \
     --repeats 3 --json "$out/gpu-opencl.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-opencl.log"
+fi
+if want fits; then
+  timeout ${FITS_S:-150} python3 bench/bench_backends.py --backends warp-cuda --sizes "" --repeats 5 \
+    --json "$out/gpu-fits.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-fits.log"
+fi
+if want modes; then
+  timeout ${MODES_S:-200} python3 bench/bench_fit_modes.py --backends warp-cuda --faces 20000 \
+    --json "$out/gpu-fit-modes.json" 2>&1 | grep -v '^Module' | tee "$out/gpu-fit-modes.log"
 fi
 if want coupled; then
   timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit coupled --params canonical \

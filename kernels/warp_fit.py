@@ -26,6 +26,8 @@ FLOAT32_CONDITION = 1e4
 #: A^-1 (its smallest); on the test systems >= 0.8 of numpy's cond (power + inverse iteration
 #: at 6 + 10 steps: >= 0.7)
 LANCZOS_TOP, LANCZOS_LOW = 4, 6
+#: faces a ``fit_shared32`` thread group spans (a warp)
+SHARED_GROUP = 32
 
 
 def _solver(p: int, q: int, module: str) -> SimpleNamespace:
@@ -451,6 +453,79 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
             out_nets[f, k, c] = wp.vec3(float(acc[c, 0]), float(acc[c, 1]), float(acc[c, 2]))
 
     return SimpleNamespace(fit_patches=fit_patches, fit_shared=fit_shared, Column=Column)
+
+
+@functools.cache
+def shared32_kernels(p: int, q: int, per_thread: int = 1) -> SimpleNamespace:
+    """``fit_shared32`` and its ``Column32`` type (C float32) for degree (p, q) and
+    ``per_thread`` faces a thread (1 or 2: each operator column loaded serves 3 or 6 x C
+    multiply-adds), in a module of their own (compiled only where they run: GPUs; the CPU fits
+    a shared uv by BLAS)."""
+    C = (p + 1) * (q + 1)
+    Column32 = wp.types.vector(length=C, dtype=float)
+    Rhs32 = wp.types.matrix(shape=(C, 3), dtype=float)
+    PAIR = per_thread == 2
+    module = f"bezier_batch_warp_fit_shared32_p{p}_q{q}_t{per_thread}"
+    wp.set_module_options({"enable_backward": False, "max_unroll": 36}, module=module)
+
+    @wp.kernel(name="fit_shared32", module=module)
+    def fit_shared32(
+        pseudo_inverse: wp.array(dtype=Column32),
+        members: wp.array(dtype=wp.int32),
+        member_count: wp.array(dtype=wp.int32),
+        points_t: wp.array2d(dtype=wp.vec3),
+        out_nets: wp.array3d(dtype=wp.vec3),
+    ):
+        """``fit_shared`` in float32 on transposed points: nets (F, K, C) = pseudo_inverse (K, M)
+        of C float32 . points_t (L, F). Thread per (k, f) (and f + SHARED_GROUP with PAIR) in
+        groups of SHARED_GROUP x per_thread faces, f fastest, then k, then the group: a warp
+        reads one landmark of 32 faces (coalesced) and the same operator column (a
+        broadcast), and a group's patches run together, so its faces' points come from DRAM
+        once. Accumulates in float32 (for operators whose row sums of |entries| keep the
+        rounding small: ``SHARED_FLOAT32_ROWSUM``)."""
+        tid = wp.tid()
+        faces = points_t.shape[1]
+        patches = out_nets.shape[1]
+        group = SHARED_GROUP
+        lane = tid % group
+        rest = tid // group
+        k = rest % patches
+        f = (rest // patches) * group * per_thread + lane
+        if f >= faces:
+            return
+        g = wp.min(f + group, faces - 1)  # PAIR's second face (itself again past the end)
+        width = members.shape[0] // patches
+        acc = Rhs32()
+        acc2 = Rhs32()
+        for n in range(member_count[k]):
+            m = members[k * width + n]
+            x = points_t[m, f]
+            column = pseudo_inverse[k * width + n]
+            for c in range(C):
+                acc[c, 0] += column[c] * x[0]
+                acc[c, 1] += column[c] * x[1]
+                acc[c, 2] += column[c] * x[2]
+            if wp.static(PAIR):
+                y = points_t[m, g]
+                for c in range(C):
+                    acc2[c, 0] += column[c] * y[0]
+                    acc2[c, 1] += column[c] * y[1]
+                    acc2[c, 2] += column[c] * y[2]
+        for c in range(C):
+            out_nets[f, k, c] = wp.vec3(acc[c, 0], acc[c, 1], acc[c, 2])
+        if wp.static(PAIR):
+            if f + group < faces:
+                for c in range(C):
+                    out_nets[f + group, k, c] = wp.vec3(acc2[c, 0], acc2[c, 1], acc2[c, 2])
+
+    return SimpleNamespace(fit_shared32=fit_shared32, Column32=Column32)
+
+
+@wp.kernel(module="bezier_batch_warp_fit_shared")
+def transpose_points(points: wp.array2d(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3)):
+    """out (L, F) = points (F, L) transposed; thread per (l, f), f fastest (coalesced writes)."""
+    i, f = wp.tid()
+    out[i, f] = points[f, i]
 
 
 # -- v9 per-face fit: candidates per batch, assembly in shared-memory tiles, float32 solve ------

@@ -130,6 +130,15 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     np.testing.assert_array_equal(cpu.evaluate(result.nets, grid, BACKEND_CHANNELS), whole)
 
 
+@pytest.fixture(scope="module", params=["warp-cpu", "warp-cuda"])
+def dense(request):
+    """Both Warp devices (warp-cuda where a GPU is here): the dense-grid and shared-fit
+    kernels."""
+    if request.param == "warp-cuda" and not cuda_available():
+        pytest.skip("no CUDA GPU here")
+    return bb.get_backend(request.param)
+
+
 @pytest.mark.parametrize(
     "config",
     [
@@ -138,25 +147,43 @@ def test_chunked_launches_match_one_launch(cpu, real_face, monkeypatch):
     ],
     ids=["coupled-10x10", "patch-3x5"],
 )
-def test_shared_fit_kernel_matches_the_cpu_gemm(cpu, monkeypatch, config, real_face):
-    """warp-cpu fits a shared uv by one BLAS GEMM; ``fit_shared`` (the GPUs' kernel) agrees
-    with it on the CPU, and both with the float64 reference."""
-    faces = np.concatenate([synthetic_faces(4, seed=9), real_face[None]])
+@pytest.mark.parametrize("kernel", ["float32", "float32-pairs", "float64"])
+@pytest.mark.parametrize("count", [1, 5, 70, 96])  # one face, part of a group, 3 groups
+def test_shared_fit_kernels_match_the_reference(
+    dense, monkeypatch, config, kernel, count, real_face
+):
+    """The default shared fit (warp-dense: one BLAS GEMM; GPUs: ``fit_shared32``) and each kernel
+    (``fit_shared32``, float32 on transposed points, one or two faces a thread, and
+    ``fit_shared``, float64) agree with the float64 reference, on batches that fill no whole
+    thread group and ones that do."""
+    faces = np.concatenate([synthetic_faces(count - 1, seed=9), real_face[None]])
     want = bb.fit(faces, config, backend="numpy").nets.nets
-    gemm = bb.fit(faces, config, backend=cpu).nets.nets
-    monkeypatch.setattr(cpu, "shared_fit", "kernel")
-    kernel = bb.fit(faces, config, backend=cpu).nets.nets
+    default = bb.fit(faces, config, backend=dense).nets.nets
+    monkeypatch.setattr(dense, "shared_fit", kernel.split("-")[0])
+    monkeypatch.setattr(dense, "shared_per_thread", 2 if kernel.endswith("pairs") else 1)
+    monkeypatch.setattr(dense, "_operators", {})
+    got = bb.fit(faces, config, backend=dense).nets.nets
+    # one operator a smoothness chosen; all well within float32's reach
+    assert all(op.operator32 is not None for op in dense._operators.values())
     scale = np.abs(want).max()
-    assert np.abs(gemm - want).max() <= 1e-5 * scale
-    assert np.abs(kernel - want).max() <= 1e-5 * scale
+    assert np.abs(default - want).max() <= 1e-5 * scale
+    assert np.abs(got - want).max() <= 1e-5 * scale
 
 
-@pytest.fixture(scope="module", params=["warp-cpu", "warp-cuda"])
-def dense(request):
-    """Both Warp devices for the dense-grid kernels (warp-cuda where a GPU is here)."""
-    if request.param == "warp-cuda" and not cuda_available():
-        pytest.skip("no CUDA GPU here")
-    return bb.get_backend(request.param)
+def test_shared_fit_keeps_float64_for_operators_whose_rounding_would_show(
+    dense, monkeypatch, real_face
+):
+    """The paper's operators (ridge 1e-9, no smoothness: row sums of |entries| in the
+    thousands) are applied in float64 (``fit_shared``) even where float32 is asked for."""
+    config = bb.FitConfig.paper(param="canonical", patches=(4, 4))
+    faces = np.stack([real_face, real_face * 1.1])
+    monkeypatch.setattr(dense, "shared_fit", "float32")
+    monkeypatch.setattr(dense, "_operators", {})
+    got = bb.fit(faces, config, backend=dense).nets.nets
+    (operator,) = dense._operators.values()
+    assert operator.operator32 is None
+    want = bb.fit(faces, config, backend="numpy").nets.nets  # the points' float32 rounding
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.abs(want).max())  # shows
 
 
 # (degree, patches, grid H x W, faces): the dense kernels' edges: a single face, grids that are

@@ -41,6 +41,12 @@ ROWS_BUDGET = 1 << 28  # bytes of per-row coefficients in flight during one eval
 MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit integers
 FIT_SCRATCH_BYTES = 1 << 30  # scratch of the staged fit's chunk (moments, lists, factors)
 FIT_MAX_LANDMARKS = 2048  # per-face fits of more landmarks a face take fit_patches (v3)
+#: a shared operator is applied in float32 (``fit_shared32``) when every row's sum of |entries|
+#: is at most this; measured against float64 on synthetic faces, largest error / largest net:
+#: row sums 24-34 (the canonical 4 x 4 patch and 4 x 4, 10 x 10 coupled operators) 5-9e-7,
+#: 262 (no smoothness) 1.0e-6; the paper's operators (ridge 1e-9: 2,886 at 4 x 4, 5,122 at
+#: 8 x 8) 8.6e-6 and 1.3e-5, so they keep float64 (``fit_shared``)
+SHARED_FLOAT32_ROWSUM = 1e3
 # Warp's CPU tiles keep their "shared memory" behind one static pointer (tile.h: not
 # thread_local on x86), so CPU launches of tile kernels from two threads at once corrupt each
 # other (seen: segfaults with the face split); they take turns under this lock
@@ -156,10 +162,12 @@ class GridTables:
 @dataclass(frozen=True)
 class SharedOperator:
     """Regularised pseudo-inverse of a shared parameterisation, per patch: operator (K, M) of
-    C float64 on the landmarks ``members`` (K, M) inside each window; counts and cond (K,);
-    ``dense`` (K C, L) float64, the same map on the host (the CPU's fit by BLAS)."""
+    C float64 on the landmarks ``members`` (K, M) inside each window; ``operator32`` the same
+    in float32, or None where its rounding would show (``SHARED_FLOAT32_ROWSUM``); counts and
+    cond (K,); ``dense`` (K C, L) float64, the same map on the host (the CPU's fit by BLAS)."""
 
     operator: object
+    operator32: object
     members: object
     member_count: object
     counts: np.ndarray
@@ -284,9 +292,13 @@ class WarpBackend:
     fitting = "auto"
     #: the shared-parameterisation fit: "auto" (on the CPU one BLAS GEMM of the float64
     #: operator for all faces: the 10 x 10 coupled operator is dense, 2.2 M multiply-adds a face,
-    #: which Warp's scalar CPU code runs ~10x slower; on GPUs ``fit_shared``) or "kernel"
-    #: (``fit_shared`` everywhere)
+    #: which Warp's scalar CPU code runs ~10x slower; on GPUs "float32" where the operator
+    #: allows it, else "float64"), "float32" (v11: ``fit_shared32`` on transposed points, float32
+    #: operator and sums, where the operator allows it; else "float64") or "float64" (v3:
+    #: ``fit_shared``, float64 sums, gathers from the points as stored)
     shared_fit = "auto"
+    #: faces a ``fit_shared32`` thread (1 or 2)
+    shared_per_thread = 1
 
     def __init__(self, name: str, device: str):
         self.wp = _warp()
@@ -732,8 +744,14 @@ class WarpBackend:
                 members[k, : m.size] = m
                 table[k, : m.size] = operator[k][:, m].T
             column = self.kernels_fit.fit_kernels(*config.degree).Column
+            flat = table.reshape(-1, config.coefficients)
+            benign = np.abs(operator).sum(axis=-1).max() <= SHARED_FLOAT32_ROWSUM
+            column32 = self.kernels_fit.shared32_kernels(*config.degree).Column32
             self._operators[key] = SharedOperator(
-                wp.array(table.reshape(-1, config.coefficients), dtype=column, device=self.device),
+                wp.array(flat, dtype=column, device=self.device),
+                wp.array(flat.astype(np.float32), dtype=column32, device=self.device)
+                if benign
+                else None,
                 wp.array(members.ravel(), dtype=wp.int32, device=self.device),
                 wp.array(inside.sum(axis=1).astype(np.int32), dtype=wp.int32, device=self.device),
                 counts,
@@ -752,17 +770,41 @@ class WarpBackend:
             nets = wp.array(host.reshape(faces, k, c, 3), dtype=wp.vec3, device=self.device)
             return DeviceNets(nets, None, None)
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
-        kernel = self.kernels_fit.fit_kernels(*config.degree).fit_shared
-        inputs = [shared.operator, shared.members, shared.member_count]
-
-        def run(lo: int, hi: int) -> None:
+        if shared.operator32 is not None and self.shared_fit != "float64":
+            per_thread = self.shared_per_thread
+            kernel = self.kernels_fit.shared32_kernels(*config.degree, per_thread).fit_shared32
+            inputs = [shared.operator32, shared.members, shared.member_count]
+            points_t = wp.empty((points.shape[1], faces), dtype=wp.vec3, device=self.device)
             wp.launch(
-                kernel,
-                dim=(hi - lo) * k,
-                inputs=[*inputs, points[lo:hi]],
-                outputs=[nets[lo:hi]],
+                self.kernels_fit.transpose_points,
+                dim=points_t.shape,
+                inputs=[points],
+                outputs=[points_t],
                 device=self.device,
             )
+            group = self.kernels_fit.SHARED_GROUP * per_thread
+
+            def run(lo: int, hi: int) -> None:
+                wp.launch(
+                    kernel,
+                    dim=-(-(hi - lo) // group) * self.kernels_fit.SHARED_GROUP * k,
+                    inputs=[*inputs, points_t[:, lo:hi]],
+                    outputs=[nets[lo:hi]],
+                    device=self.device,
+                )
+
+        else:
+            kernel = self.kernels_fit.fit_kernels(*config.degree).fit_shared
+            inputs = [shared.operator, shared.members, shared.member_count]
+
+            def run(lo: int, hi: int) -> None:
+                wp.launch(
+                    kernel,
+                    dim=(hi - lo) * k,
+                    inputs=[*inputs, points[lo:hi]],
+                    outputs=[nets[lo:hi]],
+                    device=self.device,
+                )
 
         self._split(kernel, faces, run)
         return DeviceNets(nets, None, None)
