@@ -187,17 +187,37 @@ def device_maps(
     evaluates its own channels there (and renders those of ``surface.device_rendered``); those
     that ``surface.needs_host`` (uncertainty, position and normal with a base) are composed on
     the host and copied to the device."""
+    maps, wait = start_device_maps(engine, nets, grid, channels, uncertainty)
+    if wait is not None:
+        wait()
+    return maps
+
+
+def start_device_maps(
+    engine: Backend,
+    nets: ControlNets,
+    grid: GridSpec,
+    channels: tuple[str, ...],
+    uncertainty: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[dict, Callable[[], None] | None]:
+    """``device_maps`` begun: (maps, wait) with ``wait()`` blocking until they are complete,
+    or None where they are already (a backend without ``start_device_maps``, channels
+    composed on the host or rendered)."""
     rendered = surface.device_rendered(engine, nets, channels)
     host = tuple(c for c in channels if surface.needs_host(nets, (c,)) and c not in rendered)
     own = tuple(c for c in channels if c not in host and c not in rendered)
-    maps = engine.device_maps(nets, grid, own) if own else {}
+    maps, wait = {}, None
+    if own and hasattr(engine, "start_device_maps") and not rendered and not host:
+        maps, wait = engine.start_device_maps(nets, grid, own)
+    elif own:
+        maps = engine.device_maps(nets, grid, own)
     if rendered:
         maps.update(engine.render_maps(nets, grid, rendered))
     if host:
         stacked = surface.evaluate(engine, nets, grid, host, uncertainty)
         for name, values in split_channels(stacked, host).items():
             maps[name] = engine.device_array(values)
-    return {name: maps[name] for name in channels}
+    return {name: maps[name] for name in channels}, wait
 
 
 def check_device_maps(engine: Backend) -> None:

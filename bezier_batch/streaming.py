@@ -7,7 +7,8 @@ Two threads, each ``prefetch`` batches ahead of the next stage (bounded queues):
     calling thread    for batch in stream: use batch.maps (DLPack arrays)
 
 So while the consumer holds batch i, the device thread computes batch i + 1 and the reader
-reads batch i + 2: up to ``prefetch + 2`` batches of maps exist on the device at once.
+reads batch i + 2: up to ``prefetch + 2`` batches of maps exist on the device at once (one more
+on a GPU, where the device thread begins a batch before it hands on the one before).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .api import check_device_maps, device_maps, fit_checked
+from .api import check_device_maps, fit_checked, start_device_maps
 from .backends import Backend, get_backend
 from .config import FitConfig, GridSpec, parse_channels
 from .params import face_problems
@@ -288,11 +289,33 @@ def _store_batches(store, size: int, failed) -> Generator[_Work]:
 def _evaluated(
     work: Iterable[_Work], engine: Backend, config: FitConfig, grid: GridSpec, channels
 ) -> Generator[Batch]:
-    """Each batch's maps on the device: stored nets evaluated, landmarks fitted first."""
+    """Each batch's maps on the device: stored nets evaluated, landmarks fitted first. Where
+    the backend computes asynchronously (a GPU), batch i + 1 is begun before batch i is
+    awaited and handed on, so the device never waits for this thread's Python."""
+    pending = None  # (batch, wait) begun, not yet complete
     for item in work:
-        if item.nets is None:
-            fitted = fit_checked(item.landmarks, item.ids, config, engine)
-            maps = device_maps(engine, fitted.nets, grid, channels, fitted.uncertainty_points)
+        try:
+            if item.nets is None:
+                fitted = fit_checked(item.landmarks, item.ids, config, engine)
+                begun = start_device_maps(
+                    engine, fitted.nets, grid, channels, fitted.uncertainty_points
+                )
+            else:
+                begun = start_device_maps(engine, item.nets, grid, channels)
+        except BaseException:
+            if pending is not None:  # the batches before an error first
+                pending[1]()
+                yield pending[0]
+            raise
+        if pending is not None:
+            pending[1]()
+            yield pending[0]
+            pending = None
+        maps, wait = begun
+        if wait is None:
+            yield Batch(item.ids, item.index, maps)
         else:
-            maps = device_maps(engine, item.nets, grid, channels)
-        yield Batch(item.ids, item.index, maps)
+            pending = (Batch(item.ids, item.index, maps), wait)
+    if pending is not None:
+        pending[1]()
+        yield pending[0]

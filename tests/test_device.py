@@ -248,6 +248,45 @@ def test_stream_prepares_next_batch_while_consumer_holds_one():
         assert [b.ids[0] for b in s] == ["2", "4", "6", "8", "10"]
 
 
+class Deferred:
+    """A backend that begins its maps (``start_device_maps``) and completes them in ``wait``,
+    logging both, as a GPU does; ``fail_at``: the begin call that raises."""
+
+    def __init__(self, inner, fail_at: int | None = None):
+        self.inner, self.name, self.log, self.fail_at = inner, inner.name, [], fail_at
+        self.fit, self.evaluate_points = inner.fit, inner.evaluate_points
+        self.device_maps = inner.device_maps
+
+    def start_device_maps(self, nets, grid, channels):
+        begun = sum(entry[0] == "begin" for entry in self.log)
+        if begun == self.fail_at:
+            raise RuntimeError("the device failed")
+        self.log.append(("begin", begun))
+        maps = self.inner.device_maps(nets, grid, channels)
+        return maps, lambda: self.log.append(("wait", begun))
+
+
+def test_stream_begins_the_next_batch_before_handing_one_on():
+    """On an asynchronous backend the device thread begins batch i + 1 before it awaits batch
+    i and hands it on; batches stay whole and in order, and an error beginning a batch comes
+    after the batches before it, each awaited."""
+    faces = bb.synthetic_faces(7, seed=6)
+    deferred = Deferred(bb.get_backend("numpy"))
+    ids, _, maps = collect(bb.stream(faces, 3, GRID, "depth", deferred))
+    assert ids == [str(i) for i in range(7)]
+    np.testing.assert_allclose(maps["depth"], bb.fit(faces).evaluate(GRID, "depth")["depth"])
+    assert deferred.log == [
+        ("begin", 0), ("begin", 1), ("wait", 0), ("begin", 2), ("wait", 1), ("wait", 2)
+    ]  # fmt: skip
+    failing = Deferred(bb.get_backend("numpy"), fail_at=2)
+    got = []
+    with pytest.raises(RuntimeError, match="the device failed"):
+        for b in bb.stream(faces, 3, GRID, "depth", failing):
+            got += b.ids
+    assert got == [str(i) for i in range(6)]
+    assert failing.log == [("begin", 0), ("begin", 1), ("wait", 0), ("wait", 1)]
+
+
 def test_stream_early_stop_ends_threads():
     """close(), leaving a with block and dropping the stream all end both threads, also
     while the device thread is busy and while it waits on a full queue."""

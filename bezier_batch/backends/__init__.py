@@ -31,7 +31,9 @@ A backend whose arrays export DLPack (Warp, NumPy) can leave maps on its device:
 
 one C-contiguous array per channel, complete when returned (``FitResult.evaluate(device=True)``
 and ``bb.stream`` use them; channels composed on the host go through ``device_array``). OpenCL
-has none: pyopencl arrays export no DLPack.
+has none: pyopencl arrays export no DLPack. Warp also has ``start_device_maps(nets, grid,
+channels) -> (maps, wait)``, the same begun and not awaited (``wait`` None where complete), by
+which ``bb.stream`` begins a batch before handing on the one before.
 """
 
 from __future__ import annotations

@@ -198,8 +198,8 @@ def _libcuda() -> ctypes.CDLL:
 
 
 class _Copy:
-    """``evaluate_async``'s wait on a GPU: blocks until the copy has ended, and keeps the
-    copy's device source alive until then."""
+    """``evaluate_async``'s (and ``start_device_maps``') wait on a GPU: blocks until the event
+    (the copy's, the evaluation's) has passed, and keeps ``source`` alive until then."""
 
     def __init__(self, wp, event, source):
         self.wp, self.event, self.source = wp, event, source
@@ -316,6 +316,7 @@ class WarpBackend:
         self._operators: dict[tuple, SharedOperator] = {}
         self._constants: dict[tuple, tuple] = {}
         self._copies = None  # the copy stream of evaluate_async, on GPUs
+        self._uploads = None  # the stream of _upload, on GPUs
 
     # -- host interface (the Protocol) ------------------------------------------------------
 
@@ -395,17 +396,27 @@ class WarpBackend:
         (F, H, W, 3) for the others, each C-contiguous (compact DLPack strides, which JAX's
         import needs), so one evaluation per channel; complete when returned (the CUDA array
         interface carries no stream)."""
-        device_nets = self.device_nets(nets)
+        maps, wait = self.start_device_maps(nets, grid, channels)
+        if wait is not None:
+            wait()
+        return maps
+
+    def start_device_maps(self, nets: ControlNets, grid: GridSpec, channels: tuple[str, ...]):
+        """``device_maps`` begun: (maps, wait), where ``wait()`` blocks until the maps are
+        complete (None on the CPU, where they are when returned). On a GPU the nets (and the
+        mask's outline) are uploaded on a stream of their own, so this returns without waiting
+        for the device's earlier work: the next batch is prepared while this one computes."""
+        device_nets = self.device_nets(nets, upload=True)
         outline = None
         if "mask" in channels and nets.outline is not None:
-            outline = self.to_device(nets.outline, self.wp.vec2)
+            outline = self._upload(nets.outline, self.wp.vec2)
         maps = {}
         for name in channels:
             out = self.evaluate_arrays(device_nets, nets.config, grid, (name,), outline)
             maps[name] = out.reshape(out.shape[:3]) if CHANNELS[name] == 1 else out
-        if self.device.is_cuda:
-            self.wp.synchronize_stream(self.device.stream)
-        return maps
+        if not self.device.is_cuda:
+            return maps, None
+        return maps, _Copy(self.wp, self.device.stream.record_event(), None)
 
     def evaluate_points(self, nets: ControlNets, uv: np.ndarray) -> np.ndarray:
         """Surface points (F, N, 3) float32 at uv (N, 2) or (F, N, 2)."""
@@ -574,6 +585,21 @@ class WarpBackend:
         return self.wp.array(
             np.ascontiguousarray(array, np.float32), dtype=dtype, device=self.device
         )
+
+    def _upload(self, array: np.ndarray, dtype):
+        """``to_device`` that on a GPU copies on the upload stream, which the device's stream
+        then waits for: a copy on the device's own stream would first wait for all the work
+        queued there. ``array`` is pageable host memory (the copy has read it on return)."""
+        if not self.device.is_cuda:
+            return self.to_device(array, dtype)
+        wp = self.wp
+        host = wp.array(np.ascontiguousarray(array, np.float32), dtype=dtype, device="cpu")
+        out = wp.empty(host.shape, dtype=dtype, device=self.device)
+        if self._uploads is None:
+            self._uploads = wp.Stream(self.device)
+        wp.copy(out, host, stream=self._uploads)
+        self.device.stream.wait_stream(self._uploads)
+        return out
 
     def fit_arrays(self, uv, points, config: FitConfig, weights) -> DeviceNets:
         """Per-face fit of device uv (F, L) vec2, points (F, L) vec3, weights (F, L):
@@ -1073,13 +1099,15 @@ class WarpBackend:
         )
         return errors, rmse, largest
 
-    def device_nets(self, nets: ControlNets) -> DeviceNets:
-        """The device copy of ``nets``: the one fit left there, else an upload (remembered)."""
+    def device_nets(self, nets: ControlNets, upload: bool = False) -> DeviceNets:
+        """The device copy of ``nets``: the one fit left there, else an upload (remembered);
+        ``upload``: by ``_upload`` (on GPUs its own stream) instead of ``to_device``."""
         found = self._nets.get(id(nets.nets))
         if found is not None and found[0]() is nets.nets:
             return found[1]
         flat = np.asarray(nets.nets).reshape(nets.faces, nets.config.layout.count, -1, 3)
-        device = DeviceNets(self.to_device(flat, self.wp.vec3), None, None)
+        send = self._upload if upload else self.to_device
+        device = DeviceNets(send(flat, self.wp.vec3), None, None)
         if isinstance(nets.nets, np.ndarray) and not nets.nets.flags.writeable:
             self._remember(nets.nets, device)
         return device
