@@ -39,9 +39,11 @@ if want variants; then
     | grep -v '^Module' | tee "$out/gpu-depth-variants.log"
 fi
 if want tests; then
-  BEZIER_BATCH_BACKENDS=warp-cuda,opencl:NVIDIA timeout 240 python3 -m pytest -q -p no:cacheprovider \
-    tests/test_backends.py tests/test_warp.py tests/test_device.py tests/test_fidelity.py \
-    tests/test_store.py -k "cuda or NVIDIA" 2>&1 | tee "$out/gpu-tests.log" | tail -15
+  # TESTS_FILES / TESTS_K narrow them (e.g. TESTS_K="cuda and shared_fit")
+  BEZIER_BATCH_BACKENDS=warp-cuda,opencl:NVIDIA timeout ${TESTS_S:-240} python3 -m pytest -q \
+    -p no:cacheprovider ${TESTS_FILES:-tests/test_backends.py tests/test_warp.py \
+    tests/test_device.py tests/test_fidelity.py tests/test_store.py} -k "${TESTS_K:-cuda or NVIDIA}" \
+    2>&1 | tee "$out/gpu-tests.log" | tail -15
 fi
 if want kernels; then
   timeout ${KERNELS_S:-300} python3 bench/bench_backends.py --backends warp-cuda --sizes 256,512 --repeats 3 \
