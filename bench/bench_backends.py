@@ -3,10 +3,11 @@
 Prints a short table and writes JSON (``--json``, default bench/results/<card-or-host>.json):
 
 - fit faces/s with a per-face (bbox) and a shared (canonical) parameterisation; on Warp the
-  other kernel beside the default, same run: for bbox the staged v9 (``fitting = "staged"``)
-  beside v3 (``fit_patches``), for canonical the float64 v3 (``shared_fit = "float64"``,
-  ``fit_shared``) and v11 at two faces a thread (``shared_per_thread = 2``) beside v11 (on
-  GPUs: ``fit_shared32``, float32 on transposed points; on the CPU one BLAS GEMM);
+  other kernels beside the default, same run: for bbox the staged v9 (``fitting = "staged"``)
+  and v12 (``fitting = "transposed"``: v3 on (L, F) inputs) beside v3 (``fit_patches``);
+  for canonical the float64 v3 (``shared_fit = "float64"``, ``fit_shared``) and v11 at two
+  faces a thread (``shared_per_thread = 2``) beside v11 (on GPUs: ``fit_shared32``, float32
+  on transposed points; on the CPU one BLAS GEMM);
 - evaluate samples/s and faces/s on H x W grids: depth, depth + mask and all channels, each
   beside its share of the write floor (bytes written / the copy rate of the same run); on
   GPUs every Warp kernel (EVALUATIONS: v10 and v9 for depth alone, v4 tiles, v3 grid) beside
@@ -194,7 +195,7 @@ def bench_fit(
 
             row["device_faces_per_s"] = faces / median_time(run, backend, repeats)
             # the other kernels beside the default, same run, same buffers: per face the staged
-            # v9; shared the float64 v3 (``fit_shared``) and v11 at two faces a thread
+            # v9 and v12; shared the float64 v3 (``fit_shared``) and v11 at two faces a thread
             variants = FIT_VARIANTS["bbox" if param == "bbox" else "shared"]
             for label, knobs in variants.items():
                 if not all(hasattr(backend, knob) for knob in knobs):
@@ -214,7 +215,7 @@ def bench_fit(
 
 #: the Warp fit kernels timed beside the default: label -> WarpBackend attributes
 FIT_VARIANTS = {
-    "bbox": {"v9": {"fitting": "staged"}},
+    "bbox": {"v9": {"fitting": "staged"}, "v12": {"fitting": "transposed"}},
     "shared": {
         "v3": {"shared_fit": "float64"},
         "v11x2": {"shared_fit": "float32", "shared_per_thread": 2},

@@ -15,6 +15,7 @@ coefficients, c = i * (q + 1) + j.
 import functools
 import math
 from types import SimpleNamespace
+from typing import Any
 
 import warp as wp
 
@@ -236,9 +237,12 @@ def _solver(p: int, q: int, module: str) -> SimpleNamespace:
 
 
 @functools.cache
-def fit_kernels(p: int, q: int) -> SimpleNamespace:
+def fit_kernels(p: int, q: int, transposed: bool = False) -> SimpleNamespace:
     """``fit_patches``, ``fit_shared`` and the latter's ``Column`` type (C float64) for degree
-    (p, q), compiled once per process in one module per degree."""
+    (p, q), compiled once per process in one module per degree. ``transposed`` (v12):
+    ``fit_patches`` reads uv, points and weights as (L, F) and runs a warp's faces' patches
+    together (``SHARED_GROUP`` faces, then k), so its loads coalesce and a face's landmarks
+    come from DRAM once, not once a patch."""
     P, Q = p + 1, q + 1
     C = P * Q
     # the triangular loops take constant bounds (an unrolled loop's variable is one, i + 1 is
@@ -254,7 +258,8 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
     Column = wp.types.vector(length=C, dtype=wp.float64)
     Coeffs32 = wp.types.vector(length=C, dtype=float)
     Packed32 = wp.types.vector(length=C * (C + 1) // 2, dtype=float)
-    module = f"bezier_batch_warp_fit_p{p}_q{q}"
+    TRANSPOSED = transposed
+    module = f"bezier_batch_warp_fit_p{p}_q{q}" + ("_t" if transposed else "")
     # unroll the moment loops (2p + 1 <= 17) and the system up to bicubic size; larger nets loop
     UNROLLED = 17
     wp.set_module_options({"enable_backward": False, "max_unroll": UNROLLED}, module=module)
@@ -307,9 +312,20 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
         landmarks in the degree-2p x 2q Bernstein basis; all arithmetic in float64.
         """
         tid = wp.tid()
-        faces = uv.shape[0]
-        k = tid // faces
-        f = tid - k * faces
+        if wp.static(TRANSPOSED):  # (L, F) inputs; a warp's faces' patches together
+            faces = uv.shape[1]
+            landmarks = uv.shape[0]
+            group = SHARED_GROUP
+            rest = tid // group
+            k = rest % windows.shape[0]
+            f = (rest // windows.shape[0]) * group + tid % group
+            if f >= faces:
+                return
+        else:
+            faces = uv.shape[0]
+            landmarks = uv.shape[1]
+            k = tid // faces
+            f = tid - k * faces
         win = windows[k]
         scale_u = wp.float64(1.0) / (win[1] - win[0])
         scale_v = wp.float64(1.0) / (win[3] - win[2])
@@ -318,10 +334,14 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
         rhs = Rhs()
         total = wp.float64(0.0)
         count = int(0)  # noqa: UP018 (a dynamic variable)
-        for m in range(uv.shape[1]):
-            w = wp.float64(weights[f, m])
+        for m in range(landmarks):
+            if wp.static(TRANSPOSED):
+                w = wp.float64(weights[m, f])
+                x = uv[m, f]
+            else:
+                w = wp.float64(weights[f, m])
+                x = uv[f, m]
             total += w
-            x = uv[f, m]
             s = (wp.float64(x[0]) - win[0]) * scale_u
             t = (wp.float64(x[1]) - win[2]) * scale_v
             zero = wp.float64(0.0)
@@ -350,7 +370,10 @@ def fit_kernels(p: int, q: int) -> SimpleNamespace:
                         wv = BINOMIAL_2Q[b] * pt[b] * qt[NT - 1 - b]
                         moments[a * NT + b] += wu * wv
                 # rhs[c] += w b^p_i(s) b^q_j(t) X
-                y = points[f, m]
+                if wp.static(TRANSPOSED):
+                    y = points[m, f]
+                else:
+                    y = points[f, m]
                 wx = w * wp.vec3d(wp.float64(y[0]), wp.float64(y[1]), wp.float64(y[2]))
                 for i in range(P):
                     wxi = BINOMIAL_P[i] * ps[i] * qs[p - i] * wx
@@ -522,8 +545,9 @@ def shared32_kernels(p: int, q: int, per_thread: int = 1) -> SimpleNamespace:
 
 
 @wp.kernel(module="bezier_batch_warp_fit_shared")
-def transpose_points(points: wp.array2d(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3)):
-    """out (L, F) = points (F, L) transposed; thread per (l, f), f fastest (coalesced writes)."""
+def transpose_points(points: wp.array2d(dtype=Any), out: wp.array2d(dtype=Any)):
+    """out (L, F) = points (F, L) transposed (vec3, vec2 or float); thread per (l, f), f
+    fastest (coalesced writes)."""
     i, f = wp.tid()
     out[i, f] = points[f, i]
 

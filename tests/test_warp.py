@@ -323,15 +323,21 @@ FIT_CASES = [
     ((4, 4), (2, 3), 2),
     ((5, 5), (2, 2), 3),
     ((2, 4), (4, 4), 6),
+    ((3, 3), (4, 4), 70),  # v12: two whole groups of 32 faces and part of a third
 ]
 
 
 def staged_and_thread(backend, monkeypatch, faces, config, weights=None):
-    """bb.fit of ``faces`` with the staged kernels (v9) and with fit_patches (v3)."""
+    """bb.fit of ``faces`` with the staged kernels (v9) and with fit_patches (v3); checks that
+    fit_patches on transposed inputs (v12) gives v3's nets exactly (the same sums)."""
     monkeypatch.setattr(backend, "fitting", "staged")
     staged = bb.fit(faces, config, backend=backend, weights=weights)
     monkeypatch.setattr(backend, "fitting", "thread")
     thread = bb.fit(faces, config, backend=backend, weights=weights)
+    monkeypatch.setattr(backend, "fitting", "transposed")
+    transposed = bb.fit(faces, config, backend=backend, weights=weights)
+    for name in ("nets", "counts", "cond"):
+        np.testing.assert_array_equal(getattr(transposed.nets, name), getattr(thread.nets, name))
     monkeypatch.setattr(backend, "fitting", "staged")
     return staged, thread
 

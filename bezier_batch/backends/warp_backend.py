@@ -287,8 +287,9 @@ class WarpBackend:
     evaluation = "auto"
     #: the per-face fit: "auto" ("thread", the kernel measured on GPUs and, on this CPU, 1.5x
     #: the staged one), "staged" (v9: candidates, assemble_patches in shared-memory tiles,
-    #: solve_patches in float32 with a float64 fallback; the GPU candidate, not yet measured on
-    #: one) or "thread" (v3: fit_patches, one thread per (patch, face))
+    #: solve_patches in float32 with a float64 fallback; 0.93x v3 on an H200), "thread" (v3:
+    #: fit_patches, one thread per (patch, face)) or "transposed" (v12: v3 on (L, F) inputs,
+    #: a warp's faces' patches together)
     fitting = "auto"
     #: the shared-parameterisation fit: "auto" (on the CPU one BLAS GEMM of the float64
     #: operator for all faces: the 10 x 10 coupled operator is dense, 2.2 M multiply-adds a face,
@@ -610,7 +611,8 @@ class WarpBackend:
         return self._fit_staged(uv, points, config, weights)
 
     def _fit_thread(self, uv, points, config: FitConfig, weights) -> DeviceNets:
-        """v3: ``fit_patches``, one thread per (patch, face) over all landmarks."""
+        """v3: ``fit_patches``, one thread per (patch, face) over all landmarks; v12
+        (``fitting == "transposed"``): the same on inputs transposed on the device to (L, F)."""
         wp = self.wp
         faces = points.shape[0]
         k, c = config.layout.count, config.coefficients
@@ -618,16 +620,25 @@ class WarpBackend:
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
         counts = wp.empty((faces, k), dtype=wp.int32, device=self.device)
         cond = wp.empty((faces, k), dtype=float, device=self.device)
-        kernel = self.kernels_fit.fit_kernels(*config.degree).fit_patches
+        transposed = self.fitting == "transposed"
+        kernel = self.kernels_fit.fit_kernels(*config.degree, transposed).fit_patches
+        group = self.kernels_fit.SHARED_GROUP
+        if transposed:
+            uv, points, weights = (self._transposed(a) for a in (uv, points, weights))
 
         def run(lo: int, hi: int) -> None:
+            if transposed:
+                face_range = (slice(None), slice(lo, hi))
+                dim = -(-(hi - lo) // group) * group * k
+            else:
+                face_range, dim = slice(lo, hi), (hi - lo) * k
             wp.launch(
                 kernel,
-                dim=(hi - lo) * k,
+                dim=dim,
                 inputs=[
-                    uv[lo:hi],
-                    points[lo:hi],
-                    weights[lo:hi],
+                    uv[face_range],
+                    points[face_range],
+                    weights[face_range],
                     windows,
                     gram,
                     COND_ITERATIONS,
@@ -752,6 +763,18 @@ class WarpBackend:
         self._split(solve.solve_patches, faces, run_range)
         return DeviceNets(nets, counts, cond)
 
+    def _transposed(self, array):
+        """A device (F, L) array as (L, F), by ``transpose_points``."""
+        out = self.wp.empty(array.shape[::-1], dtype=array.dtype, device=self.device)
+        self.wp.launch(
+            self.kernels_fit.transpose_points,
+            dim=out.shape,
+            inputs=[array],
+            outputs=[out],
+            device=self.device,
+        )
+        return out
+
     def shared_operator(
         self, uv: np.ndarray, weights: np.ndarray, config: FitConfig
     ) -> SharedOperator:
@@ -800,14 +823,7 @@ class WarpBackend:
             per_thread = self.shared_per_thread
             kernel = self.kernels_fit.shared32_kernels(*config.degree, per_thread).fit_shared32
             inputs = [shared.operator32, shared.members, shared.member_count]
-            points_t = wp.empty((points.shape[1], faces), dtype=wp.vec3, device=self.device)
-            wp.launch(
-                self.kernels_fit.transpose_points,
-                dim=points_t.shape,
-                inputs=[points],
-                outputs=[points_t],
-                device=self.device,
-            )
+            points_t = self._transposed(points)
             group = self.kernels_fit.SHARED_GROUP * per_thread
 
             def run(lo: int, hi: int) -> None:
