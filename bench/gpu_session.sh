@@ -78,7 +78,7 @@ if want coupled; then
   timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit coupled --params canonical \
     --sizes "" --no-check --json "$out/gpu-fit-coupled.json" 2>&1 | grep -v '^Module' \
     | tee "$out/gpu-fit-coupled.log"
-  for n in 8 10; do  # the canonical default (8) and 10 x 10: the coupled bending fit, depth 512^2
+  for n in ${COUPLED_PATCHES:-8 10}; do  # 8 x 8 and the canonical default, 10 x 10: bending, depth 512^2
     timeout 100 python3 bench/bench_backends.py --backends warp-cuda --fit coupled --params canonical \
       --patches $n --penalty bending --sizes 512 --no-check --json "$out/gpu-fit-coupled-bending-$n.json" \
       2>&1 | grep -v '^Module' | tee "$out/gpu-fit-coupled-bending-$n.log"
