@@ -594,7 +594,8 @@ class WarpBackend:
         if not self.device.is_cuda:
             return self.to_device(array, dtype)
         wp = self.wp
-        host = wp.array(np.ascontiguousarray(array, np.float32), dtype=dtype, device="cpu")
+        source = np.ascontiguousarray(array, np.float32)
+        host = wp.array(source, dtype=dtype, device="cpu", copy=False)
         out = wp.empty(host.shape, dtype=dtype, device=self.device)
         if self._uploads is None:
             self._uploads = wp.Stream(self.device)
