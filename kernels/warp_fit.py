@@ -552,6 +552,10 @@ def transpose_points(points: wp.array2d(dtype=Any), out: wp.array2d(dtype=Any)):
     out[i, f] = points[f, i]
 
 
+for _dtype in (wp.vec3, wp.vec2, float):  # declared up front: the module builds once
+    wp.overload(transpose_points, [wp.array2d(dtype=_dtype), wp.array2d(dtype=_dtype)])
+
+
 # -- v9 per-face fit: candidates per batch, assembly in shared-memory tiles, float32 solve ------
 
 #: faces a ``mark_candidates`` thread scans for one landmark (their uv's bounding box is tested)
