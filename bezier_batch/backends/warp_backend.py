@@ -42,10 +42,11 @@ MAX_LAUNCH_ELEMENTS = (1 << 31) - 1  # kernels index flat outputs with 32-bit in
 FIT_SCRATCH_BYTES = 1 << 30  # scratch of the staged fit's chunk (moments, lists, factors)
 FIT_MAX_LANDMARKS = 2048  # per-face fits of more landmarks a face take fit_patches (v3)
 #: a shared operator is applied in float32 (``fit_shared32``) when every row's sum of |entries|
-#: is at most this; measured against float64 on synthetic faces, largest error / largest net:
-#: row sums 24-34 (the canonical 4 x 4 patch and 4 x 4, 10 x 10 coupled operators) 5-9e-7,
-#: 262 (no smoothness) 1.0e-6; the paper's operators (ridge 1e-9: 2,886 at 4 x 4, 5,122 at
-#: 8 x 8) 8.6e-6 and 1.3e-5, so they keep float64 (``fit_shared``)
+#: is at most this; measured against float64 on synthetic faces, largest error / largest net
+#: (``bench/shared_float32_probe.py``): row sums 17-34 (the canonical 4 x 4 patch and 4 x 4,
+#: 10 x 10 coupled operators) 5.1e-7 to 1.0e-6, 262 (no smoothness) 1.0e-6; the paper's
+#: operators (ridge 1e-9: 2,886 at 4 x 4, 5,122 at 8 x 8) 8.6e-6 and 1.3e-5, so they keep
+#: float64 (``fit_shared``)
 SHARED_FLOAT32_ROWSUM = 1e3
 # Warp's CPU tiles keep their "shared memory" behind one static pointer (tile.h: not
 # thread_local on x86), so CPU launches of tile kernels from two threads at once corrupt each
