@@ -5,6 +5,10 @@ section and names them through the symbol table. Build the cubins with
 ``wp.compile_aot_module(kernel.module, arch=90, module_dir=DIR, use_ptx=False)``, then:
 
     python bench/cubin_registers.py DIR/*.cubin
+
+or let it build the fit kernels' modules (NVRTC, no driver needed) and read them:
+
+    python bench/cubin_registers.py --fit
 """
 
 from __future__ import annotations
@@ -55,7 +59,42 @@ def kernel_resources(path: Path) -> dict[str, dict[str, int]]:
     return {k: v for k, v in out.items() if "kernel" in k}
 
 
+def fit_modules() -> dict:
+    """label -> Warp module of the bicubic fit kernels (v3, v12, v11 at one and two faces a
+    thread, the transposes)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from bezier_batch.kernel_sources import load_module
+
+    fit = load_module("warp_fit")
+    return {
+        "v3 fit_patches, fit_shared": fit.fit_kernels(3, 3).fit_patches.module,
+        "v12 fit_patches (transposed)": fit.fit_kernels(3, 3, True).fit_patches.module,
+        "v11 fit_shared32": fit.shared32_kernels(3, 3, 1).fit_shared32.module,
+        "v11x2 fit_shared32": fit.shared32_kernels(3, 3, 2).fit_shared32.module,
+        "transpose_points": fit.transpose_points.module,
+    }
+
+
+def build_and_read(modules: dict) -> int:
+    """Compile each module for sm_90 into a temporary folder and print its kernels'."""
+    import tempfile
+
+    import warp as wp
+
+    wp.config.quiet = True
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, module in modules.items():
+            folder = Path(tmp) / str(abs(hash(label)))
+            folder.mkdir()
+            wp.compile_aot_module(module, arch=90, module_dir=str(folder), use_ptx=False)
+            print(label)
+            main([str(c) for c in sorted(folder.glob("*.cubin"))])
+    return 0
+
+
 def main(argv: list[str]) -> int:
+    if argv == ["--fit"]:
+        return build_and_read(fit_modules())
     for name in argv:
         for kernel, found in kernel_resources(Path(name)).items():
             print(f"{kernel.split('_cuda_kernel')[0]:<40} {found}")
