@@ -27,7 +27,8 @@ FLOAT32_CONDITION = 1e4
 #: A^-1 (its smallest); on the test systems >= 0.8 of numpy's cond (power + inverse iteration
 #: at 6 + 10 steps: >= 0.7)
 LANCZOS_TOP, LANCZOS_LOW = 4, 6
-#: faces a ``fit_shared32`` thread group spans (a warp)
+#: faces of a thread group (a warp) of ``fit_shared32`` and the transposed ``fit_patches``,
+#: whose patches run together
 SHARED_GROUP = 32
 
 

@@ -299,7 +299,7 @@ class WarpBackend:
     #: operator and sums, where the operator allows it; else "float64") or "float64" (v3:
     #: ``fit_shared``, float64 sums, gathers from the points as stored)
     shared_fit = "auto"
-    #: faces a ``fit_shared32`` thread (1 or 2)
+    #: faces each ``fit_shared32`` thread fits (1, or 2: v11x2)
     shared_per_thread = 1
 
     def __init__(self, name: str, device: str):
