@@ -20,6 +20,9 @@ from typing import Any
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+# the named modules of this file's module-level kernels: no adjoints either
+for _module in ("bezier_batch_warp_fit_shared", "bezier_batch_warp_fit_candidates"):
+    wp.set_module_options({"enable_backward": False}, module=_module)
 
 #: condition numbers below this are estimated in float32 (relative error ~1e-7 x cond)
 FLOAT32_CONDITION = 1e4
