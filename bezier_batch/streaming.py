@@ -16,7 +16,7 @@ from __future__ import annotations
 import queue
 import threading
 import weakref
-from collections.abc import Generator, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -297,25 +297,24 @@ def _evaluated(
         try:
             if item.nets is None:
                 fitted = fit_checked(item.landmarks, item.ids, config, engine)
-                begun = start_device_maps(
+                maps, wait = start_device_maps(
                     engine, fitted.nets, grid, channels, fitted.uncertainty_points
                 )
             else:
-                begun = start_device_maps(engine, item.nets, grid, channels)
-        except BaseException:
-            if pending is not None:  # the batches before an error first
-                pending[1]()
-                yield pending[0]
-            raise
-        if pending is not None:
-            pending[1]()
-            yield pending[0]
-            pending = None
-        maps, wait = begun
+                maps, wait = start_device_maps(engine, item.nets, grid, channels)
+        finally:  # the batch before, also before an error
+            yield from _awaited(pending)
+        pending = (Batch(item.ids, item.index, maps), wait)
         if wait is None:
-            yield Batch(item.ids, item.index, maps)
-        else:
-            pending = (Batch(item.ids, item.index, maps), wait)
+            yield from _awaited(pending)
+            pending = None
+    yield from _awaited(pending)
+
+
+def _awaited(pending: tuple[Batch, Callable[[], None] | None] | None) -> Iterator[Batch]:
+    """The begun batch, once complete (nothing for None)."""
     if pending is not None:
-        pending[1]()
-        yield pending[0]
+        batch, wait = pending
+        if wait is not None:
+            wait()
+        yield batch

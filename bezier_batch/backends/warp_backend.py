@@ -624,19 +624,14 @@ class WarpBackend:
         cond = wp.empty((faces, k), dtype=float, device=self.device)
         transposed = self.fitting == "transposed"
         kernel = self.kernels_fit.fit_kernels(*config.degree, transposed).fit_patches
-        group = self.kernels_fit.SHARED_GROUP
         if transposed:
             uv, points, weights = (self._transposed(a) for a in (uv, points, weights))
 
         def run(lo: int, hi: int) -> None:
-            if transposed:
-                face_range = (slice(None), slice(lo, hi))
-                dim = -(-(hi - lo) // group) * group * k
-            else:
-                face_range, dim = slice(lo, hi), (hi - lo) * k
+            face_range = (slice(None), slice(lo, hi)) if transposed else slice(lo, hi)
             wp.launch(
                 kernel,
-                dim=dim,
+                dim=self._threads(hi - lo, k, grouped=transposed),
                 inputs=[
                     uv[face_range],
                     points[face_range],
@@ -765,6 +760,14 @@ class WarpBackend:
         self._split(solve.solve_patches, faces, run_range)
         return DeviceNets(nets, counts, cond)
 
+    def _threads(self, faces: int, patches: int, grouped: bool, per_thread: int = 1) -> int:
+        """Threads of a (patch, face) launch: one each, or with ``grouped`` (the kernels on
+        transposed inputs) SHARED_GROUP x ``per_thread`` faces a group, whole groups."""
+        if not grouped:
+            return faces * patches
+        group = self.kernels_fit.SHARED_GROUP
+        return -(-faces // (group * per_thread)) * group * patches
+
     def _transposed(self, array):
         """A device (F, L) array as (L, F), by ``transpose_points``."""
         out = self.wp.empty(array.shape[::-1], dtype=array.dtype, device=self.device)
@@ -821,34 +824,24 @@ class WarpBackend:
             nets = wp.array(host.reshape(faces, k, c, 3), dtype=wp.vec3, device=self.device)
             return DeviceNets(nets, None, None)
         nets = wp.empty((faces, k, c), dtype=wp.vec3, device=self.device)
-        if shared.operator32 is not None and self.shared_fit != "float64":
+        single = shared.operator32 is not None and self.shared_fit != "float64"
+        if single:  # v11
             per_thread = self.shared_per_thread
             kernel = self.kernels_fit.shared32_kernels(*config.degree, per_thread).fit_shared32
-            inputs = [shared.operator32, shared.members, shared.member_count]
-            points_t = self._transposed(points)
-            group = self.kernels_fit.SHARED_GROUP * per_thread
-
-            def run(lo: int, hi: int) -> None:
-                wp.launch(
-                    kernel,
-                    dim=-(-(hi - lo) // group) * self.kernels_fit.SHARED_GROUP * k,
-                    inputs=[*inputs, points_t[:, lo:hi]],
-                    outputs=[nets[lo:hi]],
-                    device=self.device,
-                )
-
-        else:
+            operator, points = shared.operator32, self._transposed(points)
+        else:  # v3
             kernel = self.kernels_fit.fit_kernels(*config.degree).fit_shared
-            inputs = [shared.operator, shared.members, shared.member_count]
+            operator, per_thread = shared.operator, 1
 
-            def run(lo: int, hi: int) -> None:
-                wp.launch(
-                    kernel,
-                    dim=(hi - lo) * k,
-                    inputs=[*inputs, points[lo:hi]],
-                    outputs=[nets[lo:hi]],
-                    device=self.device,
-                )
+        def run(lo: int, hi: int) -> None:
+            faces_of = (slice(None), slice(lo, hi)) if single else slice(lo, hi)
+            wp.launch(
+                kernel,
+                dim=self._threads(hi - lo, k, grouped=single, per_thread=per_thread),
+                inputs=[operator, shared.members, shared.member_count, points[faces_of]],
+                outputs=[nets[lo:hi]],
+                device=self.device,
+            )
 
         self._split(kernel, faces, run)
         return DeviceNets(nets, None, None)
